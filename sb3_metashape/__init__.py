@@ -1,0 +1,23 @@
+"""sb3-metashape: meta-learned potential-based reward shaping for Stable-Baselines3.
+
+``import sb3_metashape`` changes no global torch setting.
+"""
+
+from sb3_metashape.adaptive_dqn import AdaptiveShapingDQN, VanillaMAMLDQN
+from sb3_metashape.meta_dqn import MetaDQN
+from sb3_metashape.naive_averaging import NaiveAveragingDQN
+from sb3_metashape.prior import Prior, PriorFileError
+from sb3_metashape.shaping import PotentialShapingWrapper, VecPotentialShaping
+from sb3_metashape.version import __version__
+
+__all__ = [
+    "AdaptiveShapingDQN",
+    "VanillaMAMLDQN",
+    "MetaDQN",
+    "NaiveAveragingDQN",
+    "Prior",
+    "PriorFileError",
+    "PotentialShapingWrapper",
+    "VecPotentialShaping",
+    "__version__",
+]

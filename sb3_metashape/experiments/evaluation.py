@@ -1,0 +1,100 @@
+"""Meta-testing one method on one task: learn for a fixed number of gradient steps and evaluate the ORIGINAL
+(unshaped) return at fixed gradient-step checkpoints, with the same data collection per step for every method."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+
+from sb3_metashape.experiments.methods import Context, Method
+from sb3_metashape.shaping import PotentialShapingWrapper
+
+__all__ = ["GradientStepEvaluation", "make_agent", "meta_test"]
+
+
+class GradientStepEvaluation(BaseCallback):
+    """Evaluate the greedy policy on the raw env at fixed numbers of gradient steps; stop after the last one.
+
+    :param eval_env: the unshaped env of the task
+    :param checkpoints: gradient-step counts (ascending) at which to evaluate
+    :param n_eval_episodes: episodes per evaluation
+    """
+
+    def __init__(self, eval_env: gym.Env, checkpoints: list[int], n_eval_episodes: int) -> None:
+        super().__init__()
+        self.eval_env = eval_env
+        self.checkpoints = checkpoints
+        self.n_eval_episodes = n_eval_episodes
+        self.returns: list[float] = []
+        self.env_steps: list[int] = []
+        self.start_updates = 0
+
+    @property
+    def updates(self) -> int:
+        """Gradient steps taken in this run (a reloaded agent may carry a count from before)."""
+        return int(self.model._n_updates) - self.start_updates
+
+    def _evaluate_due(self) -> None:
+        while len(self.returns) < len(self.checkpoints) and self.updates >= self.checkpoints[len(self.returns)]:
+            mean, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes,
+                                      deterministic=True, warn=False)
+            self.returns.append(float(mean))
+            self.env_steps.append(int(self.model.num_timesteps))
+
+    def _on_training_start(self) -> None:
+        self.start_updates = int(self.model._n_updates)
+        self._evaluate_due()
+
+    def _on_step(self) -> bool:
+        self._evaluate_due()
+        return len(self.returns) < len(self.checkpoints)
+
+
+def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder: Path | None) -> OffPolicyAlgorithm:
+    """The agent that ``method`` meta-tests with on task ``task_index`` in ``case``."""
+    env = ctx.domain.make_test_env(task_index, ctx.config.get("distribution"))
+    if case == "adaptation":
+        assert method.adapt is not None, f"{method.name} has no adaptation case"
+        return method.adapt(ctx, folder, env)
+    if method.potential is not None:
+        potential, gamma = method.potential(ctx, folder, ctx.distribution.task(task_index))
+        env = PotentialShapingWrapper(env, potential, gamma)
+    test = ctx.config["test"]
+    if ctx.domain.shaping_agent.__name__ == "DDPG":
+        return ctx.domain.shaping_agent("MlpPolicy", env, seed=ctx.seed, device="cpu", **test["ddpg_agent"])
+    kwargs: dict[str, Any] = {"policy_kwargs": dict(ctx.distribution.policy_kwargs), **test["agent"]}
+    policy = "CnnPolicy" if ctx.domain.policy == "CnnPolicy" else "MlpPolicy"
+    return ctx.domain.shaping_agent(policy, env, gamma=ctx.distribution.gamma, seed=ctx.seed, device="cpu", **kwargs)
+
+
+def meta_test(method: Method, ctx: Context, case: str, task_index: int, folder: Path | None) -> dict[str, Any]:
+    """Learn task ``task_index`` and return the learning curve on the original return.
+
+    The curve has one point per ``test.eval_interval`` gradient steps up to ``test.total_gradient_steps``; the
+    result records the gradient steps and env interactions actually used.
+    """
+    test = ctx.config["test"]
+    agent = make_agent(method, ctx, case, task_index, folder)
+    checkpoints = list(range(0, test["total_gradient_steps"] + 1, test["eval_interval"]))
+    eval_env = Monitor(ctx.domain.make_test_env(task_index, ctx.config.get("distribution")))
+    eval_env.reset(seed=ctx.seed + 10_000)
+    callback = GradientStepEvaluation(eval_env, checkpoints, test["n_eval_episodes"])
+    per_update = agent.train_freq.frequency / max(agent.gradient_steps, 1)
+    budget = int(agent.learning_starts + (test["total_gradient_steps"] + 1) * per_update * agent.n_envs + 1)
+    agent.learn(budget, callback=callback)
+    return {
+        "gradient_steps": checkpoints[: len(callback.returns)],
+        "returns": callback.returns,
+        "env_steps_at": callback.env_steps,
+        "updates": callback.updates,
+        "env_steps": int(agent.num_timesteps),
+        "final_return": callback.returns[-1] if callback.returns else float("nan"),
+        "mean_return": float(np.mean(callback.returns)) if callback.returns else float("nan"),
+    }

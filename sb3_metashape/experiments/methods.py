@@ -1,0 +1,239 @@
+"""The methods of the paper's section 5 (and the ORACLE limit) as one registry the runner reads.
+
+A method says how it meta-trains (or that it does not) and how it meta-tests in each case: shaping only (a potential
+for a stock SB3 agent) or adaptation (an agent that starts from the meta-trained network). Everything else
+(collection, budgets, evaluation) is shared, so methods differ only where the method does.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+
+from sb3_metashape.adaptive_dqn import AdaptiveShapingDQN, VanillaMAMLDQN
+from sb3_metashape.experiments.domains import Domain
+from sb3_metashape.meta_dqn import MetaDQN
+from sb3_metashape.multitask_dqn import MultiTaskDQN
+from sb3_metashape.naive_averaging import NaiveAveragingDQN
+from sb3_metashape.potentials import RandomNetworkPotential, RandomNoisePotential
+from sb3_metashape.prior import Prior
+from sb3_metashape.rainbow import Rainbow
+from sb3_metashape.shaping import Potential
+from sb3_metashape.tasks import GridMazes, Task, TaskSampler, TaskSet, euclidean_potential, manhattan_potential
+from sb3_metashape.tasks.meta_batch import MetaBatchVecEnv
+
+__all__ = ["Method", "MetaTrained", "METHODS", "get_method", "OraclePotential"]
+
+MODEL_FILE = "model.zip"
+PRIOR_FILE = "prior.pt"
+
+
+@dataclass
+class MetaTrained:
+    """What a meta-training job leaves: a folder with the model (and the prior), and the counts it used."""
+
+    folder: Path
+    env_steps: int
+    updates: int
+
+
+@dataclass(frozen=True)
+class Context:
+    """What a method needs to know about the job: the domain, its config, the seed, the distribution."""
+
+    domain: Domain
+    config: dict[str, Any]
+    seed: int
+    distribution: TaskSampler
+
+
+MetaTrainFn = Callable[[Context, TaskSet, Path], MetaTrained]
+PotentialFn = Callable[[Context, Path | None, Task], tuple[Potential, float]]
+AdaptFn = Callable[[Context, Path | None, gym.Env], OffPolicyAlgorithm]
+
+
+@dataclass(frozen=True)
+class Method:
+    """One method of the comparison.
+
+    :param name: registry name
+    :param meta_train: how it meta-trains (``None``: it does not)
+    :param potential: shaping-only case: the potential for the stock agent (``None`` with ``"shaping"`` in
+        ``cases``: no shaping)
+    :param adapt: adaptation case: the agent that learns the new task from the meta-trained network
+    :param cases: the meta-testing cases it takes part in
+    :param domains: the domains it applies to (``None``: all)
+    :param meta_train_as: reuse another method's meta-training (VANILLA MAML meta-tests OURS' theta)
+    """
+
+    name: str
+    meta_train: MetaTrainFn | None
+    potential: PotentialFn | None
+    adapt: AdaptFn | None
+    cases: tuple[str, ...]
+    domains: frozenset[str] | None = None
+    meta_train_as: str | None = None
+    description: str = field(default="", compare=False)
+
+    @property
+    def artifact_key(self) -> str | None:
+        """Whose meta-training this method's meta-testing reads (``None``: none)."""
+        if self.meta_train_as is not None:
+            return self.meta_train_as
+        return self.name if self.meta_train is not None else None
+
+    def applies_to(self, domain: str, case: str) -> bool:
+        return case in self.cases and (self.domains is None or domain in self.domains)
+
+
+# --- meta-training -----------------------------------------------------------------------------------------
+def _multitask(cls: type[MultiTaskDQN], **policy_kwargs: Any) -> MetaTrainFn:
+    def meta_train(ctx: Context, train: TaskSet, folder: Path) -> MetaTrained:
+        config = dict(ctx.config["meta"])
+        total = config.pop("total_timesteps")
+        if cls is not MetaDQN:
+            for key in ("inner_learning_rate", "first_order", "meta_gradient"):
+                config.pop(key, None)
+        kwargs = {**config, "policy_kwargs": {**config.get("policy_kwargs", {}), **policy_kwargs}}
+        model = cls(ctx.domain.policy, train, seed=ctx.seed, device="cpu", **kwargs).learn(total)
+        model.save(folder / MODEL_FILE)
+        model.save_prior(folder / PRIOR_FILE)
+        return MetaTrained(folder, model.num_timesteps, model._n_updates)
+
+    return meta_train
+
+
+def _rainbow_meta_train(ctx: Context, train: TaskSet, folder: Path) -> MetaTrained:
+    """RAINBOW + NAIVE AVERAGING: one Rainbow on all tasks, with MetaDQN's collection schedule and update count."""
+    meta = ctx.config["meta"]
+    k, steps = meta["meta_batch_size"], meta["steps_per_task"]
+    env = MetaBatchVecEnv(train, k, steps, seed=ctx.seed)
+    model = Rainbow(
+        ctx.domain.policy, env, seed=ctx.seed, device="cpu", gamma=train.gamma, learning_starts=0,
+        train_freq=(steps, "step"), gradient_steps=meta["gradient_steps"],
+        batch_size=2 * k * meta["batch_size"],  # what one meta-update of MetaDQN reads
+        buffer_size=meta["buffer_size"] * max(1, len(train) // k), n_steps=meta.get("n_steps", 3),
+        policy_kwargs=dict(train.policy_kwargs), **ctx.config.get("rainbow", {}),
+    ).learn(meta["total_timesteps"])
+    model.save(folder / MODEL_FILE)
+    return MetaTrained(folder, model.num_timesteps, model._n_updates)
+
+
+# --- shaping-only potentials ---------------------------------------------------------------------------------
+def _prior_potential(ctx: Context, folder: Path | None, task: Task) -> tuple[Potential, float]:
+    assert folder is not None
+    prior = Prior.load(folder / PRIOR_FILE)
+    return prior, prior.gamma
+
+
+def _rainbow_potential(ctx: Context, folder: Path | None, task: Task) -> tuple[Potential, float]:
+    assert folder is not None
+    model = Rainbow.load(folder / MODEL_FILE, device="cpu")
+    return model.potential, model.gamma
+
+
+def _fixed(fn: Callable[[np.ndarray], np.ndarray]) -> PotentialFn:
+    return lambda ctx, folder, task: (fn, ctx.distribution.gamma)
+
+
+def _random_noise(ctx: Context, folder: Path | None, task: Task) -> tuple[Potential, float]:
+    return RandomNoisePotential(ctx.config.get("random_noise_scale", 1.0), seed=ctx.seed), ctx.distribution.gamma
+
+
+def _random_network(ctx: Context, folder: Path | None, task: Task) -> tuple[Potential, float]:
+    dist = ctx.distribution
+    potential = RandomNetworkPotential(dist.observation_space, seed=ctx.seed, gamma=dist.gamma,
+                                       n_actions=int(dist.action_space.n),
+                                       features_extractor_class=dist.policy_kwargs.get("features_extractor_class"))
+    return potential, dist.gamma
+
+
+class OraclePotential:
+    """ORACLE shaping: ``Phi = V*`` of the maze (Theorem 1's best potential), read at the agent's cell.
+
+    :param task: the GridMazes task whose true values are used
+    """
+
+    def __init__(self, task: Task) -> None:
+        self.values = GridMazes.optimal_values(task)
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        agent = np.asarray(observations)[..., 2] > 0  # channel 2 marks the agent
+        flat = agent.reshape(len(agent), -1).argmax(axis=1)
+        return self.values.reshape(-1)[flat]
+
+
+# --- adaptation agents ----------------------------------------------------------------------------------------
+def _test_agent_kwargs(ctx: Context) -> dict[str, Any]:
+    return {**ctx.config["test"]["agent"], "seed": ctx.seed, "device": "cpu"}
+
+
+def _from_theta(cls: type[AdaptiveShapingDQN] | type[VanillaMAMLDQN]) -> AdaptFn:
+    def adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicyAlgorithm:
+        assert folder is not None
+        return cls.from_meta(folder / MODEL_FILE, env, **_test_agent_kwargs(ctx))
+
+    return adapt
+
+
+def _from_random_init(**kwargs: Any) -> AdaptFn:
+    def adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicyAlgorithm:
+        return AdaptiveShapingDQN(ctx.domain.policy, env, gamma=ctx.distribution.gamma,
+                                  policy_kwargs=dict(ctx.distribution.policy_kwargs), **kwargs,
+                                  **_test_agent_kwargs(ctx))
+
+    return adapt
+
+
+def _rainbow_adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicyAlgorithm:
+    """Rainbow keeps learning the new task from its naive-averaging weights, with the shared collection settings."""
+    assert folder is not None
+    agent = {k: v for k, v in _test_agent_kwargs(ctx).items()
+             if k in ("learning_starts", "train_freq", "gradient_steps", "batch_size", "buffer_size", "seed")}
+    if isinstance(agent.get("train_freq"), int):
+        agent["train_freq"] = (agent["train_freq"], "step")
+    model = Rainbow.load(folder / MODEL_FILE, env=env, device="cpu", **agent)
+    model._convert_train_freq()
+    return model
+
+
+# --- the registry -------------------------------------------------------------------------------------------------
+BOTH = ("shaping", "adaptation")
+MAZES = frozenset({"mazes"})
+
+METHODS: dict[str, Method] = {m.name: m for m in [
+    Method("ours", _multitask(MetaDQN), _prior_potential, _from_theta(AdaptiveShapingDQN), BOTH,
+           description="MetaDQN (Alg. 1); shaping by V_theta or adaptation by Alg. 2"),
+    Method("no_shaping", None, None, None, ("shaping",), description="the stock agent on the raw task"),
+    Method("naive_averaging", _multitask(NaiveAveragingDQN), _prior_potential, _from_theta(AdaptiveShapingDQN), BOTH,
+           description="one replay buffer for all tasks, plain Q-learning (Konidaris & Barto; Snel & Whiteson)"),
+    Method("rainbow_naive_averaging", _rainbow_meta_train, _rainbow_potential, _rainbow_adapt, BOTH,
+           description="naive averaging with a Rainbow agent"),
+    Method("mddqn", _multitask(MetaDQN, dueling=False), _prior_potential, _from_theta(AdaptiveShapingDQN), BOTH,
+           description="MetaDQN without the dueling head: V = max_a Q, A = Q - V"),
+    Method("vanilla_maml", None, None, _from_theta(VanillaMAMLDQN), ("adaptation",), meta_train_as="ours",
+           description="Q-learning from OURS' theta without shaping"),
+    Method("manhattan", None, _fixed(manhattan_potential), None, ("shaping",), MAZES,
+           description="negative Manhattan distance to the goal"),
+    Method("euclidean", None, _fixed(euclidean_potential), None, ("shaping",), MAZES,
+           description="negative Euclidean distance to the goal"),
+    Method("random_noise", None, _random_noise, _from_random_init(potential_noise=1.0), BOTH, MAZES,
+           description="Gaussian noise wherever a potential is needed"),
+    Method("random_network", None, _random_network, _from_random_init(), BOTH, MAZES,
+           description="V head of a randomly initialised MD3QN"),
+    Method("oracle", None, lambda ctx, folder, task: (OraclePotential(task), ctx.distribution.gamma), None,
+           ("shaping",), MAZES, description="Phi = V* (the limit; not in the paper)"),
+]}
+
+
+def get_method(name: str) -> Method:
+    """The method called ``name``."""
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; choose from {sorted(METHODS)}")
+    return METHODS[name]

@@ -1,0 +1,167 @@
+"""Potential-based reward shaping (Ng et al. 1999; the paper's Definition 1) as gymnasium and SB3 VecEnv wrappers.
+
+``r' = r + gamma * Phi(s') - Phi(s)``, with ``Phi(s') = 0`` when the episode *terminates* and ``Phi(s')`` kept when it
+is only *truncated* by a time limit (so time limits do not bias the shaping).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from typing import Any, SupportsFloat, Union
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.env_util import is_wrapped
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+from stable_baselines3.common.vec_env import is_vecenv_wrapped
+
+from sb3_metashape.prior import Prior, check_gamma
+
+__all__ = ["PotentialShapingWrapper", "VecPotentialShaping", "Potential", "shaped_reward", "resolve_potential"]
+
+#: A potential: a :class:`Prior`, the path of a saved prior, or a callable mapping a batch of observations
+#: (array of shape ``(n, *obs_shape)``) to ``n`` floats.
+Potential = Union[Prior, str, os.PathLike, Callable[[np.ndarray], Any]]
+
+
+def shaped_reward(
+    reward: np.ndarray, potential: np.ndarray, next_potential: np.ndarray, terminated: np.ndarray, gamma: float
+) -> np.ndarray:
+    """Definition 1: ``r + gamma * Phi(s') - Phi(s)``, with ``Phi(s') = 0`` where ``terminated``.
+
+    :param reward: original rewards
+    :param potential: ``Phi(s)``
+    :param next_potential: ``Phi(s')`` (ignored where terminated)
+    :param terminated: true termination (not time-limit truncation)
+    :param gamma: discount factor
+    """
+    next_potential = np.where(terminated, 0.0, next_potential)
+    return np.asarray(reward, dtype=np.float64) + gamma * next_potential - potential
+
+
+def resolve_potential(
+    potential: Potential, gamma: float | None, observation_space: gym.spaces.Space
+) -> tuple[Callable[[np.ndarray], np.ndarray], float]:
+    """Turn a :data:`Potential` into ``(batched function returning float64 (n,), gamma)``, validating both.
+
+    :raises ValueError: gamma missing for a plain callable, gamma outside (0, 1], or an observation space that
+        differs from a prior's
+    """
+    if isinstance(potential, (str, os.PathLike)):
+        potential = Prior.load(potential)
+    if isinstance(potential, Prior):
+        potential.check_observation_space(observation_space)
+        gamma = potential.gamma if gamma is None else gamma
+    elif not callable(potential):
+        raise TypeError(f"potential must be a Prior, a path to a saved prior or a callable, got {type(potential).__name__}")
+    elif gamma is None:
+        gamma = getattr(potential, "gamma", None)
+        if gamma is None:
+            raise ValueError("gamma is required when the potential is a plain callable (a Prior carries its own)")
+    fn = potential
+
+    def batched(observations: np.ndarray) -> np.ndarray:
+        values = np.asarray(fn(observations), dtype=np.float64).reshape(-1)
+        if values.shape[0] != len(observations):
+            raise ValueError(f"the potential returned {values.shape[0]} values for {len(observations)} observations")
+        return values
+
+    return batched, check_gamma(gamma)
+
+
+class PotentialShapingWrapper(gym.Wrapper):
+    """Shape an env's reward with a potential: ``r' = r + gamma * Phi(s') - Phi(s)`` (Definition 1).
+
+    ``Phi(s') = 0`` when ``terminated``; kept when only ``truncated``. ``info["original_reward"]`` holds the unshaped
+    reward. If the env has no :class:`~stable_baselines3.common.monitor.Monitor`, one is added *inside* the wrapper,
+    so SB3's ``rollout/ep_rew_mean`` and Monitor files report the original return.
+
+    .. code-block:: python
+
+        import gymnasium as gym
+        from stable_baselines3 import DQN
+        from sb3_metashape import PotentialShapingWrapper
+
+        env = PotentialShapingWrapper(gym.make("CartPole-v1"), "cartpoles_prior.pt")
+        DQN("MlpPolicy", env).learn(10_000)
+
+    :param env: the env to shape
+    :param potential: a :class:`Prior`, the path of a saved prior, or a callable ``obs_batch -> values``
+    :param gamma: discount of the shaping; defaults to the prior's gamma; required for a plain callable
+    """
+
+    def __init__(self, env: gym.Env, potential: Potential, gamma: float | None = None) -> None:
+        if not is_wrapped(env, Monitor):
+            env = Monitor(env)
+        super().__init__(env)
+        self.potential, self.gamma = resolve_potential(potential, gamma, env.observation_space)
+        self._phi = 0.0
+
+    def _phi_of(self, observation: Any) -> float:
+        return float(self.potential(np.asarray(observation)[None])[0])
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        observation, info = self.env.reset(seed=seed, options=options)
+        self._phi = self._phi_of(observation)
+        return observation, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        observation, reward, terminated, truncated, info = self.env.step(action)
+        next_phi = 0.0 if terminated else self._phi_of(observation)
+        shaped = float(shaped_reward(reward, self._phi, next_phi, terminated, self.gamma))
+        self._phi = next_phi
+        info["original_reward"] = reward
+        return observation, shaped, terminated, truncated, info
+
+
+class VecPotentialShaping(VecEnvWrapper):
+    """:class:`PotentialShapingWrapper` for an SB3 VecEnv: the same arithmetic with one batched potential call per step.
+
+    At an auto-reset ``Phi(s')`` is taken from ``infos[i]["terminal_observation"]``. If the sub-envs have no Monitor
+    and the VecEnv no VecMonitor, a VecMonitor is added *inside*, so logged returns are the original ones.
+
+    .. code-block:: python
+
+        from stable_baselines3.common.env_util import make_vec_env
+        venv = VecPotentialShaping(make_vec_env("CartPole-v1", n_envs=8), prior)
+
+    :param venv: the VecEnv to shape
+    :param potential: a :class:`Prior`, the path of a saved prior, or a callable ``obs_batch -> values``
+    :param gamma: discount of the shaping; defaults to the prior's gamma; required for a plain callable
+    """
+
+    def __init__(self, venv: VecEnv, potential: Potential, gamma: float | None = None) -> None:
+        if not is_vecenv_wrapped(venv, VecMonitor) and not any(venv.env_is_wrapped(Monitor)):
+            venv = VecMonitor(venv)
+        super().__init__(venv)
+        self.potential, self.gamma = resolve_potential(potential, gamma, venv.observation_space)
+        self._phi = np.zeros(self.num_envs)
+
+    def reset(self) -> np.ndarray:
+        observations = self.venv.reset()
+        self._phi = self.potential(observations)
+        return observations
+
+    def step_wait(self) -> VecEnvStepReturn:
+        observations, rewards, dones, infos = self.venv.step_wait()
+        done_idx = np.flatnonzero(dones)
+        truncated = np.array([infos[i].get("TimeLimit.truncated", False) for i in range(self.num_envs)], dtype=bool)
+        terminated = dones & ~truncated
+        # One batched call: Phi of every next state (terminal observations where an episode ended) and, for the envs
+        # that auto-reset, Phi of the new first observation.
+        next_states = np.array(observations, copy=True)
+        for i in done_idx:
+            if "terminal_observation" not in infos[i]:
+                raise KeyError(f"env {i} ended an episode without infos[{i}]['terminal_observation']")
+            next_states[i] = infos[i]["terminal_observation"]
+        values = self.potential(np.concatenate([next_states, observations[done_idx]]))
+        next_phi = values[: self.num_envs]
+        shaped = shaped_reward(rewards, self._phi, next_phi, terminated, self.gamma)
+        self._phi = next_phi.copy()
+        self._phi[done_idx] = values[self.num_envs:]
+        for i in range(self.num_envs):
+            infos[i]["original_reward"] = rewards[i]
+        return observations, shaped.astype(rewards.dtype), dones, infos

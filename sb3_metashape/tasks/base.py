@@ -1,0 +1,384 @@
+"""The task-distribution interface shared by every domain.
+
+A :class:`TaskSampler` is a seeded distribution over tasks (MDPs that share one observation space).
+A split of it (:class:`TaskSet`) is a ``TaskSampler`` too, over a fixed list of tasks, so that meta-training
+(``MetaDQN("MlpPolicy", train)``) and meta-testing (``for task in test: ...``) read the same way.
+
+Every task is addressed by an integer *index*: ``dist.task(k)`` always builds the same task, so a task id
+(``"<distribution name>/<k>"``) is stable across processes and runs.
+"""
+
+from __future__ import annotations
+
+import abc
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils import seeding
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
+
+__all__ = ["ArrayVecEnv", "Task", "TaskSampler", "TaskSet", "as_rng"]
+
+
+def as_rng(seed: int | np.random.Generator | None) -> np.random.Generator:
+    """Return ``seed`` if it is already a generator, else a new generator seeded with it."""
+    if isinstance(seed, np.random.Generator):
+        return seed
+    return np.random.default_rng(seed)
+
+
+@dataclass(frozen=True)
+class Task:
+    """One task (MDP) of a distribution.
+
+    :param distribution: the :class:`TaskSampler` that built it (knows how to make its env)
+    :param index: the task's index in that distribution; ``distribution.task(index)`` rebuilds it
+    :param params: the task's parameters (pole length, maze map, level seed, ...)
+    """
+
+    distribution: TaskSampler = field(repr=False, compare=False)
+    index: int
+    params: dict[str, Any] = field(compare=False)
+
+    @property
+    def task_id(self) -> str:
+        """Stable id ``"<distribution name>/<index>"``."""
+        return f"{self.distribution.name}/{self.index}"
+
+    def make_env(self) -> gym.Env:
+        """A fresh gymnasium env of this task."""
+        return self.distribution.make_env(self)
+
+    def __hash__(self) -> int:
+        return hash(self.task_id)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Task) and other.task_id == self.task_id
+
+
+class TaskSampler(abc.ABC):
+    """A seeded distribution over tasks.
+
+    Subclasses implement :meth:`_params` (the parameters of task ``k``) and :meth:`make_env`; they may override
+    :meth:`make_vec_env` with a faster vectorised form and :meth:`_num_tasks` where the distribution is finite.
+
+    :param name: short name used in task ids
+    :param gamma: discount factor of the domain
+    """
+
+    #: keyword arguments for the MD3QN / SB3 policy that suit this domain (e.g. a features extractor)
+    policy_kwargs: dict[str, Any] = {}
+
+    def __init__(self, name: str, gamma: float = 0.99) -> None:
+        if not 0.0 < gamma <= 1.0:
+            raise ValueError(f"gamma must lie in (0, 1], got {gamma}")
+        self.name = name
+        self.gamma = float(gamma)
+
+    # --- what a domain defines -------------------------------------------------------------------------
+    @abc.abstractmethod
+    def _params(self, index: int) -> dict[str, Any]:
+        """The parameters of task ``index`` (deterministic in ``index``)."""
+
+    @abc.abstractmethod
+    def make_env(self, task: Task) -> gym.Env:
+        """A fresh gymnasium env for ``task``."""
+
+    def _num_tasks(self) -> int | None:
+        """How many distinct task indices exist (``None``: effectively unbounded)."""
+        return None
+
+    def _index_space(self) -> int:
+        """Task indices are drawn from ``range(_index_space())``."""
+        n = self._num_tasks()
+        return n if n is not None else 2**31 - 1
+
+    def _param_key(self, params: dict[str, Any]) -> Any:
+        """A hashable key such that two indices with the same key are the same task (used to keep splits disjoint)."""
+        return None
+
+    # --- the shared surface ----------------------------------------------------------------------------
+    @property
+    def observation_space(self) -> gym.spaces.Space:
+        return self._probe_env().observation_space
+
+    @property
+    def action_space(self) -> gym.spaces.Space:
+        return self._probe_env().action_space
+
+    def _probe_env(self) -> gym.Env:
+        if getattr(self, "_probe", None) is None:
+            self._probe = self.make_env(self.task(0))
+        return self._probe
+
+    def task(self, index: int) -> Task:
+        """The task with index ``index`` (always the same task for the same index)."""
+        index = int(index)
+        if index < 0 or index >= self._index_space():
+            raise ValueError(f"task index {index} outside [0, {self._index_space()})")
+        return Task(self, index, self._params(index))
+
+    def sample(self, n: int, seed: int | np.random.Generator | None = None) -> list[Task]:
+        """``n`` distinct tasks drawn with ``seed`` (a meta-batch)."""
+        return [self.task(int(k)) for k in self._draw_indices(n, as_rng(seed))]
+
+    def _draw_indices(self, n: int, rng: np.random.Generator) -> list[int]:
+        space = self._index_space()
+        if n > space:
+            raise ValueError(f"{self.name} has only {space} tasks, cannot draw {n}")
+        if space <= 10 * n:
+            return [int(k) for k in rng.choice(space, size=n, replace=False)]
+        chosen: list[int] = []
+        seen_idx: set[int] = set()
+        seen_key: set[Any] = set()
+        max_draws = 1000 + 100 * n  # far above what collecting n distinct tasks needs unless fewer than n exist
+        for _ in range(max_draws):
+            if len(chosen) == n:
+                break
+            k = int(rng.integers(space))
+            if k in seen_idx:
+                continue
+            seen_idx.add(k)
+            key = self._param_key(self._params(k))
+            if key is not None:
+                if key in seen_key:
+                    continue
+                seen_key.add(key)
+            chosen.append(k)
+        if len(chosen) < n:
+            raise ValueError(
+                f"{self.name}: found only {len(chosen)} distinct tasks in {max_draws} draws, cannot draw {n} "
+                "(the distribution seems to hold fewer distinct tasks)"
+            )
+        return chosen
+
+    def split(self, n_train: int, n_test: int, seed: int) -> tuple[TaskSet, TaskSet]:
+        """Disjoint meta-train and meta-test sets, deterministic for ``seed``.
+
+        :param n_train: number of meta-training tasks
+        :param n_test: number of meta-testing tasks
+        :param seed: the run's seed (the paper fixes the split at the start of each run)
+        """
+        if n_train < 1 or n_test < 0:
+            raise ValueError(f"need n_train >= 1 and n_test >= 0, got {n_train}, {n_test}")
+        indices = self._draw_indices(n_train + n_test, as_rng(seed))
+        tasks = [self.task(k) for k in indices]
+        return (TaskSet(self, tasks[:n_train], name=f"{self.name}-train{seed}"),
+                TaskSet(self, tasks[n_train:], name=f"{self.name}-test{seed}"))
+
+    def make_vec_env(self, tasks: Sequence[Task], monitor: bool = True) -> VecEnv:
+        """One VecEnv that steps ``tasks`` side by side (env ``i`` is ``tasks[i]``).
+
+        The default is a :class:`DummyVecEnv` of :meth:`make_env`; domains that can step all their tasks as one
+        numpy array override it.
+        """
+        fns: list[Callable[[], gym.Env]] = [
+            (lambda t=t: Monitor(t.make_env()) if monitor else t.make_env()) for t in tasks
+        ]
+        return DummyVecEnv(fns)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.pop("_probe", None)  # a live env does not pickle (samplers are saved inside models)
+        return state
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r})"
+
+
+class TaskSet(TaskSampler):
+    """A fixed, finite set of tasks of a distribution (a split); iterable, indexable, with ``len()``.
+
+    :param base: the distribution the tasks come from
+    :param tasks: the tasks
+    :param name: a name for the set
+    """
+
+    def __init__(self, base: TaskSampler, tasks: Sequence[Task], name: str | None = None) -> None:
+        super().__init__(base.name, base.gamma)
+        self.base = base
+        self.tasks = list(tasks)
+        self.set_name = name or base.name
+        self.policy_kwargs = base.policy_kwargs
+
+    def _params(self, index: int) -> dict[str, Any]:
+        return self.base._params(index)
+
+    def make_env(self, task: Task) -> gym.Env:
+        return self.base.make_env(task)
+
+    def make_vec_env(self, tasks: Sequence[Task], monitor: bool = True) -> VecEnv:
+        return self.base.make_vec_env(tasks, monitor=monitor)
+
+    @property
+    def observation_space(self) -> gym.spaces.Space:
+        return self.base.observation_space
+
+    @property
+    def action_space(self) -> gym.spaces.Space:
+        return self.base.action_space
+
+    def task(self, index: int) -> Task:
+        return self.base.task(index)
+
+    def sample(self, n: int, seed: int | np.random.Generator | None = None) -> list[Task]:
+        """``n`` distinct tasks of this set drawn with ``seed``."""
+        if n > len(self.tasks):
+            raise ValueError(f"{self.set_name} holds {len(self.tasks)} tasks, cannot draw {n}")
+        picks = as_rng(seed).choice(len(self.tasks), size=n, replace=False)
+        return [self.tasks[int(i)] for i in picks]
+
+    def split(self, n_train: int, n_test: int, seed: int) -> tuple[TaskSet, TaskSet]:
+        if n_train + n_test > len(self.tasks):
+            raise ValueError(f"{self.set_name} holds {len(self.tasks)} tasks, cannot split {n_train} + {n_test}")
+        order = as_rng(seed).permutation(len(self.tasks))
+        tasks = [self.tasks[int(i)] for i in order]
+        return (TaskSet(self.base, tasks[:n_train], f"{self.set_name}-train{seed}"),
+                TaskSet(self.base, tasks[n_train:n_train + n_test], f"{self.set_name}-test{seed}"))
+
+    def __len__(self) -> int:
+        return len(self.tasks)
+
+    def __iter__(self) -> Iterator[Task]:
+        return iter(self.tasks)
+
+    def __getitem__(self, i: int) -> Task:
+        return self.tasks[i]
+
+    def __repr__(self) -> str:
+        return f"TaskSet({self.set_name!r}, {len(self.tasks)} tasks)"
+
+
+class ArrayVecEnv(VecEnv):
+    """A VecEnv whose envs are stepped together as numpy arrays (the fast path of :meth:`TaskSampler.make_vec_env`).
+
+    It follows the conventions of a :class:`DummyVecEnv` of :class:`Monitor`-wrapped envs: a finished env is reset
+    at once and its last observation is kept in ``info["terminal_observation"]``, ``info["TimeLimit.truncated"]``
+    tells a time-limit ending apart, ``info["episode"] = {"r", "l", "t"}`` (with ``monitor=True``) feeds SB3's
+    ``ep_info_buffer``, and :meth:`seed` seeds env ``i`` with ``seed + i`` at the next :meth:`reset`, drawing from the
+    same generator as the gymnasium env's ``reset(seed=seed + i)``. Reset ``options`` are not supported.
+
+    Subclasses keep the state of all envs in arrays and implement :meth:`_reset_envs`, :meth:`_advance` and
+    :meth:`_observe`. The envs have no objects of their own: :meth:`get_attr` reads an attribute of this VecEnv.
+
+    :param num_envs: number of envs
+    :param observation_space: observation space of one env
+    :param action_space: action space of one env
+    :param max_episode_steps: episodes are truncated after this many steps
+    :param monitor: whether to report finished episodes in ``info["episode"]`` as :class:`Monitor` does
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        observation_space: gym.spaces.Space,
+        action_space: gym.spaces.Space,
+        max_episode_steps: int,
+        monitor: bool = True,
+    ) -> None:
+        if num_envs < 1:
+            raise ValueError(f"need at least one env, got {num_envs}")
+        if max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
+        self.render_mode = None
+        super().__init__(num_envs, observation_space, action_space)
+        self.max_episode_steps = int(max_episode_steps)
+        self.monitor = monitor
+        self.np_randoms: list[np.random.Generator | None] = [None] * num_envs
+        self._elapsed = np.zeros(num_envs, dtype=np.int64)
+        self._returns = np.zeros(num_envs, dtype=np.float64)
+        self._t_start = time.time()
+        self._actions: np.ndarray | None = None
+
+    # --- what a domain defines -------------------------------------------------------------------------
+    @abc.abstractmethod
+    def _reset_envs(self, indices: np.ndarray) -> None:
+        """Put the envs ``indices`` in an initial state, drawing any randomness from ``self.np_randoms[i]``."""
+
+    @abc.abstractmethod
+    def _advance(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Apply ``actions`` (one per env) to all envs; return the rewards and the ``terminated`` flags."""
+
+    @abc.abstractmethod
+    def _observe(self) -> np.ndarray:
+        """A new array holding the current observation of every env."""
+
+    # --- the VecEnv surface ----------------------------------------------------------------------------
+    def reset(self) -> VecEnvObs:
+        if any(self._options):
+            raise ValueError(f"{type(self).__name__} does not support reset options, got {self._options}")
+        for i, seed in enumerate(self._seeds):
+            if seed is not None or self.np_randoms[i] is None:
+                self.np_randoms[i] = seeding.np_random(seed)[0]
+        self._reset_envs(np.arange(self.num_envs))
+        self._elapsed[:] = 0
+        self._returns[:] = 0.0
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        self._reset_seeds()
+        self._reset_options()
+        return self._observe()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        if self._actions is None:
+            raise RuntimeError("step_async must be called before step_wait")
+        rewards, terminated = self._advance(self._actions)
+        self._actions = None
+        self._elapsed += 1
+        self._returns += rewards
+        truncated = self._elapsed >= self.max_episode_steps
+        dones = terminated | truncated
+        obs = self._observe()
+        infos: list[dict[str, Any]] = [
+            {"TimeLimit.truncated": bool(trunc and not term)} for term, trunc in zip(terminated, truncated)
+        ]
+        finished = np.flatnonzero(dones)
+        if finished.size:
+            now = time.time()
+            for i in finished:
+                infos[i]["terminal_observation"] = obs[i]
+                if self.monitor:
+                    infos[i]["episode"] = {
+                        "r": round(float(self._returns[i]), 6),
+                        "l": int(self._elapsed[i]),
+                        "t": round(now - self._t_start, 6),
+                    }
+            self._reset_envs(finished)
+            self._elapsed[finished] = 0
+            self._returns[finished] = 0.0
+            obs = self._observe()  # a new array: the terminal observations above stay untouched
+        return obs, rewards.astype(np.float32), dones, infos
+
+    def close(self) -> None:
+        pass
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """The attribute ``attr_name`` of this VecEnv, once per env in ``indices`` (the envs share it)."""
+        return [getattr(self, attr_name) for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Not supported: the envs have no objects of their own."""
+        raise NotImplementedError(
+            f"{type(self).__name__} keeps its envs as arrays and cannot set {attr_name!r} per env"
+        )
+
+    def env_method(
+        self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any
+    ) -> list[Any]:
+        """Not supported: the envs have no objects of their own."""
+        raise NotImplementedError(
+            f"{type(self).__name__} keeps its envs as arrays and has no env method {method_name!r}"
+        )
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+        """Whether each env counts as wrapped in ``wrapper_class``: only :class:`Monitor` (with ``monitor=True``)."""
+        wrapped = self.monitor and issubclass(Monitor, wrapper_class)
+        return [wrapped for _ in self._get_indices(indices)]
