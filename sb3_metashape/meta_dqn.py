@@ -62,8 +62,8 @@ class MetaDQN(MultiTaskDQN):
         params = dict(self.q_net.named_parameters())
         outer_losses, inner_losses = [], []
         for _ in range(gradient_steps):
-            samples = [self.replay_buffer.sample(task_id, batch_size) for task_id in task_ids * 2]
-            batches = self._td_batches(samples)
+            # one gather for all tasks: rows of task i, then a second batch of each task for the outer loss
+            batches = self._td_batches(self.replay_buffer.sample(task_ids * 2, batch_size), 2 * len(task_ids))
             inner, outer = batches[: len(task_ids)], batches[len(task_ids):]
             if self._use_vmap():
                 outer_loss, inner_loss = meta_loss_vmap(self.q_net, params, stack_batches(inner),

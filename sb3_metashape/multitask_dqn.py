@@ -234,21 +234,20 @@ class MultiTaskDQN(DQN):
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
         raise NotImplementedError
 
-    def _td_batches(self, samples: list[ReplayBufferSamples]) -> list[TDBatch]:
-        """TD batches with fixed multi-step double-DQN targets, one forward pass for all of ``samples``."""
+    def _td_batches(self, samples: ReplayBufferSamples, n_batches: int) -> list[TDBatch]:
+        """``samples`` cut into ``n_batches`` equal TD batches with fixed multi-step double-DQN targets (one forward
+        pass of each network for all of them)."""
         with th.no_grad():
-            next_obs = th.cat([s.next_observations for s in samples])
             targets = double_dqn_targets(
-                self.q_net(next_obs),
-                self.q_net_target(next_obs),
-                th.cat([s.rewards.flatten() for s in samples]),
-                th.cat([s.dones.flatten() for s in samples]),
-                th.cat([(s.discounts if s.discounts is not None else th.full_like(s.rewards, self.gamma)).flatten()
-                        for s in samples]),
+                self.q_net(samples.next_observations),
+                self.q_net_target(samples.next_observations),
+                samples.rewards.flatten(),
+                samples.dones.flatten(),
+                samples.discounts.flatten(),
             )
-        sizes = [len(s.actions) for s in samples]
-        return [TDBatch(s.observations, s.actions.flatten().long(), y)
-                for s, y in zip(samples, th.split(targets, sizes))]
+        parts = zip(*(th.chunk(x, n_batches) for x in (samples.observations, samples.actions.flatten().long(),
+                                                        targets)))
+        return [TDBatch(*part) for part in parts]
 
     def _apply_gradient(self, loss: th.Tensor) -> None:
         self.policy.optimizer.zero_grad()

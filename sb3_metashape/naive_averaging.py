@@ -14,8 +14,8 @@ class NaiveAveragingDQN(MultiTaskDQN):
     """Multi-task MD3QN with one shared replay buffer and plain Q-learning updates.
 
     Same collection, network, number of updates and transitions per update as :class:`~sb3_metashape.MetaDQN`:
-    each update draws ``2 * meta_batch_size * batch_size`` transitions (what one meta-update reads) from the shared
-    buffer and takes one Adam step on their mean TD loss, with no inner step. The shared buffer holds
+    each update draws ``2 * batch_size`` transitions from each env column of the shared buffer
+    (``2 * meta_batch_size * batch_size`` in all, what one meta-update reads) and takes one Adam step on their mean TD loss, with no inner step. The shared buffer holds
     ``buffer_size`` rows per env of the meta-batch VecEnv.
     """
 
@@ -27,8 +27,7 @@ class NaiveAveragingDQN(MultiTaskDQN):
         self._update_learning_rate(self.policy.optimizer)
         losses = []
         for _ in range(gradient_steps):
-            samples = self.replay_buffer.sample("", 2 * self.meta_batch_size * batch_size)
-            (batch,) = self._td_batches([samples])
+            (batch,) = self._td_batches(self.replay_buffer.sample(list(self.replay_buffer.slots), 2 * batch_size), 1)
             loss = td_loss(self.q_net(batch.observations), batch.actions, batch.targets, self.huber)
             self._apply_gradient(loss)
             losses.append(loss.item())

@@ -3,56 +3,75 @@
 A prior holds the features extractor and V head of an MD3QN (or any network mapping preprocessed observations to
 one value), the observation space it was trained on, gamma, the preprocessing SB3 applied during training (image
 scaling, channel order) and metadata (what trained it, its config, the package version).
+
+File format (written by :meth:`Prior.save`, read by :meth:`Prior.load`): one ASCII header line
+``sb3_metashape.Prior <format version> sha256=<hex digest of the body>\\n`` followed by the body, a ``torch.save``
+archive of a dict with the keys ``features_extractor`` and ``value_head`` (modules), ``observation_space``, ``gamma``,
+``normalize_images``, ``transpose_images`` and ``metadata``. The checksum catches truncated and corrupted files before
+anything is unpickled; the networks are pickled modules, so load only files you trust (as with SB3 model zips).
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 import io
-import math
 import os
+import re
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first, preprocess_obs
+from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.common.vec_env import VecTransposeImage
 from torch import nn
 
 from sb3_metashape.files import atomic_write_bytes
+from sb3_metashape.policies import MaxOverActions, _Squeeze
 from sb3_metashape.version import __version__
 
-__all__ = ["Prior", "PriorFileError", "check_gamma"]
+__all__ = ["Prior", "PriorFileError", "check_gamma", "describe_space_mismatch"]
 
 _FORMAT = "sb3_metashape.Prior"
 _FORMAT_VERSION = 1
-_REQUIRED_KEYS = ("features_extractor", "value_head", "observation_space", "gamma", "normalize_images",
-                  "transpose_images", "metadata")
+_HEADER = re.compile(rb"sb3_metashape\.Prior (\d+) sha256=([0-9a-f]{64})")
+_PAYLOAD_KEYS = ("features_extractor", "value_head", "observation_space", "gamma", "normalize_images",
+                 "transpose_images", "metadata")
+
+_Layer = Callable[[np.ndarray], np.ndarray]
 
 
 class PriorFileError(ValueError):
-    """A file that cannot be loaded as a :class:`Prior` (not a prior, corrupt, truncated, non-finite weights)."""
+    """A file that cannot be loaded as a :class:`Prior` (not a prior, corrupt, truncated, invalid content)."""
 
 
 def check_gamma(gamma: float) -> float:
-    """Return ``gamma`` as a float if it lies in (0, 1], else raise ``ValueError``."""
-    gamma = float(gamma)
-    if not (0.0 < gamma <= 1.0) or math.isnan(gamma):
-        raise ValueError(f"gamma must lie in (0, 1], got {gamma}")
-    return gamma
+    """Validate a discount factor.
 
-
-def _check_finite(modules: dict[str, nn.Module], where: str) -> None:
-    for name, module in modules.items():
-        for pname, tensor in list(module.named_parameters()) + list(module.named_buffers()):
-            if tensor.is_floating_point() and not bool(th.isfinite(tensor).all()):
-                raise PriorFileError(f"{where}: non-finite (NaN or inf) values in {name}.{pname}")
+    :param gamma: the discount factor
+    :return: ``gamma`` as a float
+    :raises ValueError: ``gamma`` is not a number in (0, 1]
+    """
+    try:
+        value = float(gamma)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"gamma must be a number in (0, 1], got {gamma!r}") from exc
+    if not 0.0 < value <= 1.0:  # also rejects NaN
+        raise ValueError(f"gamma must lie in (0, 1], got {value}")
+    return value
 
 
 def describe_space_mismatch(expected: spaces.Space, got: spaces.Space) -> str | None:
-    """A sentence naming how ``got`` differs from ``expected`` (type, shape, dtype, bounds), or ``None``."""
+    """Say how ``got`` differs from ``expected`` (type, shape, dtype, bounds).
+
+    :param expected: the reference space
+    :param got: the space to check
+    :return: a phrase naming the first difference, or ``None`` if the spaces match
+    """
     if type(expected) is not type(got):
         return f"space type {type(got).__name__} != {type(expected).__name__}"
     if isinstance(expected, spaces.Box):
@@ -66,6 +85,15 @@ def describe_space_mismatch(expected: spaces.Space, got: spaces.Space) -> str | 
     return None if expected == got else f"{got} != {expected}"
 
 
+def _non_finite(modules: dict[str, nn.Module]) -> str | None:
+    """Name the first parameter or buffer holding NaN or inf, or return ``None``."""
+    for name, module in modules.items():
+        for tensor_name, tensor in [*module.named_parameters(), *module.named_buffers()]:
+            if tensor.is_floating_point() and not bool(th.isfinite(tensor).all()):
+                return f"non-finite (NaN or inf) values in {name}.{tensor_name}"
+    return None
+
+
 class Prior:
     """A potential function learned by meta-training: ``prior(obs_batch) -> values``.
 
@@ -74,6 +102,12 @@ class Prior:
         prior = Prior.load("cartpoles_prior.pt")
         values = prior(np.zeros((5, 4), dtype=np.float32))   # shape (5,)
         env = PotentialShapingWrapper(gym.make("CartPole-v1"), prior)
+
+    Networks that are plain stacks of ``Flatten``/``Linear``/``ReLU``/``Tanh`` (MLP MD3QN priors) are evaluated by a
+    numpy path (:attr:`numpy_fast_path`) that is several times faster than torch on one observation and computes
+    each value from its own observation only, so values never depend on the batch they are evaluated in. Other
+    networks (CNNs) are evaluated batched by torch, whose kernels depend on the batch size: values of one observation
+    in batches of different sizes may differ in the last float32 bit.
 
     :param features_extractor: module mapping preprocessed observations to features
     :param value_head: module mapping features to one value per observation (shape ``(n,)`` or ``(n, 1)``)
@@ -84,6 +118,8 @@ class Prior:
         before the network; ``None`` decides as SB3 does for an image space
     :param metadata: free-form description (algorithm, config, task distribution); the package version is added
     :param device: torch device for evaluation
+    :raises ValueError: unsupported observation space, bad gamma, non-finite weights, or networks that do not map an
+        observation of the space to one value
     """
 
     def __init__(
@@ -97,29 +133,31 @@ class Prior:
         metadata: dict[str, Any] | None = None,
         device: th.device | str = "cpu",
     ) -> None:
-        if not isinstance(observation_space, spaces.Space):
-            raise PriorFileError(f"observation_space must be a gymnasium Space, got {type(observation_space).__name__}")
         if not isinstance(observation_space, (spaces.Box, spaces.Discrete)):
-            raise ValueError(f"Prior supports Box and Discrete observation spaces, got {observation_space}")
+            raise ValueError(f"Prior supports Box and Discrete observation spaces, got {observation_space!r}")
+        for name, module in (("features_extractor", features_extractor), ("value_head", value_head)):
+            if not isinstance(module, nn.Module):
+                raise TypeError(f"{name} must be a torch module, got {type(module).__name__}")
         self.gamma = check_gamma(gamma)
         self.device = th.device(device)
-        self.features_extractor = copy.deepcopy(features_extractor).to(self.device).eval()
-        self.value_head = copy.deepcopy(value_head).to(self.device).eval()
-        for module in (self.features_extractor, self.value_head):
-            module.requires_grad_(False)
-        _check_finite({"features_extractor": self.features_extractor, "value_head": self.value_head}, "Prior")
+        self.features_extractor = copy.deepcopy(features_extractor).to(self.device).eval().requires_grad_(False)
+        self.value_head = copy.deepcopy(value_head).to(self.device).eval().requires_grad_(False)
+        problem = _non_finite({"features_extractor": self.features_extractor, "value_head": self.value_head})
+        if problem is not None:
+            raise ValueError(problem)
         self.observation_space = observation_space
         self.normalize_images = bool(normalize_images)
-        if transpose_images is None:
-            transpose_images = is_image_space(observation_space, check_channels=False) and not _channels_first(
-                observation_space
-            )
-        self.transpose_images = bool(transpose_images)
+        channel_last = is_image_space(observation_space) and not is_image_space_channels_first(observation_space)
+        self.transpose_images = channel_last if transpose_images is None else bool(transpose_images)
+        if self.transpose_images and not channel_last:
+            raise ValueError(f"transpose_images=True needs a channel-last image space, got {observation_space}")
         self.network_observation_space = (
             VecTransposeImage.transpose_space(observation_space) if self.transpose_images else observation_space
         )
         self.metadata = dict(metadata or {})
         self.metadata.setdefault("package_version", __version__)
+        self._numpy_layers = self._compile_numpy()
+        self._probe()
 
     # --- evaluation -----------------------------------------------------------------------------------
     def __call__(self, observations: np.ndarray) -> np.ndarray:
@@ -129,24 +167,78 @@ class Prior:
             space, as SB3 feeds CnnPolicy)
         :return: float64 array of shape ``(n,)``
         """
+        obs = self._network_input(observations)
+        if self._numpy_layers is not None:
+            return self._numpy_values(obs)
+        return self._torch_values(obs)
+
+    @property
+    def numpy_fast_path(self) -> bool:
+        """Whether the prior is evaluated by the numpy path (a plain MLP on a Box space, on the CPU)."""
+        return self._numpy_layers is not None
+
+    def _network_input(self, observations: np.ndarray) -> np.ndarray:
+        """Check the batch's shape and move channel-last images to the network's (channel-first) layout."""
         obs = np.asarray(observations)
         shape = self.observation_space.shape
-        if obs.shape[1:] == shape:
+        if obs.ndim == len(shape) + 1 and obs.shape[1:] == shape:
             if self.transpose_images:
-                obs = np.transpose(obs, (0, 3, 1, 2))
-        elif obs.shape[1:] != self.network_observation_space.shape:
+                obs = np.ascontiguousarray(np.transpose(obs, (0, 3, 1, 2)))
+        elif obs.ndim != len(shape) + 1 or obs.shape[1:] != self.network_observation_space.shape:
             raise ValueError(
                 f"observations of shape {obs.shape} do not match the prior's observation space {shape}: "
                 f"expected a batch of shape (n, {', '.join(map(str, shape))})"
             )
-        with th.no_grad():
+        return obs
+
+    def _torch_values(self, obs: np.ndarray) -> np.ndarray:
+        with th.inference_mode():
             tensor = preprocess_obs(th.as_tensor(obs, device=self.device), self.network_observation_space,
                                     self.normalize_images)
-            values = self.value_head(self.features_extractor(tensor)).reshape(len(obs))
-        return values.cpu().numpy().astype(np.float64)
+            values = self.value_head(self.features_extractor(tensor))
+        if values.numel() != len(obs):
+            raise ValueError(f"the value head must give one value per observation, got shape {tuple(values.shape)} "
+                             f"for {len(obs)} observations")
+        return values.reshape(len(obs)).cpu().numpy().astype(np.float64)
+
+    def _numpy_values(self, obs: np.ndarray) -> np.ndarray:
+        hidden = np.ascontiguousarray(obs, dtype=np.float32)
+        if self.normalize_images and is_image_space(self.network_observation_space):
+            hidden = hidden / np.float32(255.0)  # as preprocess_obs: float32 / 255
+        for layer in self._numpy_layers:  # type: ignore[union-attr]
+            hidden = layer(hidden)
+        if hidden.size != len(obs):
+            raise ValueError(f"the value head must give one value per observation, got shape {hidden.shape} "
+                             f"for {len(obs)} observations")
+        return hidden.reshape(len(obs)).astype(np.float64)
+
+    def _compile_numpy(self) -> list[_Layer] | None:
+        """The networks as numpy layers if they are a plain MLP on a Box space on the CPU, else ``None`` (torch)."""
+        if not isinstance(self.observation_space, spaces.Box) or self.device.type != "cpu":
+            return None
+        return _numpy_layers([self.features_extractor, self.value_head])
+
+    def _probe(self) -> None:
+        """Evaluate one observation of the space, so that a prior whose networks do not fit fails now, not later."""
+        space = self.observation_space
+        if isinstance(space, spaces.Box):
+            probe = np.clip(np.zeros(space.shape), space.low, space.high).astype(space.dtype)
+        else:
+            probe = np.asarray(space.start, dtype=space.dtype)
+        try:
+            values = self(probe[None])
+        except RuntimeError as exc:  # torch's shape errors
+            raise ValueError(f"the networks cannot evaluate an observation of {space}: {exc}") from exc
+        if not np.isfinite(values).all():
+            raise ValueError(f"the networks give a non-finite value ({values[0]}) for an observation of {space}")
 
     def check_observation_space(self, observation_space: spaces.Space, what: str = "env") -> None:
-        """Raise ``ValueError`` naming the difference if ``observation_space`` is not the prior's (raw or transposed)."""
+        """Check that ``observation_space`` is the prior's, as the env emits it or transposed as SB3 feeds a CNN.
+
+        :param observation_space: the space to check
+        :param what: what has the space, for the message
+        :raises ValueError: the spaces differ (the message names the difference)
+        """
         problem = describe_space_mismatch(self.observation_space, observation_space)
         if problem is not None and self.transpose_images:
             if describe_space_mismatch(self.network_observation_space, observation_space) is None:
@@ -158,21 +250,40 @@ class Prior:
             )
 
     def to(self, device: th.device | str) -> Prior:
-        """Move the networks to ``device`` (in place) and return ``self``."""
+        """Move the networks to ``device`` (in place).
+
+        :param device: torch device
+        :return: ``self``
+        """
         self.device = th.device(device)
         self.features_extractor.to(self.device)
         self.value_head.to(self.device)
+        self._numpy_layers = self._compile_numpy()
         return self
+
+    def __getstate__(self) -> dict[str, Any]:
+        # The numpy layers are views of the parameters: rebuild them from the copied modules, never copy them.
+        state = dict(self.__dict__)
+        del state["_numpy_layers"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._numpy_layers = self._compile_numpy()
 
     # --- files ----------------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
-        """Write the prior to ``path`` atomically (a crash mid-save leaves the old file or none, never half a file)."""
-        path = Path(path)
+        """Write the prior to ``path`` atomically (a crash mid-save leaves the old file or none, never half a file).
+
+        :param path: destination (conventionally ``*.pt``); missing folders are created
+        :raises ValueError: the networks hold non-finite values (nothing is written)
+        """
+        problem = _non_finite({"features_extractor": self.features_extractor, "value_head": self.value_head})
+        if problem is not None:
+            raise ValueError(f"cannot save a prior with {problem}")
         payload = {
-            "format": _FORMAT,
-            "format_version": _FORMAT_VERSION,
-            "features_extractor": self.features_extractor.cpu(),
-            "value_head": self.value_head.cpu(),
+            "features_extractor": self.features_extractor,
+            "value_head": self.value_head,
             "observation_space": self.observation_space,
             "gamma": self.gamma,
             "normalize_images": self.normalize_images,
@@ -181,56 +292,113 @@ class Prior:
         }
         buffer = io.BytesIO()
         th.save(payload, buffer)
-        self.to(self.device)
-        atomic_write_bytes(path, buffer.getvalue())
+        body = buffer.getvalue()
+        header = f"{_FORMAT} {_FORMAT_VERSION} sha256={hashlib.sha256(body).hexdigest()}\n".encode("ascii")
+        atomic_write_bytes(path, header + body)
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: th.device | str = "cpu") -> Prior:
-        """Load and validate a prior written by :meth:`save`.
+        """Load and validate a prior written by :meth:`save`: either the whole prior or an error, nothing half-loaded.
 
+        :param path: the prior file
+        :param device: torch device for evaluation
+        :return: the prior
         :raises FileNotFoundError: no file at ``path``
-        :raises PriorFileError: not a prior, truncated or corrupt, missing fields, non-finite weights, bad gamma
+        :raises PriorFileError: not a prior file, truncated or corrupt (checksum mismatch), an unsupported format
+            version, missing or invalid fields, non-finite weights, gamma outside (0, 1], networks that do not fit
+            the observation space
         """
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"no prior file at {path}")
+        data = path.read_bytes()
+        header, newline, body = data.partition(b"\n")
+        if not data.startswith(_FORMAT.encode("ascii")):
+            raise PriorFileError(f"{path} is not an sb3-metashape prior: files written by Prior.save start with "
+                                 f"'{_FORMAT}', this one starts with {data[:24]!r}")
+        match = _HEADER.fullmatch(header)
+        if match is None or not newline:
+            raise PriorFileError(f"{path}: malformed or truncated prior header {header[:120]!r}")
+        if int(match.group(1)) != _FORMAT_VERSION:
+            raise PriorFileError(f"{path}: prior format version {int(match.group(1))} is not supported "
+                                 f"(this sb3-metashape {__version__} reads version {_FORMAT_VERSION})")
+        if hashlib.sha256(body).hexdigest() != match.group(2).decode("ascii"):
+            raise PriorFileError(f"{path} is truncated or corrupt: its content does not match the checksum in its "
+                                 f"header ({len(body)} bytes after the header)")
         try:
-            # Priors hold pickled modules, as SB3 zips hold pickled objects: load only files you trust.
-            payload = th.load(path, map_location="cpu", weights_only=False)
-        except Exception as exc:  # torch raises many types for a damaged zip or pickle
-            raise PriorFileError(f"{path} is not a readable prior file (corrupt or truncated?): {exc}") from exc
-        if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
-            raise PriorFileError(f"{path} is not an sb3-metashape prior (no '{_FORMAT}' format marker)")
-        if payload.get("format_version") != _FORMAT_VERSION:
-            raise PriorFileError(f"{path}: unsupported prior format version {payload.get('format_version')!r}")
-        missing = [key for key in _REQUIRED_KEYS if key not in payload]
+            payload = th.load(io.BytesIO(body), map_location="cpu", weights_only=False)
+        except Exception as exc:  # unpickling raises many types (e.g. a network class that no longer exists)
+            raise PriorFileError(f"{path}: the prior's networks cannot be unpickled: {exc}") from exc
+        if not isinstance(payload, dict):
+            raise PriorFileError(f"{path}: the prior body is a {type(payload).__name__}, not a dict")
+        missing = [key for key in _PAYLOAD_KEYS if key not in payload]
         if missing:
             raise PriorFileError(f"{path}: prior file lacks {', '.join(missing)}")
-        for key in ("features_extractor", "value_head"):
-            if not isinstance(payload[key], nn.Module):
-                raise PriorFileError(f"{path}: {key} is a {type(payload[key]).__name__}, not a torch module")
-        _check_finite({k: payload[k] for k in ("features_extractor", "value_head")}, str(path))
+        if not isinstance(payload["metadata"], dict):
+            raise PriorFileError(f"{path}: metadata is a {type(payload['metadata']).__name__}, not a dict")
         try:
-            gamma = check_gamma(payload["gamma"])
+            return cls(
+                payload["features_extractor"],
+                payload["value_head"],
+                payload["observation_space"],
+                payload["gamma"],
+                normalize_images=payload["normalize_images"],
+                transpose_images=payload["transpose_images"],
+                metadata=payload["metadata"],
+                device=device,
+            )
         except (TypeError, ValueError) as exc:
             raise PriorFileError(f"{path}: {exc}") from exc
-        return cls(
-            payload["features_extractor"],
-            payload["value_head"],
-            payload["observation_space"],
-            gamma,
-            normalize_images=payload["normalize_images"],
-            transpose_images=payload["transpose_images"],
-            metadata=payload["metadata"],
-            device=device,
-        )
 
     def __repr__(self) -> str:
-        return f"Prior(observation_space={self.observation_space}, gamma={self.gamma}, trained_by={self.metadata.get('algorithm')})"
+        return (f"Prior(observation_space={self.observation_space}, gamma={self.gamma}, "
+                f"trained_by={self.metadata.get('algorithm')})")
 
 
-def _channels_first(space: spaces.Space) -> bool:
-    from stable_baselines3.common.preprocessing import is_image_space_channels_first
+# --- the numpy path -------------------------------------------------------------------------------------------
+def _numpy_layers(modules: Iterable[nn.Module]) -> list[_Layer] | None:
+    """``modules`` (applied in order) as numpy functions, or ``None`` if one of them is not supported.
 
-    return is_image_space_channels_first(space)  # type: ignore[arg-type]
+    Supported: ``Sequential``, SB3's ``FlattenExtractor``, ``Flatten()``, ``Linear``, ``ReLU``, ``Tanh``, ``Identity``
+    and the value tails of :meth:`~sb3_metashape.policies.MD3QNetwork.prior_modules`. Types are matched exactly, so a
+    subclass with its own ``forward`` goes to torch.
+    """
+    layers: list[_Layer] = []
+    for module in modules:
+        kind = type(module)
+        if kind is nn.Sequential or kind is FlattenExtractor:
+            inner = _numpy_layers(module.children())
+            if inner is None:
+                return None
+            layers += inner
+        elif kind is nn.Flatten and module.start_dim == 1 and module.end_dim == -1:
+            layers.append(lambda h: h.reshape(len(h), -1))
+        elif kind is nn.Linear:
+            layers.append(_numpy_linear(module))
+        elif kind is nn.ReLU:
+            layers.append(lambda h: np.maximum(h, np.float32(0.0)))
+        elif kind is nn.Tanh:
+            layers.append(np.tanh)
+        elif kind is _Squeeze:
+            layers.append(lambda h: h.squeeze(-1) if h.shape[-1] == 1 else h)
+        elif kind is MaxOverActions:
+            layers.append(lambda h: h.max(axis=-1))
+        elif kind is not nn.Identity:
+            return None
+    return layers
 
+
+def _numpy_linear(module: nn.Linear) -> _Layer:
+    """``h @ W.T + b`` with numpy's ``einsum``: each output row is summed from its own input row in a fixed order,
+    unlike BLAS, whose blocking (and so rounding) depends on the batch size. ``W`` and ``b`` are views of the
+    parameters, so in-place updates of the module are seen."""
+    weight = module.weight.detach().numpy()
+    bias = None if module.bias is None else module.bias.detach().numpy()
+
+    def linear(hidden: np.ndarray) -> np.ndarray:
+        out = np.einsum("ni,oi->no", hidden, weight)
+        if bias is not None:
+            out += bias
+        return out
+
+    return linear

@@ -2,11 +2,16 @@
 
 ``r' = r + gamma * Phi(s') - Phi(s)``, with ``Phi(s') = 0`` when the episode *terminates* and ``Phi(s')`` kept when it
 is only *truncated* by a time limit (so time limits do not bias the shaping).
+
+Episode statistics (``Monitor``, ``VecMonitor``, SB3's ``rollout/ep_rew_mean``) must be recorded *inside* the
+shaping, where rewards are still the original ones: the wrappers add a Monitor inside when there is none, and
+:class:`PotentialShapingWrapper` warns when a wrapper outside it overwrites ``info["episode"]`` (see docs/shaping.md).
 """
 
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable
 from typing import Any, SupportsFloat, Union
 
@@ -14,13 +19,13 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, is_vecenv_wrapped
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
-from stable_baselines3.common.vec_env import is_vecenv_wrapped
 
 from sb3_metashape.prior import Prior, check_gamma
 
-__all__ = ["PotentialShapingWrapper", "VecPotentialShaping", "Potential", "shaped_reward", "resolve_potential"]
+__all__ = ["PotentialShapingWrapper", "VecPotentialShaping", "OuterEpisodeStatisticsWarning", "Potential", "shaped_reward",
+           "resolve_potential"]
 
 #: A potential: a :class:`Prior`, the path of a saved prior, or a callable mapping a batch of observations
 #: (array of shape ``(n, *obs_shape)``) to ``n`` floats.
@@ -28,15 +33,22 @@ Potential = Union[Prior, str, os.PathLike, Callable[[np.ndarray], Any]]
 
 
 def shaped_reward(
-    reward: np.ndarray, potential: np.ndarray, next_potential: np.ndarray, terminated: np.ndarray, gamma: float
+    reward: np.ndarray | float,
+    potential: np.ndarray | float,
+    next_potential: np.ndarray | float,
+    terminated: np.ndarray | bool,
+    gamma: float,
 ) -> np.ndarray:
     """Definition 1: ``r + gamma * Phi(s') - Phi(s)``, with ``Phi(s') = 0`` where ``terminated``.
+
+    Computed in float64, element-wise (so a batch gives exactly the values of its elements one at a time).
 
     :param reward: original rewards
     :param potential: ``Phi(s)``
     :param next_potential: ``Phi(s')`` (ignored where terminated)
     :param terminated: true termination (not time-limit truncation)
     :param gamma: discount factor
+    :return: the shaped rewards, float64, of the broadcast shape of the inputs
     """
     next_potential = np.where(terminated, 0.0, next_potential)
     return np.asarray(reward, dtype=np.float64) + gamma * next_potential - potential
@@ -45,10 +57,17 @@ def shaped_reward(
 def resolve_potential(
     potential: Potential, gamma: float | None, observation_space: gym.spaces.Space
 ) -> tuple[Callable[[np.ndarray], np.ndarray], float]:
-    """Turn a :data:`Potential` into ``(batched function returning float64 (n,), gamma)``, validating both.
+    """Turn a :data:`Potential` into a checked batched function and its gamma.
 
+    :param potential: a :class:`Prior`, the path of a saved prior, or a callable ``obs_batch -> n values``
+    :param gamma: discount of the shaping; ``None``: the prior's (or the callable's ``gamma`` attribute)
+    :param observation_space: the space of the observations the potential will see (checked against a prior's)
+    :return: ``(fn, gamma)`` where ``fn(obs_batch)`` returns float64 values of shape ``(n,)`` and raises
+        ``ValueError`` if the potential gives the wrong number of values or non-finite ones
     :raises ValueError: gamma missing for a plain callable, gamma outside (0, 1], or an observation space that
         differs from a prior's
+    :raises TypeError: ``potential`` is none of the above
+    :raises FileNotFoundError, PriorFileError: a path that is not a loadable prior
     """
     if isinstance(potential, (str, os.PathLike)):
         potential = Prior.load(potential)
@@ -67,9 +86,15 @@ def resolve_potential(
         values = np.asarray(fn(observations), dtype=np.float64).reshape(-1)
         if values.shape[0] != len(observations):
             raise ValueError(f"the potential returned {values.shape[0]} values for {len(observations)} observations")
+        if not np.isfinite(values).all():
+            raise ValueError(f"the potential returned non-finite values: {values}")
         return values
 
     return batched, check_gamma(gamma)
+
+
+class OuterEpisodeStatisticsWarning(UserWarning):
+    """A wrapper outside :class:`PotentialShapingWrapper` recorded episode statistics from the *shaped* rewards."""
 
 
 class PotentialShapingWrapper(gym.Wrapper):
@@ -77,7 +102,10 @@ class PotentialShapingWrapper(gym.Wrapper):
 
     ``Phi(s') = 0`` when ``terminated``; kept when only ``truncated``. ``info["original_reward"]`` holds the unshaped
     reward. If the env has no :class:`~stable_baselines3.common.monitor.Monitor`, one is added *inside* the wrapper,
-    so SB3's ``rollout/ep_rew_mean`` and Monitor files report the original return.
+    so SB3 adds none outside and ``rollout/ep_rew_mean`` reports the original return. For a Monitor file, put the
+    Monitor inside: ``PotentialShapingWrapper(Monitor(env, filename), potential)``. A Monitor (or any wrapper
+    writing ``info["episode"]``) *outside* sees shaped rewards: the wrapper detects that it replaced the inner
+    Monitor's ``info["episode"]`` at the next reset and warns (:class:`OuterEpisodeStatisticsWarning`), once.
 
     .. code-block:: python
 
@@ -99,29 +127,70 @@ class PotentialShapingWrapper(gym.Wrapper):
         super().__init__(env)
         self.potential, self.gamma = resolve_potential(potential, gamma, env.observation_space)
         self._phi = 0.0
+        self._episode_end: tuple[dict[str, Any], Any] | None = None  # (info, info["episode"]) of the last episode end
+        self._warned = False
 
     def _phi_of(self, observation: Any) -> float:
         return float(self.potential(np.asarray(observation)[None])[0])
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """Reset the env and evaluate ``Phi`` of the first observation.
+
+        :param seed: passed to the env
+        :param options: passed to the env
+        :return: the env's ``(observation, info)``
+        """
+        self._check_outer_episode_statistics()
         observation, info = self.env.reset(seed=seed, options=options)
         self._phi = self._phi_of(observation)
         return observation, info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Step the env and shape its reward.
+
+        :param action: passed to the env
+        :return: the env's ``(observation, shaped reward, terminated, truncated, info)``, with
+            ``info["original_reward"]``
+        """
         observation, reward, terminated, truncated, info = self.env.step(action)
         next_phi = 0.0 if terminated else self._phi_of(observation)
         shaped = float(shaped_reward(reward, self._phi, next_phi, terminated, self.gamma))
         self._phi = next_phi
         info["original_reward"] = reward
+        if terminated or truncated:
+            self._episode_end = (info, info.get("episode"))
         return observation, shaped, terminated, truncated, info
+
+    def _check_outer_episode_statistics(self) -> None:
+        """Warn if a wrapper outside replaced the inner Monitor's ``info["episode"]`` of the last episode end."""
+        if self._episode_end is None:
+            return
+        info, episode = self._episode_end
+        self._episode_end = None
+        if info.get("episode") != episode and not self._warned:
+            self._warned = True
+            warnings.warn(
+                "a wrapper outside PotentialShapingWrapper replaced info['episode']: its episode statistics (and a "
+                "Monitor's file, SB3's ep_info_buffer / rollout/ep_rew_mean) hold SHAPED returns. Put the Monitor "
+                "inside: PotentialShapingWrapper(Monitor(env, filename), potential), or add none (one is added "
+                "inside). See docs/shaping.md.",
+                OuterEpisodeStatisticsWarning,
+                stacklevel=3,
+            )
 
 
 class VecPotentialShaping(VecEnvWrapper):
     """:class:`PotentialShapingWrapper` for an SB3 VecEnv: the same arithmetic with one batched potential call per step.
 
-    At an auto-reset ``Phi(s')`` is taken from ``infos[i]["terminal_observation"]``. If the sub-envs have no Monitor
-    and the VecEnv no VecMonitor, a VecMonitor is added *inside*, so logged returns are the original ones.
+    At an auto-reset ``Phi(s')`` is taken from ``infos[i]["terminal_observation"]``; termination versus truncation from
+    ``infos[i]["TimeLimit.truncated"]`` (as SB3 VecEnvs report it). If the sub-envs have no Monitor and the VecEnv no
+    VecMonitor, a VecMonitor is added *inside*, so logged returns are the original ones; a VecMonitor put outside
+    would log shaped returns (it copies the infos, so this cannot be detected: put it inside).
+
+    With a potential whose values do not depend on the batch (a numpy function of each observation, an MLP
+    :class:`Prior`), the results equal those of :class:`PotentialShapingWrapper` on each sub-env bit for bit, as
+    long as the original rewards are float32 numbers (DummyVecEnv stores rewards as float32 before any VecEnv wrapper
+    sees them).
 
     .. code-block:: python
 
@@ -141,27 +210,38 @@ class VecPotentialShaping(VecEnvWrapper):
         self._phi = np.zeros(self.num_envs)
 
     def reset(self) -> np.ndarray:
+        """Reset all envs and evaluate ``Phi`` of their first observations (one potential call).
+
+        :return: the first observations
+        """
         observations = self.venv.reset()
         self._phi = self.potential(observations)
         return observations
 
     def step_wait(self) -> VecEnvStepReturn:
+        """Step all envs and shape their rewards (one potential call).
+
+        :return: ``(observations, shaped rewards, dones, infos)``, with ``infos[i]["original_reward"]``
+        """
         observations, rewards, dones, infos = self.venv.step_wait()
         done_idx = np.flatnonzero(dones)
         truncated = np.array([infos[i].get("TimeLimit.truncated", False) for i in range(self.num_envs)], dtype=bool)
         terminated = dones & ~truncated
         # One batched call: Phi of every next state (terminal observations where an episode ended) and, for the envs
         # that auto-reset, Phi of the new first observation.
-        next_states = np.array(observations, copy=True)
-        for i in done_idx:
-            if "terminal_observation" not in infos[i]:
-                raise KeyError(f"env {i} ended an episode without infos[{i}]['terminal_observation']")
-            next_states[i] = infos[i]["terminal_observation"]
-        values = self.potential(np.concatenate([next_states, observations[done_idx]]))
+        batch = observations
+        if done_idx.size:
+            next_states = np.array(observations, copy=True)
+            for i in done_idx:
+                if "terminal_observation" not in infos[i]:
+                    raise KeyError(f"env {i} ended an episode without infos[{i}]['terminal_observation']")
+                next_states[i] = infos[i]["terminal_observation"]
+            batch = np.concatenate([next_states, observations[done_idx]])
+        values = self.potential(batch)
         next_phi = values[: self.num_envs]
         shaped = shaped_reward(rewards, self._phi, next_phi, terminated, self.gamma)
         self._phi = next_phi.copy()
         self._phi[done_idx] = values[self.num_envs:]
         for i in range(self.num_envs):
-            infos[i]["original_reward"] = rewards[i]
+            infos[i]["original_reward"] = float(rewards[i])
         return observations, shaped.astype(rewards.dtype), dones, infos

@@ -1,8 +1,16 @@
-"""Replay storage for multi-task training: one buffer per task (Alg. 1's ``D_i``) or one shared buffer.
+"""Replay storage for multi-task training: one ring buffer per task (Alg. 1's ``D_i``) in shared arrays.
 
-The buffer is handed to SB3's ``collect_rollouts`` like a normal replay buffer; env ``i`` of the current meta-batch
-VecEnv is routed to the buffer of task ``i`` (:meth:`TaskReplayBuffers.set_tasks`). Data persist across
+Every task owns a *slot*: a ring of ``buffer_size`` transitions inside arrays of shape ``(slots, buffer_size, ...)``.
+One VecEnv step of the meta-batch is stored with one scatter (env ``i`` -> the slot of task ``i``), and the batches
+of all tasks of a meta-update are drawn, n-step returns included, with one vectorised gather. Data persist across
 meta-iterations, so a task met again reuses its old transitions (off-policy reuse).
+
+With ``shared=True`` (naive averaging) the slots are the env columns of the VecEnv, as in SB3's own buffer: all
+tasks' data go to one pool.
+
+The n-step arithmetic is SB3's ``NStepReplayBuffer``'s: a window stops at the first done or time-limit cut,
+``rewards`` is the discounted reward sum over the window, ``discounts = gamma ** window_length`` and ``dones`` is 1
+only for a true termination.
 """
 
 from __future__ import annotations
@@ -12,26 +20,25 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.buffers import ReplayBufferSamples
+from stable_baselines3.common.preprocessing import get_action_dim, get_obs_shape
+from stable_baselines3.common.utils import get_device
 
 __all__ = ["TaskReplayBuffers"]
 
-SHARED = "__shared__"
-
 
 class TaskReplayBuffers:
-    """Per-task (or shared) n-step replay buffers behind one ``add`` interface.
+    """Per-task n-step replay rings behind SB3's ``ReplayBuffer.add`` interface.
 
-    :param buffer_size: capacity of each task's buffer (transitions); of each column of the shared buffer
+    :param buffer_size: capacity of each task's ring (transitions)
     :param observation_space: observation space
     :param action_space: action space
     :param device: torch device of sampled batches
-    :param n_envs: number of envs of the meta-batch VecEnv (one column each in the shared buffer)
-    :param optimize_memory_usage: not supported (n-step buffers store next observations)
+    :param n_envs: number of envs of the meta-batch VecEnv
+    :param optimize_memory_usage: not supported
     :param n_steps: multi-step return length
     :param gamma: discount of the n-step returns
-    :param shared: one buffer for all tasks (naive averaging) instead of one per task
+    :param shared: one pool for all tasks (naive averaging): the slots are the env columns
     """
 
     def __init__(
@@ -48,69 +55,131 @@ class TaskReplayBuffers:
     ) -> None:
         if optimize_memory_usage:
             raise ValueError("TaskReplayBuffers does not support optimize_memory_usage")
+        if buffer_size < n_steps:
+            raise ValueError(f"buffer_size ({buffer_size}) must be >= n_steps ({n_steps})")
         self.buffer_size = buffer_size
         self.observation_space = observation_space
         self.action_space = action_space
-        self.device = device
+        self.device = get_device(device)
         self.n_envs = n_envs
         self.n_steps = n_steps
         self.gamma = gamma
         self.shared = shared
-        self.buffers: dict[str, ReplayBuffer] = {}
-        self.current: list[str] = []
+        self.obs_shape = get_obs_shape(observation_space)
+        self.action_dim = get_action_dim(action_space)
+        self.slots: dict[str, int] = {}
+        self.current: np.ndarray = np.arange(n_envs) if shared else np.zeros(0, dtype=np.int64)
+        self._allocate(n_envs)
+        if shared:
+            self.slots = {f"env{i}": i for i in range(n_envs)}
 
-    def _make(self, n_envs: int) -> ReplayBuffer:
-        kwargs: dict[str, Any] = dict(device=self.device, n_envs=n_envs, handle_timeout_termination=True)
-        if self.n_steps > 1:
-            return NStepReplayBuffer(self.buffer_size, self.observation_space, self.action_space,
-                                     n_steps=self.n_steps, gamma=self.gamma, **kwargs)
-        return ReplayBuffer(self.buffer_size, self.observation_space, self.action_space, **kwargs)
+    # --- storage ------------------------------------------------------------------------------------------
+    def _allocate(self, capacity: int) -> None:
+        size = self.buffer_size
+        obs_dtype = self.observation_space.dtype
+        self.observations = np.zeros((capacity, size, *self.obs_shape), dtype=obs_dtype)
+        self.next_observations = np.zeros((capacity, size, *self.obs_shape), dtype=obs_dtype)
+        self.actions = np.zeros((capacity, size, self.action_dim), dtype=self.action_space.dtype)
+        self.rewards = np.zeros((capacity, size), dtype=np.float32)
+        self.dones = np.zeros((capacity, size), dtype=bool)
+        self.timeouts = np.zeros((capacity, size), dtype=bool)
+        self.pos = np.zeros(capacity, dtype=np.int64)
+        self.full = np.zeros(capacity, dtype=bool)
 
-    def buffer(self, task_id: str) -> ReplayBuffer:
-        """The buffer holding ``task_id``'s transitions (the shared buffer when ``shared``)."""
-        key = SHARED if self.shared else task_id
-        if key not in self.buffers:
-            self.buffers[key] = self._make(self.n_envs if self.shared else 1)
-        return self.buffers[key]
+    def _grow(self) -> None:
+        """Double the number of slots, keeping what is stored."""
+        old = {name: getattr(self, name) for name in ("observations", "next_observations", "actions", "rewards",
+                                                        "dones", "timeouts", "pos", "full")}
+        self._allocate(2 * len(self.pos))
+        for name, array in old.items():
+            getattr(self, name)[: len(array)] = array
+
+    def slot(self, key: str) -> int:
+        """The slot of ``key`` (a task id; ``"env<i>"`` when shared), created on first use."""
+        if key not in self.slots:
+            if self.shared:
+                raise KeyError(f"shared buffers have env slots env0..env{self.n_envs - 1}, not {key!r}")
+            if len(self.slots) == len(self.pos):
+                self._grow()
+            self.slots[key] = len(self.slots)
+        return self.slots[key]
 
     def set_tasks(self, task_ids: list[str]) -> None:
-        """Route env ``i`` of the next transitions to ``task_ids[i]``."""
+        """Route env ``i`` of the next transitions to task ``task_ids[i]`` (ignored when shared)."""
         if len(task_ids) != self.n_envs:
             raise ValueError(f"expected {self.n_envs} tasks (one per env), got {len(task_ids)}")
-        self.current = list(task_ids)
+        if not self.shared:
+            self.current = np.array([self.slot(task_id) for task_id in task_ids], dtype=np.int64)
 
     def add(self, obs: np.ndarray, next_obs: np.ndarray, action: np.ndarray, reward: np.ndarray, done: np.ndarray,
             infos: list[dict[str, Any]]) -> None:
-        """Store one VecEnv step (SB3's ``ReplayBuffer.add`` signature)."""
-        if self.shared:
-            self.buffer(SHARED).add(obs, next_obs, action, reward, done, infos)
-            return
-        for i, task_id in enumerate(self.current):
-            self.buffer(task_id).add(obs[i:i + 1], next_obs[i:i + 1], action[i:i + 1], reward[i:i + 1],
-                                     done[i:i + 1], infos[i:i + 1])
+        """Store one VecEnv step (SB3's ``ReplayBuffer.add`` signature), one scatter for all envs."""
+        slots = self.current
+        rows = self.pos[slots]
+        self.observations[slots, rows] = np.asarray(obs).reshape(len(slots), *self.obs_shape)
+        self.next_observations[slots, rows] = np.asarray(next_obs).reshape(len(slots), *self.obs_shape)
+        self.actions[slots, rows] = np.asarray(action).reshape(len(slots), self.action_dim)
+        self.rewards[slots, rows] = reward
+        self.dones[slots, rows] = done
+        self.timeouts[slots, rows] = [info.get("TimeLimit.truncated", False) for info in infos]
+        self.pos[slots] = (rows + 1) % self.buffer_size
+        self.full[slots] |= self.pos[slots] == 0
 
     def end_collection(self) -> None:
-        """Mark the last stored step of each current task as a time-limit cut.
+        """Mark the last stored step of each current slot as a time-limit cut.
 
-        Collection stops mid-episode at the end of a meta-iteration; the next data of the same task (or column)
-        starts a new episode, so n-step returns must not run across the cut, and the target still bootstraps.
+        Collection stops mid-episode at the end of a meta-iteration and the next data of the same slot start a new
+        episode: n-step windows must not run across the cut, and the target still bootstraps from it.
         """
-        keys = [SHARED] if self.shared else self.current
-        for key in set(keys):
-            buffer = self.buffers.get(key)
-            if buffer is None or (buffer.pos == 0 and not buffer.full):
-                continue
-            last = (buffer.pos - 1) % buffer.buffer_size
-            cut = ~buffer.dones[last].astype(bool)
-            buffer.timeouts[last] = np.logical_or(buffer.timeouts[last], cut)
-            buffer.dones[last] = np.logical_or(buffer.dones[last], cut)
+        slots = self.current[self.size_of(self.current) > 0]
+        last = (self.pos[slots] - 1) % self.buffer_size
+        cut = ~self.dones[slots, last]
+        self.timeouts[slots, last] |= cut
+        self.dones[slots, last] |= cut
 
-    def size(self, task_id: str | None = None) -> int:
-        """Transitions stored for ``task_id`` (all tasks if ``None``)."""
-        if task_id is None:
-            return sum(b.size() * b.n_envs for b in self.buffers.values())
-        return self.buffer(task_id).size() * self.buffer(task_id).n_envs
+    # --- reading ------------------------------------------------------------------------------------------
+    def size_of(self, slots: np.ndarray) -> np.ndarray:
+        return np.where(self.full[slots], self.buffer_size, self.pos[slots])
 
-    def sample(self, task_id: str, batch_size: int) -> ReplayBufferSamples:
-        """A batch of (n-step) transitions of ``task_id`` (of all tasks when shared)."""
-        return self.buffer(task_id).sample(batch_size)
+    def size(self, key: str | None = None) -> int:
+        """Transitions stored for ``key`` (all, if ``None``)."""
+        if key is None:
+            return int(self.size_of(np.arange(len(self.slots))).sum())
+        return int(self.size_of(np.array([self.slots[key]]))[0]) if key in self.slots else 0
+
+    def sample(self, keys: list[str], batch_size: int) -> ReplayBufferSamples:
+        """``batch_size`` n-step transitions of each of ``keys`` in one gather; rows ``k*batch_size...`` are key ``k``.
+
+        :param keys: task ids (env slots ``"env<i>"`` when shared); a key may repeat
+        :param batch_size: transitions per key
+        """
+        slots = np.array([self.slots[key] for key in keys], dtype=np.int64)
+        sizes = self.size_of(slots)
+        if (sizes == 0).any():
+            raise ValueError(f"no data stored yet for {[k for k, s in zip(keys, sizes) if s == 0]}")
+        slot = np.repeat(slots, batch_size)
+        start = np.random.randint(0, np.repeat(sizes, batch_size)).astype(np.int64)
+        return self._get_samples(slot, start)
+
+    def _get_samples(self, slot: np.ndarray, start: np.ndarray) -> ReplayBufferSamples:
+        """The n-step transitions starting at row ``start[j]`` of slot ``slot[j]``."""
+        window = (start[:, None] + np.arange(self.n_steps)[None, :]) % self.buffer_size
+        dones = self.dones[slot[:, None], window]
+        stops = dones | self.timeouts[slot[:, None], window]
+        # the newest entry of a ring ends every window that reaches it (its successor is not stored yet)
+        stops |= window == ((self.pos[slot] - 1) % self.buffer_size)[:, None]
+        first_stop = np.where(stops.any(axis=1), stops.argmax(axis=1), self.n_steps - 1)
+        mask = np.arange(self.n_steps)[None, :] <= first_stop[:, None]
+        discounts = self.gamma ** np.arange(self.n_steps, dtype=np.float32)
+        rewards = (self.rewards[slot[:, None], window] * discounts * mask).sum(axis=1)
+        last = window[np.arange(len(slot)), first_stop]
+        terminal = self.dones[slot, last] & ~self.timeouts[slot, last]
+        to_torch = lambda array: th.as_tensor(array, device=self.device)  # noqa: E731
+        return ReplayBufferSamples(
+            observations=to_torch(self.observations[slot, start]),
+            actions=to_torch(self.actions[slot, start]),
+            next_observations=to_torch(self.next_observations[slot, last]),
+            dones=to_torch(terminal.astype(np.float32)[:, None]),
+            rewards=to_torch(rewards.astype(np.float32)[:, None]),
+            discounts=to_torch((self.gamma ** (first_stop + 1)).astype(np.float32)[:, None]),
+        )

@@ -1,7 +1,5 @@
-import os
+from sb3_metashape.threads import set_torch_threads
 
-import pytest
-import torch
-
-# One torch thread per test worker: on a 2-core box, extra threads next to a busy process slow DQN ~10x.
-torch.set_num_threads(int(os.environ.get("SB3_METASHAPE_TORCH_THREADS", "1")))
+# One torch thread per test worker (override with SB3_METASHAPE_TORCH_THREADS): on a 2-core box, extra threads
+# next to a busy process slow DQN down ~10x.
+set_torch_threads()

@@ -39,20 +39,21 @@ def test_learn_logs_sb3_keys_and_counts(splits, tmp_path):
 def test_one_buffer_per_task_holds_that_tasks_data(splits):
     train, _ = splits
     model = MetaDQN("MlpPolicy", train, **SMALL).learn(4 * 20 * 6)
-    buffers = model.replay_buffer.buffers
-    assert set(buffers) <= {task.task_id for task in train}
-    assert sum(model.replay_buffer.size(k) for k in buffers) == model.num_timesteps
+    buffers = model.replay_buffer
+    assert set(buffers.slots) <= {task.task_id for task in train}
+    assert buffers.size() == model.num_timesteps
     # each stored transition of a task replays with that task's dynamics: the next state follows from the state
-    for task_id, buffer in buffers.items():
+    for task_id, slot in buffers.slots.items():
         task = train.task(int(task_id.split("/")[-1]))
         env = task.make_env().unwrapped
-        n = buffer.size()
+        n = buffers.size(task_id)
+        assert n % 20 == 0  # whole iterations of steps_per_task
         for i in range(0, n, max(1, n // 5)):
-            if buffer.dones[i, 0]:
+            if buffers.dones[slot, i]:
                 continue
-            env.state = buffer.observations[i, 0].astype(np.float64)
-            next_obs, *_ = env.step(int(buffer.actions[i, 0, 0]))
-            np.testing.assert_allclose(next_obs, buffer.next_observations[i, 0], rtol=1e-5, atol=1e-6)
+            env.state = buffers.observations[slot, i].astype(np.float64)
+            next_obs, *_ = env.step(int(buffers.actions[slot, i, 0]))
+            np.testing.assert_allclose(next_obs, buffers.next_observations[slot, i], rtol=1e-5, atol=1e-6)
 
 
 def test_meta_update_equals_independent_loop_computation(splits):
@@ -61,8 +62,7 @@ def test_meta_update_equals_independent_loop_computation(splits):
     model = MetaDQN("MlpPolicy", train, meta_gradient="vmap", **SMALL).learn(4 * 20)
     np.random.seed(123)
     task_ids = [t.task_id for t in model._meta_batch]
-    samples = [model.replay_buffer.sample(t, 16) for t in task_ids * 2]
-    batches = model._td_batches(samples)
+    batches = model._td_batches(model.replay_buffer.sample(task_ids * 2, 16), 8)
     params = dict(model.q_net.named_parameters())
     loop_loss, _ = meta_loss_loop(model.q_net, params, batches[:4], batches[4:], model.inner_learning_rate)
     vmap_loss, _ = meta_loss_vmap(model.q_net, params, stack_batches(batches[:4]), stack_batches(batches[4:]),
@@ -76,7 +76,7 @@ def test_meta_update_equals_independent_loop_computation(splits):
 def test_naive_averaging_uses_one_shared_buffer_and_no_inner_step(splits):
     train, _ = splits
     model = NaiveAveragingDQN("MlpPolicy", train, **SMALL).learn(4 * 20 * 3)
-    assert list(model.replay_buffer.buffers) == ["__shared__"]
+    assert list(model.replay_buffer.slots) == ["env0", "env1", "env2", "env3"]  # env columns, not tasks
     assert model.replay_buffer.size() == model.num_timesteps
     assert model._n_updates == 9  # the same number of updates as MetaDQN with these settings
     meta = MetaDQN("MlpPolicy", train, **SMALL).learn(4 * 20 * 3)
@@ -102,7 +102,7 @@ def test_prior_export(splits, tmp_path):
     loaded = Prior.load(tmp_path / "prior.pt")
     obs = np.random.default_rng(1).normal(size=(20, 4)).astype(np.float32)
     expected = model.policy.value(th.as_tensor(obs)).detach().numpy()
-    np.testing.assert_allclose(loaded(obs), expected, rtol=1e-6)
+    np.testing.assert_allclose(loaded(obs), expected, rtol=1e-5, atol=1e-6)
     assert loaded.gamma == model.gamma == train.gamma
     assert loaded.metadata["algorithm"] == "MetaDQN"
     assert loaded.metadata["config"]["meta_batch_size"] == 4

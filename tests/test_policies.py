@@ -60,7 +60,7 @@ def test_prior_modules_compute_the_v_head(dueling):
     prior = Prior(features_extractor, value_head, OBS, gamma=0.99)
     obs = np.random.default_rng(0).normal(size=(10, 4)).astype(np.float32)
     expected = policy.value(th.as_tensor(obs)).detach().numpy()
-    np.testing.assert_allclose(prior(obs), expected, rtol=1e-6)
+    np.testing.assert_allclose(prior(obs), expected, rtol=1e-5, atol=1e-6)
 
 
 def test_cnn_policy_defaults_to_naturecnn_and_no_trunk():

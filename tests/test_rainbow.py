@@ -416,8 +416,8 @@ def test_hard_target_update_every_interval():
 
 
 def test_same_seed_same_weights():
-    first, second = small_rainbow(), small_rainbow()
-    first.learn(150)
-    second.learn(150)
+    # Sequentially: the seed is applied to the global RNGs at construction
+    first = small_rainbow().learn(150)
+    second = small_rainbow().learn(150)
     assert first._n_updates > 0
     assert all(th.equal(p, q) for p, q in zip(first.policy.parameters(), second.policy.parameters()))

@@ -260,11 +260,11 @@ class Rainbow(OffPolicyAlgorithm):
         self._update_learning_rate(self.policy.optimizer)
         beta = self.beta_schedule(self._current_progress_remaining)
         support = self.q_net.support
+        batch = th.arange(batch_size, device=self.device)
 
         losses = []
         for _ in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env, beta=beta)
-            batch = th.arange(batch_size, device=self.device)
             # Independent noise samples for the online and the target network at every update
             self.q_net.reset_noise()
             self.q_net_target.reset_noise()
