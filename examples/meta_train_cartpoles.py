@@ -47,7 +47,7 @@ def main() -> None:
 
     train, test = CartPoles().split(n_train=100, n_test=args.n_test_tasks, seed=args.seed)
     meta = MetaDQN("MlpPolicy", train, seed=args.seed, verbose=0, meta_batch_size=10, steps_per_task=50,
-                   gradient_steps=10, learning_rate=1e-3, inner_learning_rate=0.1)
+                   gradient_steps=10, learning_rate=1e-3, inner_learning_rate=0.01)
     meta.learn(args.meta_timesteps, progress_bar=True)
     meta.save(args.out / "meta_dqn.zip")
     prior = meta.save_prior(args.out / "prior.pt")

@@ -7,6 +7,7 @@ from sb3_metashape.adaptive_dqn import AdaptiveShapingDQN, VanillaMAMLDQN
 from sb3_metashape.meta_dqn import MetaDQN
 from sb3_metashape.naive_averaging import NaiveAveragingDQN
 from sb3_metashape.prior import Prior, PriorFileError
+from sb3_metashape.rainbow import Rainbow
 from sb3_metashape.shaping import PotentialShapingWrapper, VecPotentialShaping
 from sb3_metashape.version import __version__
 
@@ -17,6 +18,7 @@ __all__ = [
     "NaiveAveragingDQN",
     "Prior",
     "PriorFileError",
+    "Rainbow",
     "PotentialShapingWrapper",
     "VecPotentialShaping",
     "__version__",

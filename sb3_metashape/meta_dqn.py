@@ -40,7 +40,7 @@ class MetaDQN(MultiTaskDQN):
     :param kwargs: the arguments of :class:`~sb3_metashape.multitask_dqn.MultiTaskDQN`
     """
 
-    def __init__(self, policy: Any, task_sampler: Any = None, inner_learning_rate: float = 0.1,
+    def __init__(self, policy: Any, task_sampler: Any = None, inner_learning_rate: float = 0.01,
                  first_order: bool = False, meta_gradient: str = "auto", **kwargs: Any) -> None:
         if meta_gradient not in ("auto", "vmap", "loop"):
             raise ValueError(f"meta_gradient must be 'auto', 'vmap' or 'loop', got {meta_gradient!r}")

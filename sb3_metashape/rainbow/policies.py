@@ -286,61 +286,8 @@ MlpPolicy = RainbowPolicy
 
 
 class CnnPolicy(RainbowPolicy):
-    """
-    Policy class for Rainbow when using images as input (``NatureCNN`` features extractor).
+    """:class:`RainbowPolicy` for images: ``NatureCNN`` features extractor by default (same parameters)."""
 
-    :param observation_space: Observation space
-    :param action_space: Action space
-    :param lr_schedule: Learning rate schedule (could be constant)
-    :param n_atoms: Number of atoms of the categorical support
-    :param v_min: Smallest atom of the support
-    :param v_max: Largest atom of the support
-    :param net_arch: Hidden layer sizes of the shared trunk (``[]`` by default)
-    :param head_arch: Hidden layer sizes of each of the value and advantage heads (``[512]`` by default)
-    :param activation_fn: Activation function
-    :param noisy: Whether the heads use factorised Gaussian noisy layers
-    :param sigma_0: Initial noise scale of the noisy layers
-    :param features_extractor_class: Features extractor to use.
-    :param features_extractor_kwargs: Keyword arguments to pass to the features extractor.
-    :param normalize_images: Whether to normalize images or not, dividing by 255.0 (True by default)
-    :param optimizer_class: The optimizer to use, ``th.optim.Adam`` by default
-    :param optimizer_kwargs: Additional keyword arguments, excluding the learning rate, to pass to the optimizer
-    """
-
-    def __init__(
-        self,
-        observation_space: spaces.Space,
-        action_space: spaces.Discrete,
-        lr_schedule: Schedule,
-        n_atoms: int = 51,
-        v_min: float = -10.0,
-        v_max: float = 10.0,
-        net_arch: list[int] | None = None,
-        head_arch: list[int] | None = None,
-        activation_fn: type[nn.Module] = nn.ReLU,
-        noisy: bool = True,
-        sigma_0: float = 0.5,
-        features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
-        features_extractor_kwargs: dict[str, Any] | None = None,
-        normalize_images: bool = True,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
-        optimizer_kwargs: dict[str, Any] | None = None,
-    ):
-        super().__init__(
-            observation_space,
-            action_space,
-            lr_schedule,
-            n_atoms,
-            v_min,
-            v_max,
-            net_arch,
-            head_arch,
-            activation_fn,
-            noisy,
-            sigma_0,
-            features_extractor_class,
-            features_extractor_kwargs,
-            normalize_images,
-            optimizer_class,
-            optimizer_kwargs,
-        )
+    def __init__(self, *args: Any, features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
+                 **kwargs: Any) -> None:
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)

@@ -1,0 +1,77 @@
+"""The methods registry (issue: value-based baselines): every method runs end to end where it applies."""
+
+import numpy as np
+import pytest
+
+from sb3_metashape import Rainbow
+from sb3_metashape.experiments.domains import get_domain
+from sb3_metashape.experiments.evaluation import meta_test
+from sb3_metashape.experiments.methods import METHODS, Context, OraclePotential
+from sb3_metashape.tasks import GridMazes
+
+CONFIG = {
+    "meta": dict(total_timesteps=400, meta_batch_size=4, steps_per_task=25, gradient_steps=2, batch_size=8,
+                 buffer_size=500, target_update_interval=200),
+    "test": dict(agent=dict(learning_starts=50, train_freq=4, gradient_steps=1, batch_size=16, buffer_size=2000,
+                            target_update_interval=100),
+                 ddpg_agent=dict(learning_starts=50, train_freq=4, gradient_steps=1, batch_size=16, buffer_size=2000),
+                 total_gradient_steps=40, eval_interval=20, n_eval_episodes=1),
+}
+NAMES = ["ours", "no_shaping", "naive_averaging", "rainbow_naive_averaging", "mddqn", "vanilla_maml", "manhattan",
+         "euclidean", "random_noise", "random_network", "oracle"]
+
+
+def test_registry_holds_the_issue_names():
+    assert sorted(METHODS) == sorted(NAMES)
+    assert METHODS["vanilla_maml"].artifact_key == "ours"
+    assert METHODS["vanilla_maml"].cases == ("adaptation",)
+    assert not METHODS["manhattan"].applies_to("cartpoles", "shaping")
+    assert METHODS["oracle"].applies_to("mazes", "shaping") and not METHODS["oracle"].applies_to("mazes", "adaptation")
+
+
+def test_oracle_potential_is_v_star_at_the_agent_cell():
+    dist = GridMazes()
+    task = dist.task(3)
+    values = GridMazes.optimal_values(task)
+    cells, observations = GridMazes.free_cell_observations(task)
+    np.testing.assert_allclose(OraclePotential(task)(observations), values[cells[:, 0], cells[:, 1]])
+
+
+@pytest.mark.parametrize("domain_name", ["cartpoles", "mazes"])
+def test_every_method_runs_end_to_end(domain_name, tmp_path):
+    domain = get_domain(domain_name)
+    distribution = domain.make_distribution()
+    train, test = distribution.split(6, 1, seed=0)
+    ctx = Context(domain, CONFIG, 0, distribution)
+    folders, counts = {}, set()
+    for method in METHODS.values():
+        if method.meta_train is None or not (method.domains is None or domain_name in method.domains):
+            continue
+        folder = tmp_path / method.name
+        folder.mkdir()
+        trained = method.meta_train(ctx, train, folder)
+        folders[method.name] = folder
+        counts.add((trained.env_steps, trained.updates))
+    assert counts == {(400, 8)}  # same env interactions and updates for every meta-training method
+    meta_test_counts = set()
+    for case in domain.cases:
+        for method in METHODS.values():
+            if not method.applies_to(domain_name, case):
+                continue
+            result = meta_test(method, ctx, case, test[0].index, folders.get(method.artifact_key))
+            assert result["gradient_steps"] == [0, 20, 40], method.name
+            assert all(np.isfinite(result["returns"]))
+            meta_test_counts.add(result["updates"])
+    assert meta_test_counts == {40}
+
+
+def test_rainbow_prior_is_expected_value_at_the_greedy_action(tmp_path):
+    import gymnasium as gym
+    import torch as th
+
+    model = Rainbow("MlpPolicy", gym.make("CartPole-v1"), seed=0, learning_starts=50).learn(100)
+    obs = np.random.default_rng(0).normal(size=(5, 4)).astype(np.float32)
+    with th.no_grad():
+        probs = model.policy.q_net(th.as_tensor(obs), noise=False).exp()  # (n, actions, atoms), mean weights
+        expected = (probs * model.q_net.support).sum(-1).max(-1).values.numpy()
+    np.testing.assert_allclose(model.potential(obs), expected, rtol=1e-5, atol=1e-6)
