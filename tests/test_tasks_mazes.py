@@ -295,3 +295,23 @@ def test_bad_env_parameters():
         env.step(4)
     with pytest.raises(ValueError, match="same n"):
         GridMazesVecEnv(WALLS[None], [START, START], [GOAL])
+
+
+def test_random_start_draws_reachable_cells_and_vec_env_matches():
+    from sb3_metashape.tasks.mazes import start_cells
+
+    mazes = GridMazes(random_start=True)
+    tasks = mazes.sample(3, seed=1)
+    env = mazes.make_env(tasks[0])
+    starts = set()
+    for seed in range(40):
+        obs, _ = env.reset(seed=seed)
+        starts.add(int(np.argmax(obs[..., 2])))
+    allowed = set(start_cells(tasks[0].params["walls"], tasks[0].params["goal"]).tolist())
+    assert starts <= allowed and len(starts) > 5
+    venv = mazes.make_vec_env(tasks)
+    venv.seed(7)
+    vec_obs = venv.reset()
+    for i, task in enumerate(tasks):
+        single, _ = mazes.make_env(task).reset(seed=7 + i)
+        assert np.array_equal(single, vec_obs[i])

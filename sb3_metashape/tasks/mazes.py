@@ -70,6 +70,12 @@ def goal_distances(walls: np.ndarray, goal: Cell) -> np.ndarray:
     return dist.reshape(size, size)
 
 
+def start_cells(walls: np.ndarray, goal: Cell) -> np.ndarray:
+    """Flat indices of the cells that can reach ``goal``, the goal excluded (where a random start may fall)."""
+    distances = goal_distances(walls, goal).reshape(-1)
+    return np.flatnonzero(distances > 0)
+
+
 def base_image(walls: np.ndarray, goal: Cell) -> np.ndarray:
     """The observation of a map without the agent: walls in channel 0, the goal in channel 1."""
     image = np.zeros((*walls.shape, 3), dtype=np.uint8)
@@ -96,6 +102,8 @@ class GridMazeEnv(gym.Env[np.ndarray, np.int64]):
     :param goal: goal cell ``(row, col)``
     :param max_episode_steps: an episode is truncated after this many steps
     :param render_mode: ``None`` or ``"rgb_array"`` (the observation, 16 pixels per cell)
+    :param random_start: start each episode at a uniformly drawn cell that can reach the goal (not the goal)
+        instead of ``start``
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -107,6 +115,7 @@ class GridMazeEnv(gym.Env[np.ndarray, np.int64]):
         goal: Cell,
         max_episode_steps: int = 100,
         render_mode: str | None = None,
+        random_start: bool = False,
     ) -> None:
         walls = np.asarray(walls, dtype=bool)
         _check_map(walls, start, goal)
@@ -126,6 +135,8 @@ class GridMazeEnv(gym.Env[np.ndarray, np.int64]):
         self._next = transition_table(walls).tolist()
         self._start_cell = self.start[0] * size + self.start[1]
         self._goal_cell = self.goal[0] * size + self.goal[1]
+        self.random_start = random_start
+        self._start_cells = start_cells(walls, self.goal)
         self._obs = base_image(walls, self.goal)
         self._agent_pixels = self._obs.reshape(-1, 3)[:, AGENT]  # a view: flat cell -> agent pixel
         self._pos: int | None = None
@@ -140,13 +151,15 @@ class GridMazeEnv(gym.Env[np.ndarray, np.int64]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start an episode at the start cell.
+        """Start an episode at the start cell (a random one with ``random_start``).
 
-        :param seed: seeds ``self.np_random`` (the maze itself has no randomness)
+        :param seed: seeds ``self.np_random`` (drawn from only with ``random_start``)
         :param options: ``{"agent_pos": (row, col)}`` starts the episode at another free cell instead
         """
         super().reset(seed=seed)
         cell = self._start_cell
+        if self.random_start:
+            cell = int(self._start_cells[self.np_random.integers(len(self._start_cells))])
         options = options or {}
         if set(options) - {"agent_pos"}:
             raise ValueError(f"unknown reset options {sorted(set(options) - {'agent_pos'})}, only 'agent_pos' exists")
@@ -189,6 +202,7 @@ class GridMazesVecEnv(ArrayVecEnv):
     :param goals: goal cells, shape ``(n, 2)``
     :param max_episode_steps: an episode is truncated after this many steps
     :param monitor: report finished episodes in ``info["episode"]`` as SB3's ``Monitor`` does
+    :param random_start: draw each episode's start cell as :class:`GridMazeEnv` does
     """
 
     def __init__(
@@ -198,6 +212,7 @@ class GridMazesVecEnv(ArrayVecEnv):
         goals: np.ndarray,
         max_episode_steps: int = 100,
         monitor: bool = True,
+        random_start: bool = False,
     ) -> None:
         walls = np.asarray(walls, dtype=bool)
         starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
@@ -216,6 +231,8 @@ class GridMazesVecEnv(ArrayVecEnv):
         self._next = np.stack([transition_table(w) for w in walls])
         self._start_cells = starts[:, 0] * size + starts[:, 1]
         self._goal_cells = goals[:, 0] * size + goals[:, 1]
+        self.random_start = random_start
+        self._random_starts = [start_cells(w, tuple(g)) for w, g in zip(walls, goals)]
         self._obs = np.stack([base_image(w, tuple(g)) for w, g in zip(walls, goals)])
         self._agent_pixels = self._obs.reshape(n, -1, 3)[:, :, AGENT]  # a view: (env, flat cell) -> agent pixel
         self._pos = self._start_cells.copy()
@@ -224,6 +241,10 @@ class GridMazesVecEnv(ArrayVecEnv):
     def _reset_envs(self, indices: np.ndarray) -> None:
         self._agent_pixels[indices, self._pos[indices]] = 0
         self._pos[indices] = self._start_cells[indices]
+        if self.random_start:
+            for i in indices:
+                cells = self._random_starts[i]
+                self._pos[i] = cells[self.np_randoms[i].integers(len(cells))]
         self._agent_pixels[indices, self._pos[indices]] = 255
 
     def _advance(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -254,10 +275,14 @@ class GridMazes(TaskSampler):
     :param max_episode_steps: an episode is truncated after this many steps
     :param gamma: discount factor (the paper's 0.99; also used by :meth:`optimal_values`)
     :param name: short name used in task ids
+    :param random_start: start each episode at a random cell that can reach the goal rather than at the map's start
+        (more of every map is seen, which helps meta-training learn V* everywhere)
     """
 
-    #: NatureCNN needs images of at least 36x36, so the maze agents use the small :class:`MazeCNN`
-    policy_kwargs: dict[str, Any] = {"features_extractor_class": MazeCNN}
+    #: NatureCNN needs images of at least 36x36, so the maze agents use the small :class:`MazeCNN`, sized so that a
+    #: second-order meta-update stays cheap on a CPU (two 16-channel convolutions, 64 features)
+    policy_kwargs: dict[str, Any] = {"features_extractor_class": MazeCNN,
+                                     "features_extractor_kwargs": {"channels": (16, 16), "features_dim": 64}}
 
     def __init__(
         self,
@@ -266,6 +291,7 @@ class GridMazes(TaskSampler):
         max_episode_steps: int = 100,
         gamma: float = 0.99,
         name: str = "gridmazes",
+        random_start: bool = False,
     ) -> None:
         super().__init__(name, gamma)
         if int(size) != size or size < 2:
@@ -277,6 +303,7 @@ class GridMazes(TaskSampler):
         self.size = int(size)
         self.wall_prob = float(wall_prob)
         self.max_episode_steps = int(max_episode_steps)
+        self.random_start = bool(random_start)
 
     def _params(self, index: int) -> dict[str, Any]:
         rng = np.random.default_rng(index)
@@ -295,7 +322,7 @@ class GridMazes(TaskSampler):
     def make_env(self, task: Task) -> GridMazeEnv:
         """A :class:`GridMazeEnv` of the task's map."""
         p = task.params
-        return GridMazeEnv(p["walls"], p["start"], p["goal"], self.max_episode_steps)
+        return GridMazeEnv(p["walls"], p["start"], p["goal"], self.max_episode_steps, random_start=self.random_start)
 
     def make_vec_env(self, tasks: Sequence[Task], monitor: bool = True) -> GridMazesVecEnv:
         """A :class:`GridMazesVecEnv` of ``tasks`` (env ``i`` is ``tasks[i]``)."""
@@ -305,6 +332,7 @@ class GridMazes(TaskSampler):
             np.array([t.params["goal"] for t in tasks]),
             self.max_episode_steps,
             monitor,
+            self.random_start,
         )
 
     # --- ground truth for analysis (Fig. 2) ------------------------------------------------------------
