@@ -1,21 +1,27 @@
 """Wall-time overhead of potential-based shaping on stock SB3 DQN.
 
-Times ``DQN.learn`` with and without :class:`~sb3_metashape.PotentialShapingWrapper` (same seed, same steps) on
+Times ``DQN.learn`` with and without :class:`~sb3_metashape.PotentialShapingWrapper` (same seed, same steps,
+default DQN hyper-parameters) on
 
-* CartPole-v1 with ``MlpPolicy``, shaped by an MLP MD3QN prior (``RandomNetworkPotential``: the architecture
-  ``MetaDQN("MlpPolicy", ...)`` exports);
-* a synthetic 64x64x3 uint8 image env with ``CnnPolicy``, shaped by a NatureCNN MD3QN prior (the CoinRun
-  architecture).
+* ``mlp``: CartPole-v1 with ``MlpPolicy``, shaped by an MLP MD3QN prior (``RandomNetworkPotential``: the
+  architecture ``MetaDQN("MlpPolicy", ...)`` exports, evaluated by the prior's numpy path);
+* ``cnn``: a synthetic 64x64x3 uint8 image env with ``CnnPolicy``, shaped by a NatureCNN MD3QN prior (the CoinRun
+  architecture, evaluated by torch).
 
 Runs are interleaved (plain, shaped, plain, shaped, ...) after one untimed warm-up of each, and the median of the
-per-pair ratios ``shaped / plain`` is reported, so that load from other processes on the machine hits both alike.
-The targets, at most 1.05x (MLP) and 1.10x (CNN), apply to wall time; the ratio of process CPU times is printed
-too, as it is far less sensitive to other processes on a shared machine. Torch runs on one thread.
+per-pair ratios ``shaped / plain`` is reported, so that load from other processes hits both alike. The targets, at
+most 1.05x (MLP) and 1.10x (CNN), apply to the wall-time ratio; the process CPU-time ratio is printed too.
+
+On a busy machine single runs vary by +-15%, more than the effect measured. One more, instrumented shaped run
+therefore measures the thread CPU time spent in the shaping wrapper itself (its ``step``/``reset`` less the env it
+wraps) and prints ``total / (total - shaping)``: the overhead with the noise of other processes left out (but also
+without the indirect cost of the prior's weights in the caches). Torch runs on one thread. Exits with status 1 if a
+wall-time target is missed.
 
 .. code-block:: bash
 
-    OMP_NUM_THREADS=1 python benchmarks/shaping_overhead.py            # both, 5 pairs each
-    OMP_NUM_THREADS=1 python benchmarks/shaping_overhead.py --only mlp --reps 9
+    OMP_NUM_THREADS=1 python benchmarks/shaping_overhead.py            # both cases, 7 pairs each
+    OMP_NUM_THREADS=1 python benchmarks/shaping_overhead.py --only mlp --reps 11
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import argparse
 import statistics
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -31,8 +38,10 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import DQN
+from stable_baselines3.common.monitor import Monitor
 
 from sb3_metashape.potentials import RandomNetworkPotential
+from sb3_metashape.prior import Prior
 from sb3_metashape.shaping import PotentialShapingWrapper
 
 TARGETS = {"mlp": 1.05, "cnn": 1.10}
@@ -66,62 +75,111 @@ class SyntheticImageEnv(gym.Env):
         return self._frames[self.np_random.integers(len(self._frames))]
 
 
-def _cases(mlp_steps: int, cnn_steps: int) -> dict[str, tuple[Callable[[bool], DQN], int]]:
-    def mlp(shaped: bool) -> DQN:
-        env = gym.make("CartPole-v1")
+class ThreadTimer(gym.Wrapper):
+    """Adds the thread CPU time spent in the wrapped env's ``step`` and ``reset`` to :attr:`seconds`.
+
+    :param env: the env to time
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.seconds = 0.0
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        start = time.thread_time()
+        result = self.env.step(action)
+        self.seconds += time.thread_time() - start
+        return result
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        start = time.thread_time()
+        result = self.env.reset(**kwargs)
+        self.seconds += time.thread_time() - start
+        return result
+
+
+@dataclass
+class Case:
+    """One benchmark: the raw env, the prior that shapes it, the DQN and the number of steps."""
+
+    make_env: Callable[[], gym.Env]
+    make_prior: Callable[[spaces.Space], Prior]
+    make_model: Callable[[gym.Env], DQN]
+    steps: int
+
+    def run(self, shaped: bool, steps: int) -> tuple[float, float]:
+        """Wall and process CPU seconds of ``learn(steps)`` (model construction excluded).
+
+        :param shaped: whether the env is shaped by the prior
+        :param steps: DQN steps
+        """
+        env = self.make_env()
         if shaped:
-            env = PotentialShapingWrapper(env, RandomNetworkPotential(env.observation_space, seed=0))
-        return DQN("MlpPolicy", env, seed=0, device="cpu")
+            env = PotentialShapingWrapper(env, self.make_prior(env.observation_space))
+        model = self.make_model(env)
+        wall, cpu = time.perf_counter(), time.process_time()
+        model.learn(steps)
+        return time.perf_counter() - wall, time.process_time() - cpu
 
-    def cnn(shaped: bool) -> DQN:
-        env: gym.Env = SyntheticImageEnv()
-        if shaped:
-            env = PotentialShapingWrapper(env, RandomNetworkPotential(env.observation_space, seed=0, n_actions=4))
-        return DQN("CnnPolicy", env, seed=0, device="cpu", buffer_size=5_000, learning_starts=100)
+    def shaping_share(self) -> tuple[float, float]:
+        """Thread CPU seconds of one shaped ``learn(steps)`` and the part spent in the shaping wrapper itself."""
+        inner = ThreadTimer(Monitor(self.make_env()))
+        outer = ThreadTimer(PotentialShapingWrapper(inner, self.make_prior(inner.observation_space)))
+        model = self.make_model(outer)
+        start = time.thread_time()
+        model.learn(self.steps)
+        return time.thread_time() - start, outer.seconds - inner.seconds
 
-    return {"mlp": (mlp, mlp_steps), "cnn": (cnn, cnn_steps)}
 
-
-def _time(make: Callable[[bool], DQN], shaped: bool, steps: int) -> tuple[float, float]:
-    """Wall and process CPU seconds of ``make(shaped).learn(steps)`` (model construction excluded)."""
-    model = make(shaped)
-    wall, cpu = time.perf_counter(), time.process_time()
-    model.learn(steps)
-    return time.perf_counter() - wall, time.process_time() - cpu
+def _cases(mlp_steps: int, cnn_steps: int) -> dict[str, Case]:
+    return {
+        "mlp": Case(lambda: gym.make("CartPole-v1"),
+                    lambda space: RandomNetworkPotential(space, seed=0),
+                    lambda env: DQN("MlpPolicy", env, seed=0, device="cpu"),
+                    mlp_steps),
+        "cnn": Case(SyntheticImageEnv,
+                    lambda space: RandomNetworkPotential(space, seed=0, n_actions=4),
+                    lambda env: DQN("CnnPolicy", env, seed=0, device="cpu", buffer_size=5_000),
+                    cnn_steps),
+    }
 
 
 def _report(label: str, plain: list[float], shaped: list[float]) -> float:
     """Print the times of one measure and return the median per-pair ratio."""
     ratios = [s / p for p, s in zip(plain, shaped)]
-    print(f"  {label}: plain {' '.join(f'{t:.2f}' for t in plain)} | shaped {' '.join(f'{t:.2f}' for t in shaped)} "
-          f"| ratios {' '.join(f'{r:.3f}' for r in ratios)} | median ratio {statistics.median(ratios):.3f}x")
+    print(f"  {label}: plain {' '.join(f'{t:.2f}' for t in plain)} | shaped {' '.join(f'{t:.2f}' for t in shaped)}")
+    print(f"        pair ratios {' '.join(f'{r:.3f}' for r in ratios)} | median {statistics.median(ratios):.3f}x")
     return statistics.median(ratios)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--only", choices=sorted(TARGETS), help="run one case only")
-    parser.add_argument("--reps", type=int, default=5, help="timed (plain, shaped) pairs per case")
-    parser.add_argument("--mlp-steps", type=int, default=5_000, help="DQN steps of the CartPole runs")
-    parser.add_argument("--cnn-steps", type=int, default=600, help="DQN steps of the image runs")
+    parser.add_argument("--reps", type=int, default=7, help="timed (plain, shaped) pairs per case")
+    parser.add_argument("--mlp-steps", type=int, default=4_000, help="DQN steps of the CartPole runs")
+    parser.add_argument("--cnn-steps", type=int, default=500, help="DQN steps of the image runs")
     args = parser.parse_args()
     th.set_num_threads(1)
     failed = False
-    for name, (make, steps) in _cases(args.mlp_steps, args.cnn_steps).items():
+    for name, case in _cases(args.mlp_steps, args.cnn_steps).items():
         if args.only not in (None, name):
             continue
-        _time(make, False, steps // 5)  # warm-up: imports, allocator, oneDNN primitives
-        _time(make, True, steps // 5)
+        case.run(False, case.steps // 5)  # warm-up: imports, allocator, oneDNN primitives
+        case.run(True, case.steps // 5)
         plain, shaped = [], []
         for _ in range(args.reps):
-            plain.append(_time(make, False, steps))
-            shaped.append(_time(make, True, steps))
-        print(f"{name}: {steps} DQN steps, {args.reps} interleaved (plain, shaped) pairs, seconds")
+            plain.append(case.run(False, case.steps))
+            shaped.append(case.run(True, case.steps))
+        print(f"{name}: {case.steps} DQN steps, {args.reps} interleaved (plain, shaped) pairs, seconds")
         ratio = _report("wall", [t[0] for t in plain], [t[0] for t in shaped])
         _report("cpu ", [t[1] for t in plain], [t[1] for t in shaped])
+        total, shaping = case.shaping_share()
+        print(f"  shaping wrapper's own CPU time: {shaping / case.steps * 1e6:.0f} us/step, "
+              f"{shaping / total:.1%} of a shaped run: overhead without others' noise {total / (total - shaping):.3f}x")
         ok = ratio <= TARGETS[name]
         failed |= not ok
-        print(f"  => wall-time overhead {ratio:.3f}x, target <= {TARGETS[name]:.2f}x: {'ok' if ok else 'MISSED'}")
+        print(f"  => wall-time overhead (median ratio) {ratio:.3f}x, target <= {TARGETS[name]:.2f}x: "
+              f"{'ok' if ok else 'MISSED'}")
     raise SystemExit(1 if failed else 0)
 
 

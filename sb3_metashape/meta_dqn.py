@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 
-from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.common.torch_layers import NatureCNN
 
 from sb3_metashape.maml import meta_loss_loop, meta_loss_vmap, stack_batches
 from sb3_metashape.multitask_dqn import MultiTaskDQN
@@ -36,7 +36,7 @@ class MetaDQN(MultiTaskDQN):
     :param inner_learning_rate: step size alpha of the inner step (eq. 8)
     :param first_order: first-order MAML (no gradient through the inner step)
     :param meta_gradient: ``"vmap"`` (``torch.func.vmap`` over tasks), ``"loop"`` (one task at a time) or
-        ``"auto"`` (vmap for MLPs, loop for CNNs: the faster on CPU); both give the same meta-gradient
+        ``"auto"`` (loop for NatureCNN, vmap otherwise: the faster on CPU); both give the same meta-gradient
     :param kwargs: the arguments of :class:`~sb3_metashape.multitask_dqn.MultiTaskDQN`
     """
 
@@ -52,7 +52,9 @@ class MetaDQN(MultiTaskDQN):
     def _use_vmap(self) -> bool:
         if self.meta_gradient != "auto":
             return self.meta_gradient == "vmap"
-        return isinstance(self.q_net.features_extractor, FlattenExtractor)
+        # measured on one CPU thread, meta-batch of 10: vmap is 5x faster for the CartPole MLP and 1.3-1.5x for the
+        # small maze CNN; for NatureCNN on 64x64 frames the per-task loop is as fast or faster
+        return not isinstance(self.q_net.features_extractor, NatureCNN)
 
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
         """``gradient_steps`` meta-updates of theta on the current meta-batch (eq. 8 inside eq. 9)."""

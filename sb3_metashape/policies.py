@@ -15,7 +15,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.dqn.policies import DQNPolicy, QNetwork
 from torch import nn
 
-__all__ = ["MD3QNetwork", "MD3QNPolicy", "MlpPolicy", "CnnPolicy", "dueling_q", "MaxOverActions"]
+__all__ = ["MD3QNetwork", "MD3QNPolicy", "MlpPolicy", "CnnPolicy", "dueling_q", "MaxOverActions", "SqueezeLast"]
 
 
 def dueling_q(value: th.Tensor, advantage: th.Tensor) -> th.Tensor:
@@ -34,7 +34,7 @@ class MaxOverActions(nn.Module):
         return x.max(dim=-1).values
 
 
-class _Squeeze(nn.Module):
+class SqueezeLast(nn.Module):
     """``(n, 1) -> (n,)``."""
 
     def forward(self, x: th.Tensor) -> th.Tensor:
@@ -102,7 +102,7 @@ class MD3QNetwork(QNetwork):
         import copy
 
         head = self.value_head if self.dueling else self.q_head
-        tail: nn.Module = _Squeeze() if self.dueling else MaxOverActions()
+        tail: nn.Module = SqueezeLast() if self.dueling else MaxOverActions()
         value_net = nn.Sequential(copy.deepcopy(self.trunk), copy.deepcopy(head), tail)
         return copy.deepcopy(self.features_extractor), value_net
 

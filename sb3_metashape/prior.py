@@ -25,20 +25,21 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first, preprocess_obs
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.common.vec_env import VecTransposeImage
 from torch import nn
+from torch.nn import functional as F
 
 from sb3_metashape.files import atomic_write_bytes
-from sb3_metashape.policies import MaxOverActions, _Squeeze
+from sb3_metashape.policies import MaxOverActions, SqueezeLast
 from sb3_metashape.version import __version__
 
 __all__ = ["Prior", "PriorFileError", "check_gamma", "describe_space_mismatch"]
 
 _FORMAT = "sb3_metashape.Prior"
 _FORMAT_VERSION = 1
-_HEADER = re.compile(rb"sb3_metashape\.Prior (\d+) sha256=([0-9a-f]{64})")
+_HEADER = re.compile(re.escape(_FORMAT).encode("ascii") + rb" (\d+) sha256=([0-9a-f]{64})")
 _PAYLOAD_KEYS = ("features_extractor", "value_head", "observation_space", "gamma", "normalize_images",
                  "transpose_images", "metadata")
 
@@ -103,11 +104,12 @@ class Prior:
         values = prior(np.zeros((5, 4), dtype=np.float32))   # shape (5,)
         env = PotentialShapingWrapper(gym.make("CartPole-v1"), prior)
 
-    Networks that are plain stacks of ``Flatten``/``Linear``/``ReLU``/``Tanh`` (MLP MD3QN priors) are evaluated by a
-    numpy path (:attr:`numpy_fast_path`) that is several times faster than torch on one observation and computes
-    each value from its own observation only, so values never depend on the batch they are evaluated in. Other
-    networks (CNNs) are evaluated batched by torch, whose kernels depend on the batch size: values of one observation
-    in batches of different sizes may differ in the last float32 bit.
+    Networks that are plain stacks of ``Flatten``/``Linear``/``ReLU``/``Tanh`` on a Box space (MLP MD3QN priors) are
+    evaluated on the CPU by a numpy path (:attr:`numpy_fast_path`), several times faster than torch on one
+    observation, that multiplies each observation as its own one-row matrix: a value never depends on the batch it is
+    evaluated in. It agrees with the torch modules to float32 rounding. Other networks (CNNs) are evaluated batched by
+    torch (channels_last memory for images), whose kernels depend on the batch size: the value of one observation in
+    batches of different sizes may differ in the last float32 bits (about 1e-7 relative).
 
     :param features_extractor: module mapping preprocessed observations to features
     :param value_head: module mapping features to one value per observation (shape ``(n,)`` or ``(n, 1)``)
@@ -154,9 +156,16 @@ class Prior:
         self.network_observation_space = (
             VecTransposeImage.transpose_space(observation_space) if self.transpose_images else observation_space
         )
+        # SB3's preprocess_obs, decided once: its image check scans the bounds, which costs more than a small network
+        self._scale_images = self.normalize_images and is_image_space(self.network_observation_space)
         self.metadata = dict(metadata or {})
         self.metadata.setdefault("package_version", __version__)
         self._numpy_layers = self._compile_numpy()
+        # Torch runs image networks on channels_last memory: faster convolutions, and a channel-last observation batch
+        # is then a view, not a copy.
+        self._channels_last = len(self.network_observation_space.shape) == 3
+        if self._channels_last:
+            self.features_extractor.to(memory_format=th.channels_last)
         self._probe()
 
     # --- evaluation -----------------------------------------------------------------------------------
@@ -167,34 +176,41 @@ class Prior:
             space, as SB3 feeds CnnPolicy)
         :return: float64 array of shape ``(n,)``
         """
-        obs = self._network_input(observations)
+        obs = np.asarray(observations)
+        channel_last = self._check_batch(obs)
         if self._numpy_layers is not None:
-            return self._numpy_values(obs)
-        return self._torch_values(obs)
+            return self._numpy_values(np.transpose(obs, (0, 3, 1, 2)) if channel_last else obs)
+        return self._torch_values(obs, channel_last)
 
     @property
     def numpy_fast_path(self) -> bool:
         """Whether the prior is evaluated by the numpy path (a plain MLP on a Box space, on the CPU)."""
         return self._numpy_layers is not None
 
-    def _network_input(self, observations: np.ndarray) -> np.ndarray:
-        """Check the batch's shape and move channel-last images to the network's (channel-first) layout."""
-        obs = np.asarray(observations)
+    def _check_batch(self, obs: np.ndarray) -> bool:
+        """Check the batch's shape; return whether it is channel-last images the network takes channel-first."""
         shape = self.observation_space.shape
-        if obs.ndim == len(shape) + 1 and obs.shape[1:] == shape:
-            if self.transpose_images:
-                obs = np.ascontiguousarray(np.transpose(obs, (0, 3, 1, 2)))
-        elif obs.ndim != len(shape) + 1 or obs.shape[1:] != self.network_observation_space.shape:
-            raise ValueError(
-                f"observations of shape {obs.shape} do not match the prior's observation space {shape}: "
-                f"expected a batch of shape (n, {', '.join(map(str, shape))})"
-            )
-        return obs
+        if obs.ndim == len(shape) + 1:
+            if obs.shape[1:] == shape:
+                return self.transpose_images
+            if obs.shape[1:] == self.network_observation_space.shape:
+                return False
+        raise ValueError(
+            f"observations of shape {obs.shape} do not match the prior's observation space {shape}: "
+            f"expected a batch of shape (n, {', '.join(map(str, shape))})"
+        )
 
-    def _torch_values(self, obs: np.ndarray) -> np.ndarray:
+    def _torch_values(self, obs: np.ndarray, channel_last: bool) -> np.ndarray:
         with th.inference_mode():
-            tensor = preprocess_obs(th.as_tensor(obs, device=self.device), self.network_observation_space,
-                                    self.normalize_images)
+            tensor = th.as_tensor(obs, device=self.device)
+            if channel_last:
+                tensor = tensor.permute(0, 3, 1, 2)
+            if self._channels_last:  # one memory layout whichever layout came in, so both give the same values
+                tensor = tensor.contiguous(memory_format=th.channels_last)
+            if isinstance(self.network_observation_space, spaces.Discrete):  # as SB3's preprocess_obs
+                tensor = F.one_hot(tensor.long(), num_classes=int(self.network_observation_space.n)).float()
+            else:
+                tensor = tensor.float() / 255.0 if self._scale_images else tensor.float()
             values = self.value_head(self.features_extractor(tensor))
         if values.numel() != len(obs):
             raise ValueError(f"the value head must give one value per observation, got shape {tuple(values.shape)} "
@@ -202,21 +218,23 @@ class Prior:
         return values.reshape(len(obs)).cpu().numpy().astype(np.float64)
 
     def _numpy_values(self, obs: np.ndarray) -> np.ndarray:
-        hidden = np.ascontiguousarray(obs, dtype=np.float32)
-        if self.normalize_images and is_image_space(self.network_observation_space):
+        # Layout (n, 1, features): each observation is a 1-row matrix, so every matmul is a stack of vector-matrix
+        # products and BLAS runs the same kernel on each observation whatever the batch size.
+        hidden = np.ascontiguousarray(obs, dtype=np.float32).reshape(len(obs), 1, -1)
+        if self._scale_images:
             hidden = hidden / np.float32(255.0)  # as preprocess_obs: float32 / 255
         for layer in self._numpy_layers:  # type: ignore[union-attr]
             hidden = layer(hidden)
         if hidden.size != len(obs):
-            raise ValueError(f"the value head must give one value per observation, got shape {hidden.shape} "
-                             f"for {len(obs)} observations")
+            raise ValueError(f"the value head must give one value per observation, got {hidden.size // len(obs)} "
+                             "values per observation")
         return hidden.reshape(len(obs)).astype(np.float64)
 
     def _compile_numpy(self) -> list[_Layer] | None:
         """The networks as numpy layers if they are a plain MLP on a Box space on the CPU, else ``None`` (torch)."""
         if not isinstance(self.observation_space, spaces.Box) or self.device.type != "cpu":
             return None
-        return _numpy_layers([self.features_extractor, self.value_head])
+        return _numpy_mlp([self.features_extractor, self.value_head], 1 + len(self.network_observation_space.shape))
 
     def _probe(self) -> None:
         """Evaluate one observation of the space, so that a prior whose networks do not fit fails now, not later."""
@@ -227,7 +245,7 @@ class Prior:
             probe = np.asarray(space.start, dtype=space.dtype)
         try:
             values = self(probe[None])
-        except RuntimeError as exc:  # torch's shape errors
+        except (RuntimeError, ValueError) as exc:  # torch's and numpy's shape errors
             raise ValueError(f"the networks cannot evaluate an observation of {space}: {exc}") from exc
         if not np.isfinite(values).all():
             raise ValueError(f"the networks give a non-finite value ({values[0]}) for an observation of {space}")
@@ -356,49 +374,75 @@ class Prior:
 
 
 # --- the numpy path -------------------------------------------------------------------------------------------
-def _numpy_layers(modules: Iterable[nn.Module]) -> list[_Layer] | None:
-    """``modules`` (applied in order) as numpy functions, or ``None`` if one of them is not supported.
+def _leaves(modules: Iterable[nn.Module]) -> list[nn.Module] | None:
+    """The modules that ``modules`` apply in order, containers expanded; ``None`` if one has forward hooks.
 
-    Supported: ``Sequential``, SB3's ``FlattenExtractor``, ``Flatten()``, ``Linear``, ``ReLU``, ``Tanh``, ``Identity``
-    and the value tails of :meth:`~sb3_metashape.policies.MD3QNetwork.prior_modules`. Types are matched exactly, so a
-    subclass with its own ``forward`` goes to torch.
+    Containers are ``Sequential`` and SB3's ``FlattenExtractor``, whose forward applies their children in order.
     """
-    layers: list[_Layer] = []
+    leaves: list[nn.Module] = []
     for module in modules:
-        kind = type(module)
-        if kind is nn.Sequential or kind is FlattenExtractor:
-            inner = _numpy_layers(module.children())
+        if module._forward_hooks or module._forward_pre_hooks:
+            return None
+        if type(module) in (nn.Sequential, FlattenExtractor):
+            inner = _leaves(module.children())
             if inner is None:
                 return None
-            layers += inner
-        elif kind is nn.Flatten and module.start_dim == 1 and module.end_dim == -1:
-            layers.append(lambda h: h.reshape(len(h), -1))
-        elif kind is nn.Linear:
+            leaves += inner
+        elif type(module) is not nn.Identity:
+            leaves.append(module)
+    return leaves
+
+
+def _numpy_mlp(modules: Iterable[nn.Module], input_rank: int) -> list[_Layer] | None:
+    """``modules`` as numpy functions on the ``(n, 1, features)`` layout, or ``None`` if they are not a plain MLP.
+
+    Supported: ``Flatten()`` (first, or anywhere on flat features), ``Linear``, ``ReLU``, ``Tanh``, and last the value
+    tails of :meth:`~sb3_metashape.policies.MD3QNetwork.prior_modules`. Types are matched exactly, so a subclass with
+    its own ``forward`` goes to torch.
+
+    :param modules: the modules, applied in order
+    :param input_rank: rank of the network's input batch (2 for flat observations)
+    """
+    leaves = _leaves(modules)
+    if leaves is None:
+        return None
+    layers: list[_Layer] = []
+    for index, module in enumerate(leaves):
+        kind, last = type(module), index == len(leaves) - 1
+        if kind is nn.Flatten and module.start_dim == 1 and module.end_dim == -1:
+            continue  # the (n, 1, features) layout is already flat
+        if input_rank > 2 and index == 0:
+            return None  # a network that does not start by flattening its image-like input
+        if kind is nn.Linear:
             layers.append(_numpy_linear(module))
         elif kind is nn.ReLU:
-            layers.append(lambda h: np.maximum(h, np.float32(0.0)))
+            layers.append(_numpy_relu)
         elif kind is nn.Tanh:
             layers.append(np.tanh)
-        elif kind is _Squeeze:
-            layers.append(lambda h: h.squeeze(-1) if h.shape[-1] == 1 else h)
-        elif kind is MaxOverActions:
-            layers.append(lambda h: h.max(axis=-1))
-        elif kind is not nn.Identity:
+        elif kind is MaxOverActions and last:
+            layers.append(_numpy_max_last)
+        elif not (kind is SqueezeLast and last):  # the final reshape to (n,) squeezes
             return None
     return layers
 
 
 def _numpy_linear(module: nn.Linear) -> _Layer:
-    """``h @ W.T + b`` with numpy's ``einsum``: each output row is summed from its own input row in a fixed order,
-    unlike BLAS, whose blocking (and so rounding) depends on the batch size. ``W`` and ``b`` are views of the
-    parameters, so in-place updates of the module are seen."""
-    weight = module.weight.detach().numpy()
+    """``h @ W.T + b``; ``W`` and ``b`` are views of the parameters, so in-place updates of the module are seen."""
+    weight_t = module.weight.detach().numpy().T
     bias = None if module.bias is None else module.bias.detach().numpy()
 
     def linear(hidden: np.ndarray) -> np.ndarray:
-        out = np.einsum("ni,oi->no", hidden, weight)
+        out = np.matmul(hidden, weight_t)
         if bias is not None:
             out += bias
         return out
 
     return linear
+
+
+def _numpy_relu(hidden: np.ndarray) -> np.ndarray:
+    return np.maximum(hidden, np.float32(0.0))
+
+
+def _numpy_max_last(hidden: np.ndarray) -> np.ndarray:
+    return hidden.max(axis=-1)

@@ -10,6 +10,7 @@ shaping, where rewards are still the original ones: the wrappers add a Monitor i
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from collections.abc import Callable
@@ -38,18 +39,22 @@ def shaped_reward(
     next_potential: np.ndarray | float,
     terminated: np.ndarray | bool,
     gamma: float,
-) -> np.ndarray:
+) -> np.ndarray | float:
     """Definition 1: ``r + gamma * Phi(s') - Phi(s)``, with ``Phi(s') = 0`` where ``terminated``.
 
-    Computed in float64, element-wise (so a batch gives exactly the values of its elements one at a time).
+    Computed in float64 with the same operations in the same order for one transition (``terminated`` a bool: plain
+    float arithmetic, the fast path of :class:`PotentialShapingWrapper`) and for a batch (numpy, element-wise), so a
+    batch gives exactly the values of its transitions one at a time.
 
     :param reward: original rewards
     :param potential: ``Phi(s)``
     :param next_potential: ``Phi(s')`` (ignored where terminated)
     :param terminated: true termination (not time-limit truncation)
     :param gamma: discount factor
-    :return: the shaped rewards, float64, of the broadcast shape of the inputs
+    :return: the shaped reward: a float if ``terminated`` is a bool, else a float64 array of the broadcast shape
     """
+    if isinstance(terminated, (bool, np.bool_)):
+        return float(reward) + gamma * (0.0 if terminated else float(next_potential)) - float(potential)
     next_potential = np.where(terminated, 0.0, next_potential)
     return np.asarray(reward, dtype=np.float64) + gamma * next_potential - potential
 
@@ -63,7 +68,7 @@ def resolve_potential(
     :param gamma: discount of the shaping; ``None``: the prior's (or the callable's ``gamma`` attribute)
     :param observation_space: the space of the observations the potential will see (checked against a prior's)
     :return: ``(fn, gamma)`` where ``fn(obs_batch)`` returns float64 values of shape ``(n,)`` and raises
-        ``ValueError`` if the potential gives the wrong number of values or non-finite ones
+        ``ValueError`` if the potential gives the wrong number of values (the wrappers also reject NaN and inf)
     :raises ValueError: gamma missing for a plain callable, gamma outside (0, 1], or an observation space that
         differs from a prior's
     :raises TypeError: ``potential`` is none of the above
@@ -73,21 +78,22 @@ def resolve_potential(
         potential = Prior.load(potential)
     if isinstance(potential, Prior):
         potential.check_observation_space(observation_space)
-        gamma = potential.gamma if gamma is None else gamma
-    elif not callable(potential):
+        return potential, check_gamma(potential.gamma if gamma is None else gamma)  # already float64, shape (n,)
+    if not callable(potential):
         raise TypeError(f"potential must be a Prior, a path to a saved prior or a callable, got {type(potential).__name__}")
-    elif gamma is None:
+    if gamma is None:
         gamma = getattr(potential, "gamma", None)
         if gamma is None:
             raise ValueError("gamma is required when the potential is a plain callable (a Prior carries its own)")
     fn = potential
 
     def batched(observations: np.ndarray) -> np.ndarray:
-        values = np.asarray(fn(observations), dtype=np.float64).reshape(-1)
-        if values.shape[0] != len(observations):
-            raise ValueError(f"the potential returned {values.shape[0]} values for {len(observations)} observations")
-        if not np.isfinite(values).all():
-            raise ValueError(f"the potential returned non-finite values: {values}")
+        values = np.asarray(fn(observations), dtype=np.float64)
+        if values.shape != (len(observations),):
+            values = values.reshape(-1)  # e.g. (n, 1)
+            if values.shape[0] != len(observations):
+                raise ValueError(f"the potential returned {values.shape[0]} values for {len(observations)} "
+                                 "observations")
         return values
 
     return batched, check_gamma(gamma)
@@ -131,7 +137,11 @@ class PotentialShapingWrapper(gym.Wrapper):
         self._warned = False
 
     def _phi_of(self, observation: Any) -> float:
-        return float(self.potential(np.asarray(observation)[None])[0])
+        batch = observation[None] if isinstance(observation, np.ndarray) else np.asarray(observation)[None]
+        value = self.potential(batch).item()
+        if not math.isfinite(value):
+            raise ValueError(f"the potential returned {value} for the observation {observation!r}")
+        return value
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         """Reset the env and evaluate ``Phi`` of the first observation.
@@ -154,7 +164,7 @@ class PotentialShapingWrapper(gym.Wrapper):
         """
         observation, reward, terminated, truncated, info = self.env.step(action)
         next_phi = 0.0 if terminated else self._phi_of(observation)
-        shaped = float(shaped_reward(reward, self._phi, next_phi, terminated, self.gamma))
+        shaped = shaped_reward(reward, self._phi, next_phi, bool(terminated), self.gamma)
         self._phi = next_phi
         info["original_reward"] = reward
         if terminated or truncated:
@@ -215,7 +225,7 @@ class VecPotentialShaping(VecEnvWrapper):
         :return: the first observations
         """
         observations = self.venv.reset()
-        self._phi = self.potential(observations)
+        self._phi = self._potential_of(observations)
         return observations
 
     def step_wait(self) -> VecEnvStepReturn:
@@ -237,7 +247,7 @@ class VecPotentialShaping(VecEnvWrapper):
                     raise KeyError(f"env {i} ended an episode without infos[{i}]['terminal_observation']")
                 next_states[i] = infos[i]["terminal_observation"]
             batch = np.concatenate([next_states, observations[done_idx]])
-        values = self.potential(batch)
+        values = self._potential_of(batch)
         next_phi = values[: self.num_envs]
         shaped = shaped_reward(rewards, self._phi, next_phi, terminated, self.gamma)
         self._phi = next_phi.copy()
@@ -245,3 +255,9 @@ class VecPotentialShaping(VecEnvWrapper):
         for i in range(self.num_envs):
             infos[i]["original_reward"] = float(rewards[i])
         return observations, shaped.astype(rewards.dtype), dones, infos
+
+    def _potential_of(self, observations: np.ndarray) -> np.ndarray:
+        values = self.potential(observations)
+        if not np.isfinite(values).all():
+            raise ValueError(f"the potential returned non-finite values {values}")
+        return values

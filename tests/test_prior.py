@@ -1,0 +1,371 @@
+"""Prior: evaluation (numpy and torch paths, preprocessing, batch invariance), the file format, atomic saves and
+every rejected input."""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import io
+import os
+import pickle
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import DQN
+from stable_baselines3.common.preprocessing import preprocess_obs
+from stable_baselines3.common.torch_layers import FlattenExtractor, NatureCNN
+from stable_baselines3.common.vec_env import VecTransposeImage
+from torch import nn
+
+import sb3_metashape.files
+from sb3_metashape.policies import MD3QNetwork
+from sb3_metashape.potentials import RandomNetworkPotential
+from sb3_metashape.prior import Prior, PriorFileError, check_gamma
+from sb3_metashape.version import __version__
+
+BOX = spaces.Box(-2.0, 3.0, (5,), np.float32)
+IMAGE = spaces.Box(0, 255, (64, 64, 3), np.uint8)
+
+
+def mlp_network(space=BOX, net_arch=(64, 64), activation=nn.ReLU, dueling=True, seed=0):
+    th.manual_seed(seed)
+    extractor = FlattenExtractor(space)
+    return MD3QNetwork(space, spaces.Discrete(3), extractor, extractor.features_dim, list(net_arch), activation,
+                       dueling=dueling)
+
+
+def mlp_prior(**kwargs):
+    network = mlp_network(**kwargs)
+    return Prior(*network.prior_modules(), kwargs.get("space", BOX), 0.95, metadata={"algorithm": "test"}), network
+
+
+def batch(space, n, seed=0):
+    sampler = copy.deepcopy(space)
+    sampler.seed(seed)
+    return np.stack([sampler.sample() for _ in range(n)])
+
+
+def write_prior_file(path, payload, version=1):
+    """A prior file as docs/prior.md describes the format: header line with the body's sha256, then torch.save."""
+    buffer = io.BytesIO()
+    th.save(payload, buffer)
+    body = buffer.getvalue()
+    path.write_bytes(f"sb3_metashape.Prior {version} sha256={hashlib.sha256(body).hexdigest()}\n".encode() + body)
+
+
+def valid_payload(prior):
+    return {"features_extractor": prior.features_extractor, "value_head": prior.value_head,
+            "observation_space": prior.observation_space, "gamma": prior.gamma, "normalize_images": True,
+            "transpose_images": prior.transpose_images, "metadata": {}}
+
+
+# --- evaluation --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("activation", [nn.ReLU, nn.Tanh])
+@pytest.mark.parametrize("dueling", [True, False])
+def test_numpy_path_agrees_with_the_torch_network(activation, dueling):
+    prior, network = mlp_prior(activation=activation, dueling=dueling)
+    assert prior.numpy_fast_path
+    obs = batch(BOX, 200)
+    values = prior(obs)
+    assert values.shape == (200,) and values.dtype == np.float64
+    with th.no_grad():
+        expected = network.value(th.as_tensor(obs)).numpy()
+    np.testing.assert_allclose(values, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_numpy_path_values_do_not_depend_on_the_batch():
+    prior, _ = mlp_prior(net_arch=(256, 128))
+    obs = batch(BOX, 70, seed=3)
+    single = np.array([prior(obs[i:i + 1])[0] for i in range(70)])
+    for n in (2, 3, 7, 8, 9, 16, 31, 64, 70):
+        np.testing.assert_array_equal(prior(obs[:n]), single[:n])
+    np.testing.assert_array_equal(prior(obs[1::2]), single[1::2])  # strided rows
+    padded = np.concatenate([np.zeros((1, 5), np.float32), obs])[1:]  # rows at another memory offset
+    np.testing.assert_array_equal(prior(padded), single)
+
+
+def test_numpy_path_sees_in_place_updates_and_survives_copies():
+    prior, _ = mlp_prior()
+    obs = batch(BOX, 4)
+    before = prior(obs)
+    with th.no_grad():
+        prior.value_head[1].bias += 1.0  # Sequential(trunk, Linear, squeeze): the V layer
+    np.testing.assert_allclose(prior(obs), before + 1.0, rtol=1e-6)
+    for clone in (copy.deepcopy(prior), pickle.loads(pickle.dumps(prior))):
+        np.testing.assert_array_equal(clone(obs), prior(obs))
+        with th.no_grad():
+            clone.value_head[1].bias += 1.0
+        np.testing.assert_allclose(clone(obs), before + 2.0, rtol=1e-6)
+        np.testing.assert_allclose(prior(obs), before + 1.0, rtol=1e-6)
+
+
+def test_networks_outside_the_numpy_subset_use_torch():
+    network = mlp_network()
+    extractor, head = network.prior_modules()
+    head.register_forward_hook(lambda module, args, out: out * 2)  # hooks only run in torch
+    prior = Prior(extractor, head, BOX, 0.9)
+    assert not prior.numpy_fast_path
+    obs = batch(BOX, 6)
+    with th.no_grad():
+        np.testing.assert_allclose(prior(obs), 2 * network.value(th.as_tensor(obs)).numpy(), rtol=1e-5, atol=1e-6)
+    leaky = Prior(nn.Flatten(), nn.Sequential(nn.Linear(5, 4), nn.LeakyReLU(), nn.Linear(4, 1)), BOX, 0.9)
+    assert not leaky.numpy_fast_path
+
+
+def test_image_prior_same_values_channel_last_and_first_and_as_sb3_feeds_the_cnn():
+    prior = RandomNetworkPotential(IMAGE, seed=0, n_actions=4)
+    assert prior.transpose_images and prior.network_observation_space.shape == (3, 64, 64)
+    assert not prior.numpy_fast_path
+    obs = batch(IMAGE, 6)
+    channel_first = np.ascontiguousarray(obs.transpose(0, 3, 1, 2))
+    values = prior(obs)
+    np.testing.assert_array_equal(values, prior(channel_first))
+    np.testing.assert_array_equal(values, prior(obs.transpose(0, 3, 1, 2)))  # a non-contiguous view
+    # SB3's pipeline with a CnnPolicy: VecTransposeImage, then the network (whose extract_features divides by 255)
+    th.manual_seed(0)
+    transposed = VecTransposeImage.transpose_space(IMAGE)
+    extractor = NatureCNN(transposed)
+    network = MD3QNetwork(transposed, spaces.Discrete(4), extractor, extractor.features_dim, [])
+    with th.no_grad():
+        expected = network.value(th.as_tensor(channel_first)).numpy()
+    np.testing.assert_allclose(values, expected, rtol=1e-5, atol=1e-6)
+    prior.check_observation_space(IMAGE)
+    prior.check_observation_space(transposed)
+
+
+def test_image_mlp_prior_scales_and_transposes_like_sb3():
+    small = spaces.Box(0, 255, (6, 6, 3), np.uint8)
+    transposed = VecTransposeImage.transpose_space(small)
+    network = mlp_network(space=transposed, net_arch=(16,))
+    prior = Prior(*network.prior_modules(), small, 0.9)
+    assert prior.numpy_fast_path and prior.transpose_images
+    obs = batch(small, 5)
+    channel_first = np.ascontiguousarray(obs.transpose(0, 3, 1, 2))
+    with th.no_grad():
+        expected = network.value(th.as_tensor(channel_first)).numpy()  # preprocess_obs: /255
+    np.testing.assert_allclose(prior(obs), expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(prior(obs), prior(channel_first))
+    extractor, head = network.prior_modules()
+    raw = Prior(extractor, head, small, 0.9, normalize_images=False, transpose_images=True)
+    with th.no_grad():
+        unscaled = head(extractor(th.as_tensor(channel_first).float())).numpy()
+    np.testing.assert_allclose(raw(obs), unscaled, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(raw(obs), prior(obs))
+
+
+def test_discrete_prior_one_hot_as_sb3():
+    space = spaces.Discrete(7)
+    network = mlp_network(space=space, net_arch=(8,))
+    prior = Prior(*network.prior_modules(), space, 0.9)
+    obs = np.arange(7)
+    extractor, head = network.prior_modules()
+    with th.no_grad():
+        expected = network.value(th.as_tensor(obs)).numpy()  # extract_features one-hot encodes
+        one_hot = head(extractor(preprocess_obs(th.as_tensor(obs), space))).numpy()
+    np.testing.assert_allclose(prior(obs), expected, rtol=1e-6)
+    np.testing.assert_array_equal(expected, one_hot)
+
+
+def test_bad_batches_are_rejected():
+    prior, _ = mlp_prior()
+    with pytest.raises(ValueError, match=r"expected a batch of shape \(n, 5\)"):
+        prior(np.zeros(5, np.float32))
+    with pytest.raises(ValueError, match=r"observations of shape \(2, 4\)"):
+        prior(np.zeros((2, 4), np.float32))
+
+
+def test_networks_that_do_not_fit_the_space_are_rejected():
+    with pytest.raises(ValueError, match="cannot evaluate an observation"):
+        Prior(nn.Flatten(), nn.Linear(4, 1), BOX, 0.9)  # 5 features into a 4-input layer
+    with pytest.raises(ValueError, match="one value per observation"):
+        Prior(nn.Flatten(), nn.Linear(5, 2), BOX, 0.9)
+    with pytest.raises(ValueError, match="Box and Discrete"):
+        Prior(nn.Flatten(), nn.Linear(5, 1), spaces.MultiBinary(5), 0.9)
+    with pytest.raises(TypeError, match="value_head must be a torch module"):
+        Prior(nn.Flatten(), lambda x: x, BOX, 0.9)
+    with pytest.raises(ValueError, match="transpose_images=True needs a channel-last image space"):
+        Prior(nn.Flatten(), nn.Linear(5, 1), BOX, 0.9, transpose_images=True)
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, 1.5, float("nan"), float("inf"), "x", None])
+def test_gamma_outside_unit_interval(bad):
+    with pytest.raises(ValueError, match="gamma must"):
+        check_gamma(bad)
+    with pytest.raises(ValueError, match="gamma must"):
+        Prior(nn.Flatten(), nn.Linear(5, 1), BOX, bad)
+
+
+def test_check_gamma_accepts_the_interval():
+    assert check_gamma(1) == 1.0 and check_gamma(1e-9) == 1e-9 and check_gamma(np.float32(0.5)) == 0.5
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_weights_are_rejected(value, tmp_path):
+    head = nn.Linear(5, 1)
+    with th.no_grad():
+        head.weight[0, 2] = value
+    with pytest.raises(ValueError, match=r"non-finite \(NaN or inf\) values in value_head.weight"):
+        Prior(nn.Flatten(), head, BOX, 0.9)
+    prior = Prior(nn.Flatten(), nn.Linear(5, 1), BOX, 0.9)
+    with th.no_grad():
+        prior.value_head.bias.fill_(value)
+    with pytest.raises(ValueError, match="cannot save a prior with non-finite"):
+        prior.save(tmp_path / "p.pt")
+    assert not (tmp_path / "p.pt").exists()
+    write_prior_file(tmp_path / "p.pt", valid_payload(prior))
+    with pytest.raises(PriorFileError, match=r"p.pt: non-finite \(NaN or inf\) values in value_head.bias"):
+        Prior.load(tmp_path / "p.pt")
+
+
+def test_observation_space_mismatch_names_the_difference():
+    prior, _ = mlp_prior()
+    prior.check_observation_space(spaces.Box(-2.0, 3.0, (5,), np.float32))
+    cases = {
+        "shape": spaces.Box(-2.0, 3.0, (6,), np.float32),
+        "dtype": spaces.Box(-2.0, 3.0, (5,), np.float64),
+        r"bounds \(low/high\) differ": spaces.Box(-2.0, 4.0, (5,), np.float32),
+        "space type Discrete != Box": spaces.Discrete(5),
+    }
+    for problem, space in cases.items():
+        with pytest.raises(ValueError, match=f"observation space does not match the prior's: {problem}"):
+            prior.check_observation_space(space)
+    image = RandomNetworkPotential(IMAGE, seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        image.check_observation_space(spaces.Box(0, 255, (64, 64, 4), np.uint8))
+
+
+# --- files ---------------------------------------------------------------------------------------------------
+def test_save_load_round_trip(tmp_path):
+    prior, _ = mlp_prior()
+    prior.save(tmp_path / "sub" / "prior.pt")
+    assert (tmp_path / "sub" / "prior.pt").read_bytes().startswith(b"sb3_metashape.Prior 1 sha256=")
+    loaded = Prior.load(tmp_path / "sub" / "prior.pt")
+    obs = batch(BOX, 50)
+    np.testing.assert_array_equal(loaded(obs), prior(obs))
+    assert loaded.gamma == 0.95 and loaded.observation_space == BOX and loaded.numpy_fast_path
+    assert loaded.metadata == {"algorithm": "test", "package_version": __version__}
+    assert (loaded.normalize_images, loaded.transpose_images) == (True, False)
+    assert oct(os.stat(tmp_path / "sub" / "prior.pt").st_mode & 0o777) == oct(0o666 & ~_umask())
+
+
+def _umask():
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def test_image_prior_round_trip(tmp_path):
+    prior = RandomNetworkPotential(IMAGE, seed=2, gamma=0.9)
+    prior.save(tmp_path / "image.pt")
+    loaded = Prior.load(tmp_path / "image.pt")
+    obs = batch(IMAGE, 3)
+    np.testing.assert_array_equal(loaded(obs), prior(obs))
+    assert loaded.transpose_images and loaded.metadata["seed"] == 2 and loaded.gamma == 0.9
+
+
+def test_save_is_atomic_when_the_write_fails_midway(tmp_path, monkeypatch):
+    old, _ = mlp_prior(seed=0)
+    new, _ = mlp_prior(seed=1)
+    path = tmp_path / "prior.pt"
+    old.save(path)
+    old_bytes = path.read_bytes()
+    real_write = os.write
+
+    def write_half_then_fail(fd, data):
+        real_write(fd, bytes(data[: len(data) // 2]))
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(sb3_metashape.files.os, "write", write_half_then_fail)
+    with pytest.raises(OSError, match="No space left"):
+        new.save(path)
+    monkeypatch.undo()
+    assert path.read_bytes() == old_bytes
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["prior.pt"]  # no temporary file left
+    np.testing.assert_array_equal(Prior.load(path)(batch(BOX, 3)), old(batch(BOX, 3)))
+
+
+def test_save_is_atomic_when_the_rename_fails(tmp_path, monkeypatch):
+    prior, _ = mlp_prior()
+
+    def fail(src, dst):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sb3_metashape.files.os, "replace", fail)
+    with pytest.raises(KeyboardInterrupt):
+        prior.save(tmp_path / "prior.pt")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no prior file at .*missing.pt"):
+        Prior.load(tmp_path / "missing.pt")
+    with pytest.raises(FileNotFoundError):
+        Prior.load(tmp_path)  # a folder
+
+
+def test_files_that_are_not_priors(tmp_path):
+    (tmp_path / "text.pt").write_text("not a prior\n")
+    (tmp_path / "empty.pt").write_bytes(b"")
+    th.save(nn.Linear(5, 1).state_dict(), tmp_path / "state_dict.pt")
+    DQN("MlpPolicy", "CartPole-v1", device="cpu").save(tmp_path / "dqn.zip")
+    for name in ("text.pt", "empty.pt", "state_dict.pt", "dqn.zip"):
+        with pytest.raises(PriorFileError, match="is not an sb3-metashape prior: files written by Prior.save start"):
+            Prior.load(tmp_path / name)
+
+
+def test_truncated_and_corrupt_files(tmp_path):
+    prior, _ = mlp_prior()
+    prior.save(tmp_path / "good.pt")
+    data = (tmp_path / "good.pt").read_bytes()
+    header_length = data.index(b"\n") + 1
+    (tmp_path / "truncated.pt").write_bytes(data[: len(data) // 2])
+    (tmp_path / "header_only.pt").write_bytes(data[:header_length])
+    (tmp_path / "cut_header.pt").write_bytes(data[:40])
+    corrupt = bytearray(data)
+    corrupt[len(data) // 2] ^= 0x01  # one bit in the weights
+    (tmp_path / "corrupt.pt").write_bytes(bytes(corrupt))
+    for name in ("truncated.pt", "header_only.pt", "corrupt.pt"):
+        with pytest.raises(PriorFileError, match="is truncated or corrupt: its content does not match the checksum"):
+            Prior.load(tmp_path / name)
+    with pytest.raises(PriorFileError, match="malformed or truncated prior header"):
+        Prior.load(tmp_path / "cut_header.pt")
+
+
+def test_unsupported_format_version(tmp_path):
+    prior, _ = mlp_prior()
+    write_prior_file(tmp_path / "future.pt", valid_payload(prior), version=2)
+    with pytest.raises(PriorFileError, match="prior format version 2 is not supported"):
+        Prior.load(tmp_path / "future.pt")
+
+
+def test_invalid_contents(tmp_path):
+    prior, _ = mlp_prior()
+    cases = {
+        "lacks gamma": {k: v for k, v in valid_payload(prior).items() if k != "gamma"},
+        r"gamma must lie in \(0, 1\], got 1.5": {**valid_payload(prior), "gamma": 1.5},
+        "value_head must be a torch module": {**valid_payload(prior), "value_head": prior.value_head.state_dict()},
+        "Box and Discrete": {**valid_payload(prior), "observation_space": spaces.MultiBinary(5)},
+        "cannot evaluate an observation": {**valid_payload(prior), "observation_space": spaces.Box(0, 1, (7,))},
+        "metadata is a list": {**valid_payload(prior), "metadata": ["x"]},
+        "the prior body is a list": [1, 2],
+    }
+    for i, (problem, payload) in enumerate(cases.items()):
+        write_prior_file(tmp_path / f"{i}.pt", payload)
+        with pytest.raises(PriorFileError, match=problem):
+            Prior.load(tmp_path / f"{i}.pt")
+
+
+def test_body_that_cannot_be_unpickled(tmp_path):
+    body = b"not a torch archive"  # a valid header and checksum around a body torch cannot read
+    (tmp_path / "p.pt").write_bytes(f"sb3_metashape.Prior 1 sha256={hashlib.sha256(body).hexdigest()}\n".encode()
+                                    + body)
+    with pytest.raises(PriorFileError, match="networks cannot be unpickled"):
+        Prior.load(tmp_path / "p.pt")
+
+
+def test_repr_and_to():
+    prior, _ = mlp_prior()
+    assert "gamma=0.95" in repr(prior) and "trained_by=test" in repr(prior)
+    assert prior.to("cpu") is prior and prior.numpy_fast_path
