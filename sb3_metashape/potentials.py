@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -48,6 +50,7 @@ def RandomNetworkPotential(  # noqa: N802 - a factory that reads as the baseline
     n_actions: int = 2,
     features_extractor_class: type[BaseFeaturesExtractor] | None = None,
     net_arch: list[int] | None = None,
+    features_extractor_kwargs: dict[str, Any] | None = None,
 ) -> Prior:
     """RANDOM NETWORK SHAPING: the V head of a randomly initialised MD3QN, as a :class:`~sb3_metashape.Prior`.
 
@@ -60,6 +63,7 @@ def RandomNetworkPotential(  # noqa: N802 - a factory that reads as the baseline
     :param n_actions: size of the (unused) advantage head
     :param features_extractor_class: features extractor; NatureCNN for images, flatten otherwise
     :param net_arch: trunk hidden layers (default ``[32, 32]`` for flat observations, ``[]`` behind a CNN)
+    :param features_extractor_kwargs: keyword arguments of the features extractor (as in SB3's ``policy_kwargs``)
     :return: the prior
     """
     image = is_image_space(observation_space)
@@ -72,7 +76,7 @@ def RandomNetworkPotential(  # noqa: N802 - a factory that reads as the baseline
     with th.random.fork_rng(devices=[]):
         seed = th.seed() if seed is None else seed
         th.manual_seed(seed)
-        extractor = extractor_class(network_space)
+        extractor = extractor_class(network_space, **(features_extractor_kwargs or {}))
         network = MD3QNetwork(network_space, spaces.Discrete(n_actions), extractor, extractor.features_dim, net_arch)
     features_extractor, value_head = network.prior_modules()
     return Prior(features_extractor, value_head, observation_space, gamma,

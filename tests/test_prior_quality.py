@@ -30,10 +30,9 @@ def test_meta_learned_prior_ranks_unseen_maze_cells_like_v_star():
                     batch_size=32, buffer_size=2000, exploration_fraction=0.5, target_update_interval=500)
     model.learn(30_000)
     learned = np.mean([rank_correlation(model.prior(), task) for task in test])
-    extractor = mazes.policy_kwargs
-    random = [np.mean([rank_correlation(RandomNetworkPotential(mazes.observation_space, seed=seed,
-                                                               features_extractor_class=extractor["features_extractor_class"]),
-                                        task) for task in test]) for seed in range(3)]
+    kwargs = mazes.policy_kwargs  # the same network as the meta-learned one
+    random = [np.mean([rank_correlation(RandomNetworkPotential(mazes.observation_space, seed=seed, **kwargs), task)
+                       for task in test]) for seed in range(3)]
     assert max(random) < 0.15, random
     # measured with these settings: 0.55, 0.46, 0.28 for seeds 0, 1, 2; random networks: -0.10 to 0.03
     assert learned > 0.2, learned

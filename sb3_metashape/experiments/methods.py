@@ -150,7 +150,8 @@ def _random_network(ctx: Context, folder: Path | None, task: Task) -> tuple[Pote
     dist = ctx.distribution
     potential = RandomNetworkPotential(dist.observation_space, seed=ctx.seed, gamma=dist.gamma,
                                        n_actions=int(dist.action_space.n),
-                                       features_extractor_class=dist.policy_kwargs.get("features_extractor_class"))
+                                       features_extractor_class=dist.policy_kwargs.get("features_extractor_class"),
+                                       features_extractor_kwargs=dist.policy_kwargs.get("features_extractor_kwargs"))
     return potential, dist.gamma
 
 
