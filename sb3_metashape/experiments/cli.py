@@ -1,0 +1,90 @@
+"""The command line: ``sb3-metashape reproduce --domain mazes --case shaping --scale small --out results/mazes``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import traceback
+
+from sb3_metashape.experiments.config import SCALES
+
+__all__ = ["build_parser", "main", "parse_seeds"]
+
+DOMAINS = ("cartpoles", "cartpoles-continuous", "mazes", "coinrun")
+CASES = ("shaping", "adaptation")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-4"`` -> ``[0, 1, 2, 3, 4]``; ``"0,2,5-6"`` -> ``[0, 2, 5, 6]``.
+
+    :param text: comma-separated seeds and inclusive ranges
+    :raises argparse.ArgumentTypeError: not of that form
+    """
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            low, _, high = part.strip().partition("-")
+            seeds += range(int(low), int(high or low) + 1)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"seeds must look like 0-4 or 0,2,3, got {text!r}") from exc
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"seeds must be distinct non-negative integers, got {text!r}")
+    return seeds
+
+
+def _methods(values: list[str]) -> list[str]:
+    return [name for value in values for name in value.split(",") if name]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``sb3-metashape`` argument parser."""
+    parser = argparse.ArgumentParser(prog="sb3-metashape", description="Reproduce the experiments of the paper.")
+    commands = parser.add_subparsers(dest="command", required=True)
+    run = commands.add_parser(
+        "reproduce", help="run (or resume) one sweep: a domain, a case, a scale, seeds and methods",
+        description="Meta-train every method on each seed, meta-test it on the seed's test tasks, check that all "
+        "methods used the same env interactions and updates, and write summary.json, REPORT.md and figures/. "
+        "Finished jobs in --out are not run again.")
+    run.add_argument("--domain", required=True, choices=DOMAINS)
+    run.add_argument("--case", default="shaping", choices=CASES, help="meta-test case (default: shaping)")
+    run.add_argument("--scale", default="smoke", choices=SCALES, help="a block of the domain's config file")
+    run.add_argument("--seeds", type=parse_seeds, default=list(range(5)), help="e.g. 0-4 (default) or 0,2")
+    run.add_argument("--methods", nargs="+", metavar="METHOD",
+                     help="methods, space- or comma-separated (default: all that take part in the domain and case)")
+    run.add_argument("--out", required=True, help="output folder, one per domain and case")
+    run.add_argument("--workers", type=int, help="parallel jobs (default: the CPUs; 1 runs them in this process)")
+    run.add_argument("--backend", choices=("local", "ray"), default="local")
+    run.add_argument("--ray-address", help="run every job as a Ray task on this cluster (auto or HOST:PORT)")
+    run.add_argument("--torch-threads", type=int, default=1, help="torch threads per job (default: 1)")
+    run.add_argument("--config", dest="config_file", help="a config file instead of the packaged one")
+    run.add_argument("--verbose", "-v", action="count", default=0,
+                     help="-v: a line per finished job; -vv: also SB3's logs inside each job")
+    run.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``sb3-metashape`` console script.
+
+    :param argv: the arguments (default: ``sys.argv[1:]``)
+    :return: the exit status
+    """
+    args = build_parser().parse_args(argv)
+    if args.workers is not None and args.workers < 1:
+        build_parser().error("--workers must be >= 1")
+    from sb3_metashape.experiments.sweep import reproduce  # the heavy imports only once the arguments are fine
+
+    start = time.perf_counter()
+    try:
+        summary = reproduce(args.domain, args.case, args.scale, args.seeds,
+                            _methods(args.methods) if args.methods else None, args.out, args.workers, args.backend,
+                            args.ray_address, args.torch_threads, args.verbose, args.progress, args.config_file)
+    except (ValueError, RuntimeError) as exc:  # bad config or folder, stale results, counts mismatch, failed job
+        if args.verbose:
+            traceback.print_exc()
+        print(f"sb3-metashape: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"{args.domain}/{args.case} ({args.scale}): {len(summary['methods'])} methods, "
+          f"{time.perf_counter() - start:.1f} s; see {args.out}/REPORT.md", file=sys.stderr)
+    return 0

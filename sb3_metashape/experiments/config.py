@@ -1,0 +1,87 @@
+"""Hyper-parameters of the experiments: one versioned YAML file per domain (as rl-zoo3 does), one block per scale.
+
+A file holds a ``defaults`` block and one block per scale (``smoke``, ``small``, ``paper``); a scale's block is
+merged into the defaults key by key (nested mappings are merged, everything else replaced). The sections of a
+resolved config are:
+
+- ``distribution``: keyword arguments of the domain's task sampler;
+- ``split``: ``n_train`` and ``n_test``, the meta-train / meta-test split drawn at the start of each seed;
+- ``meta``: :class:`~sb3_metashape.multitask_dqn.MultiTaskDQN` keyword arguments and ``total_timesteps``;
+- ``rainbow``: extra keyword arguments of RAINBOW + NAIVE AVERAGING's agent;
+- ``test``: meta-testing: ``agent`` (DQN-style keyword arguments of every meta-test agent), ``ddpg_agent``,
+  ``total_gradient_steps``, ``eval_interval``, ``n_eval_episodes``;
+- ``random_noise_scale``: standard deviation of RANDOM NOISE SHAPING;
+- ``stats``: ``bootstrap_reps`` and, for CoinRun, ``solved_return`` (a level counts as solved at this return).
+"""
+
+from __future__ import annotations
+
+import copy
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+__all__ = ["ConfigError", "SCALES", "config_path", "load_config", "merge"]
+
+SCALES = ("smoke", "small", "paper")
+SECTIONS = frozenset({"distribution", "split", "meta", "rainbow", "test", "random_noise_scale", "stats"})
+REQUIRED = {
+    "split": ("n_train", "n_test"),
+    "meta": ("total_timesteps", "meta_batch_size", "steps_per_task", "gradient_steps", "batch_size", "buffer_size"),
+    "test": ("agent", "total_gradient_steps", "eval_interval", "n_eval_episodes"),
+    "stats": ("bootstrap_reps",),
+}
+
+
+class ConfigError(ValueError):
+    """A config file that is missing, unreadable or incomplete."""
+
+
+def config_path(domain: str) -> Path:
+    """The packaged config file of ``domain`` (``sb3_metashape/experiments/configs/<domain>.yaml``)."""
+    return Path(str(resources.files("sb3_metashape.experiments") / "configs" / f"{domain}.yaml"))
+
+
+def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """``base`` updated by ``override``: nested mappings are merged key by key, other values replaced.
+
+    :param base: the defaults (not modified)
+    :param override: the values that win (not modified)
+    """
+    merged = copy.deepcopy(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = merge(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def load_config(domain: str, scale: str, path: str | Path | None = None) -> dict[str, Any]:
+    """The resolved config of ``domain`` at ``scale``.
+
+    :param domain: domain name (selects the packaged file unless ``path`` is given)
+    :param scale: ``smoke``, ``small`` or ``paper``
+    :param path: a config file to read instead of the packaged one
+    :raises ConfigError: unknown scale, unreadable file, unknown section or missing key
+    """
+    if scale not in SCALES:
+        raise ConfigError(f"unknown scale {scale!r}; choose from {list(SCALES)}")
+    path = Path(path) if path is not None else config_path(domain)
+    try:
+        document = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f"cannot read the config file {path}: {exc}") from exc
+    if not isinstance(document, dict) or scale not in document:
+        raise ConfigError(f"{path} has no {scale!r} block")
+    config = merge(document.get("defaults") or {}, document[scale] or {})
+    unknown = set(config) - SECTIONS
+    if unknown:
+        raise ConfigError(f"{path} ({scale}): unknown sections {sorted(unknown)}; allowed: {sorted(SECTIONS)}")
+    for section, keys in REQUIRED.items():
+        missing = [key for key in keys if key not in config.get(section, {})]
+        if missing:
+            raise ConfigError(f"{path} ({scale}): {section} lacks {missing}")
+    return config

@@ -1,0 +1,55 @@
+# Continuous CartPoles (paper section 5.5): meta-train on the discrete CartPoles, meta-test DDPG agents from scratch
+# on the same tasks with one continuous action in [-1, 1] (force = 10 a), shaped by each method's potential.
+# Shaping-only case. Each scale's block is merged into `defaults`; values not in the paper are our choices.
+defaults:
+  distribution: {pole_length_range: [0.25, 5.0]}
+  meta:
+    learning_rate: 0.001
+    inner_learning_rate: 0.01
+    meta_batch_size: 10
+    n_steps: 3
+    exploration_fraction: 0.5
+    exploration_final_eps: 0.05
+  rainbow: {learning_rate: 0.001, v_min: -10.0, v_max: 110.0}
+  test:
+    agent: {}                 # DQN-style agents are not used here
+    ddpg_agent:               # the same DDPG for every method
+      learning_rate: 0.001
+      learning_starts: 200
+      train_freq: 4
+      gradient_steps: 1
+      batch_size: 64
+      buffer_size: 50000
+  stats: {bootstrap_reps: 2000}
+
+smoke:
+  distribution: {max_episode_steps: 100}
+  split: {n_train: 6, n_test: 2}
+  meta: {total_timesteps: 600, meta_batch_size: 3, steps_per_task: 20, gradient_steps: 2, batch_size: 16,
+         buffer_size: 1000, target_update_interval: 200}
+  test:
+    ddpg_agent: {learning_starts: 50, train_freq: 2, batch_size: 32, buffer_size: 2000}
+    total_gradient_steps: 60
+    eval_interval: 20
+    n_eval_episodes: 1
+  stats: {bootstrap_reps: 200}
+
+small:                        # all methods, 5 seeds: ~14 min on 2 cores
+  distribution: {max_episode_steps: 200}
+  split: {n_train: 50, n_test: 6}
+  meta: {total_timesteps: 20000, steps_per_task: 100, gradient_steps: 25, batch_size: 32, buffer_size: 5000,
+         target_update_interval: 1000}
+  test:
+    total_gradient_steps: 1000
+    eval_interval: 100
+    n_eval_episodes: 3
+
+paper:
+  split: {n_train: 500, n_test: 40}
+  meta: {total_timesteps: 400000, steps_per_task: 200, gradient_steps: 50, batch_size: 32, buffer_size: 10000,
+         target_update_interval: 2000}
+  test:
+    total_gradient_steps: 10000
+    eval_interval: 500
+    n_eval_episodes: 10
+  stats: {bootstrap_reps: 10000}

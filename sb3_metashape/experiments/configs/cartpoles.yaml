@@ -1,0 +1,58 @@
+# CartPoles (paper section 5.1): CartPole-v1 with the FULL pole length drawn from [0.25, 5.00]; mD3QN = MLP 32-32.
+# Each scale's block is merged into `defaults` (nested mappings key by key). Values the paper's main text does not
+# give (steps per task, update counts, meta-test budget) are our choices; they are the same for every method.
+defaults:
+  distribution: {pole_length_range: [0.25, 5.0]}
+  meta:                       # MultiTaskDQN / MetaDQN (Alg. 1); every meta-trained method gets the same counts
+    learning_rate: 0.001      # the outer step size beta
+    inner_learning_rate: 0.01 # alpha of eq. 8 (MetaDQN only)
+    meta_batch_size: 10       # paper: 10 tasks per meta-iteration
+    n_steps: 3
+    exploration_fraction: 0.5
+    exploration_final_eps: 0.05
+  rainbow: {learning_rate: 0.001, v_min: -10.0, v_max: 110.0}
+  test:                       # meta-testing: the same collection per gradient step for every method
+    agent:
+      learning_rate: 0.001
+      learning_starts: 200
+      train_freq: 4
+      gradient_steps: 1
+      batch_size: 64
+      buffer_size: 50000
+      target_update_interval: 500
+      exploration_fraction: 0.3
+      exploration_final_eps: 0.05
+  stats: {bootstrap_reps: 2000}
+
+smoke:                        # the whole pipeline in a minute or two; numbers mean nothing
+  distribution: {max_episode_steps: 100}
+  split: {n_train: 6, n_test: 2}
+  meta: {total_timesteps: 600, meta_batch_size: 3, steps_per_task: 20, gradient_steps: 2, batch_size: 16,
+         buffer_size: 1000, target_update_interval: 200}
+  test:
+    agent: {learning_starts: 50, train_freq: 2, batch_size: 32, buffer_size: 2000, target_update_interval: 100}
+    total_gradient_steps: 60
+    eval_interval: 20
+    n_eval_episodes: 1
+  stats: {bootstrap_reps: 200}
+
+small:                        # all methods, 5 seeds: ~7-9 min per case on 2 quiet cores, twice that under load
+  distribution: {max_episode_steps: 200}
+  split: {n_train: 50, n_test: 6}
+  meta: {total_timesteps: 20000, steps_per_task: 100, gradient_steps: 25, batch_size: 32, buffer_size: 5000,
+         target_update_interval: 1000}
+  test:
+    total_gradient_steps: 1000
+    eval_interval: 100
+    n_eval_episodes: 3
+  stats: {bootstrap_reps: 2000}
+
+paper:                        # paper: 500 meta-train tasks, 200 meta-iterations of 10 tasks, 40 meta-test tasks
+  split: {n_train: 500, n_test: 40}
+  meta: {total_timesteps: 400000, steps_per_task: 200, gradient_steps: 50, batch_size: 32, buffer_size: 10000,
+         target_update_interval: 2000}   # 400000 = 200 iterations x 10 tasks x 200 steps
+  test:
+    total_gradient_steps: 10000
+    eval_interval: 500
+    n_eval_episodes: 10
+  stats: {bootstrap_reps: 10000}

@@ -1,0 +1,56 @@
+# Grid mazes (paper section 5.1): all 8x8 maps (walls, start, goal), +1 at the goal, gamma 0.99; mD3QN = MazeCNN.
+# Each scale's block is merged into `defaults`; values the paper's main text does not give are our choices.
+defaults:
+  distribution: {size: 8, wall_prob: 0.3, max_episode_steps: 100, random_start: true}  # random starts: every part of a map is seen
+  meta:
+    learning_rate: 0.0005
+    inner_learning_rate: 0.01
+    meta_batch_size: 10       # paper: 10 tasks per meta-iteration
+    n_steps: 3
+    exploration_fraction: 0.5
+    exploration_final_eps: 0.1
+  rainbow: {learning_rate: 0.0005, v_min: -1.0, v_max: 2.0}
+  test:
+    agent:
+      learning_rate: 0.0005
+      learning_starts: 200
+      train_freq: 4
+      gradient_steps: 1
+      batch_size: 32
+      buffer_size: 50000
+      target_update_interval: 500
+      exploration_fraction: 0.3
+      exploration_final_eps: 0.05
+  random_noise_scale: 1.0
+  stats: {bootstrap_reps: 2000}
+
+smoke:                        # 5x5 mazes: the whole pipeline in a minute or two; numbers mean nothing
+  distribution: {size: 5, max_episode_steps: 25}
+  split: {n_train: 6, n_test: 2}
+  meta: {total_timesteps: 300, meta_batch_size: 3, steps_per_task: 20, gradient_steps: 2, batch_size: 16,
+         buffer_size: 500, target_update_interval: 100}
+  test:
+    agent: {learning_starts: 25, train_freq: 2, batch_size: 16, buffer_size: 1000, target_update_interval: 50}
+    total_gradient_steps: 20
+    eval_interval: 10
+    n_eval_episodes: 1
+  stats: {bootstrap_reps: 200}
+
+small:                        # all methods, 5 seeds: ~10-20 min per case on 2 cores (depends on the load)
+  split: {n_train: 100, n_test: 4}
+  meta: {total_timesteps: 10000, steps_per_task: 50, gradient_steps: 20, batch_size: 32, buffer_size: 2000,
+         target_update_interval: 500}   # 20 meta-iterations of 10 mazes, 400 meta-updates
+  test:
+    total_gradient_steps: 400
+    eval_interval: 40
+    n_eval_episodes: 3        # random starts: average a few episodes
+
+paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tasks, 40 test maps
+  split: {n_train: 1000, n_test: 40}
+  meta: {total_timesteps: 500000, steps_per_task: 50, gradient_steps: 10, batch_size: 32, buffer_size: 5000,
+         target_update_interval: 2000}   # 500000 = 1000 iterations x 10 tasks x 50 steps
+  test:
+    total_gradient_steps: 10000
+    eval_interval: 500
+    n_eval_episodes: 1
+  stats: {bootstrap_reps: 10000}

@@ -1,0 +1,117 @@
+"""The paper's figures as PNG files, drawn from ``summary.json`` (and, for Figure 2, the meta-learned prior).
+
+- Figure 2: the meta-learned ``V_theta`` beside the true ``V*`` on an unseen maze, with the Spearman correlation
+  over all test mazes;
+- Figure 3: per domain and case, the learning curves (median and interquartile band; CoinRun: mean and std of the
+  solve ratio) of every method;
+- Figure 4a: hand-designed shaping (Manhattan, Euclidean) against OURS, NO SHAPING and the ORACLE ``Phi = V*`` on
+  mazes;
+- Figure 4b: DDPG on continuous CartPoles.
+
+The ORACLE curve (``Phi = V*``) is drawn wherever the domain has it (mazes).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from sb3_metashape.tasks import GridMazes, Task  # noqa: E402
+
+__all__ = ["FIGURE4A_METHODS", "learning_curves", "value_map", "domain_figures"]
+
+FIGURE4A_METHODS = ("ours", "manhattan", "euclidean", "no_shaping", "oracle")
+_COLORS = {"ours": "tab:red", "no_shaping": "tab:gray", "naive_averaging": "tab:blue",
+           "rainbow_naive_averaging": "tab:cyan", "mddqn": "tab:green", "vanilla_maml": "tab:purple",
+           "manhattan": "tab:orange", "euclidean": "tab:brown", "random_noise": "tab:pink",
+           "random_network": "tab:olive", "oracle": "black"}
+
+
+def learning_curves(summary: dict[str, Any], path: Path, title: str, methods: tuple[str, ...] | None = None) -> Path:
+    """Learning curves of ``methods`` (all: ``None``) on the original return against gradient steps.
+
+    :param summary: the sweep's summary (:func:`~sb3_metashape.experiments.stats.summarize`)
+    :param path: the PNG to write
+    :param title: the figure's title
+    :param methods: which methods to draw, in this order (those not in the summary are skipped)
+    """
+    x = np.asarray(summary["gradient_steps"])
+    names = [n for n in (methods or summary["methods"]) if n in summary["methods"]]
+    solve_ratio = summary["aggregation"] == "solve_ratio"
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for name in names:
+        entry = summary["methods"][name]
+        if solve_ratio:
+            centre, spread = (np.asarray(entry["solve_ratio"][k]) for k in ("mean", "std"))
+            low, high = centre - spread, centre + spread
+        else:
+            centre, low, high = (np.asarray(entry["curve"][k]) for k in ("median", "q25", "q75"))
+        style = {"color": _COLORS.get(name), "linestyle": "--" if name == "oracle" else "-"}
+        ax.plot(x, centre, label=name.upper().replace("_", " "), linewidth=2 if name == "ours" else 1.3, **style)
+        ax.fill_between(x, low, high, color=style["color"], alpha=0.15, linewidth=0)
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("solve ratio (mean ± std over runs)" if solve_ratio else "return (median, IQR)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def value_map(prior: Any, task: Task, correlation: dict[str, Any], path: Path) -> Path:
+    """Figure 2: ``V_theta`` at every free cell of an unseen maze (left) beside the true ``V*`` (right).
+
+    :param prior: the meta-learned potential (``prior(observations) -> values``)
+    :param task: the maze (a GridMazes task not seen in meta-training)
+    :param correlation: Spearman statistics over all test mazes (``median``, ``mean``, ``n_maps``)
+    :param path: the PNG to write
+    """
+    cells, observations = GridMazes.free_cell_observations(task)
+    learned = np.full(task.params["walls"].shape, np.nan)
+    learned[cells[:, 0], cells[:, 1]] = prior(observations)
+    true = np.where(task.params["walls"], np.nan, GridMazes.optimal_values(task))
+    fig, axes = plt.subplots(1, 2, figsize=(8.4, 4.0))
+    for ax, values, label in ((axes[0], learned, "meta-learned $V_\\theta$"), (axes[1], true, "true $V^*$")):
+        image = ax.imshow(np.ma.masked_invalid(values), cmap="viridis")
+        ax.imshow(np.where(task.params["walls"], 1.0, np.nan), cmap="Greys", vmin=0, vmax=1.2)
+        for (r, c), mark in ((task.params["start"], "S"), (task.params["goal"], "G")):
+            ax.text(c, r, mark, ha="center", va="center", color="white", fontweight="bold")
+        ax.set_title(label)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        fig.colorbar(image, ax=ax, fraction=0.046)
+    fig.suptitle(f"{task.task_id}: Spearman(V_theta, V*) median {correlation['median']:.2f}, "
+                 f"mean {correlation['mean']:.2f} over {correlation['n_maps']} test mazes", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def domain_figures(summary: dict[str, Any], domain: str, case: str, folder: Path) -> list[Path]:
+    """The figures of a domain and case: Figure 3, with Figure 4a for mazes (shaping); Figure 4b for continuous
+    CartPoles (the paper's Figure 3 has no continuous column).
+
+    :param summary: the sweep's summary
+    :param domain: domain name
+    :param case: meta-test case
+    :param folder: where the PNGs go
+    """
+    if domain == "cartpoles-continuous":
+        return [learning_curves(summary, folder / "figure4b_cartpoles_continuous_ddpg.png",
+                                "continuous CartPoles: DDPG, shaping only")]
+    paths = [learning_curves(summary, folder / f"figure3_{domain}_{case}.png", f"{domain}, {case}")]
+    if domain == "mazes" and case == "shaping":
+        paths.append(learning_curves(summary, folder / "figure4a_mazes_hand_designed.png",
+                                     "mazes: hand-designed shaping vs OURS", FIGURE4A_METHODS))
+    return paths

@@ -1,0 +1,119 @@
+"""``REPORT.md``: the summary as a table, and a plain statement of where OURS does not beat a baseline."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sb3_metashape.experiments.stats import REFERENCE, describe_interval, ours_beats
+
+__all__ = ["LIMITS", "render_report"]
+
+#: methods that are limits, not baselines (OURS is not expected to beat them)
+LIMITS = frozenset({"oracle"})
+
+
+def _quartile_text(entry: dict[str, Any]) -> str:
+    return f"{entry['median']:.2f} [{entry['q25']:.2f}, {entry['q75']:.2f}]"
+
+
+def _label(name: str) -> str:
+    return name.upper().replace("_", " ")
+
+
+def _verdicts(methods: dict[str, Any]) -> list[str]:
+    """One line per method that OURS does not beat, from P(OURS > method) and its 95% CI."""
+    lines = []
+    for name, entry in methods.items():
+        improvement = entry["probability_of_improvement"]
+        if name == REFERENCE or ours_beats(improvement) is not False:
+            continue
+        p = describe_interval(improvement)
+        limit = " (a limit, not a baseline)" if name in LIMITS else ""
+        if improvement["ci_high"] < 0.5:
+            lines.append(f"- **{_label(name)}{limit} beats OURS**: P(OURS > {_label(name)}) = {p}, "
+                         "the whole 95% CI lies below 0.5.")
+        else:
+            lines.append(f"- **OURS does not beat {_label(name)}**{limit}: P(OURS > {_label(name)}) = {p}, "
+                         "the 95% CI includes 0.5 (no significant difference).")
+    return lines
+
+
+def _values(values: list[int]) -> str:
+    return str(values[0]) if len(set(values)) == 1 else f"{', '.join(map(str, values))} (by seed)"
+
+
+def _counts_text(methods: dict[str, Any]) -> list[str]:
+    meta = {n: e["counts"]["meta_train"] for n, e in methods.items() if e["counts"]["meta_train"] is not None}
+    lines = []
+    if meta:
+        first = next(iter(meta.values()))
+        lines.append(f"- Meta-training: every meta-trained method ({', '.join(_label(n) for n in meta)}) used "
+                     f"{_values(first['env_steps'])} env interactions and {_values(first['updates'])} updates "
+                     "per seed.")
+    first = next(iter(methods.values()))["counts"]["meta_test"]
+    lines.append(f"- Meta-testing: every method took {_values(first['updates'])} gradient steps with "
+                 f"{_values(first['env_steps'])} env interactions per seed (all its tasks; checked task by task).")
+    return lines
+
+
+def render_report(summary: dict[str, Any]) -> str:
+    """The Markdown report of a sweep.
+
+    :param summary: the sweep's summary (``summary.json``)
+    """
+    methods = summary["methods"]
+    run = summary["run"]
+    any_entry = next(iter(methods.values()))
+    solve_header = " final solve ratio, mean ± std over runs (the paper's statistic) |" \
+        if summary["aggregation"] == "solve_ratio" else ""
+    lines = [
+        f"# sb3-metashape: {run['domain']}, {run['case']} (scale {run['scale']})",
+        "",
+        f"Seeds {run['seeds']}; {any_entry['n_tasks']} meta-test tasks in all "
+        f"({any_entry['n_tasks'] // len(run['seeds'])} per seed, split drawn at the start of each seed and shared by "
+        f"all methods); package {run['package_version']}. "
+        "Curves are on the original (unshaped) return at fixed gradient-step checkpoints "
+        f"{summary['gradient_steps'][0]}..{summary['gradient_steps'][-1]}.",
+        "",
+        "## Counts (the protocol's fairness check passed)",
+        "",
+        *_counts_text(methods),
+        f"- Wall time, summed over jobs: meta-training {summary['wall_time_s']['meta_train']:.0f} s, meta-testing "
+        f"{summary['wall_time_s']['meta_test']:.0f} s.",
+        "",
+        "## Results",
+        "",
+        "AUC is the area under the learning curve divided by its x-range (the average return over meta-testing). "
+        "Median [IQR] pool all tasks of all seeds (the paper's statistic on CartPoles and mazes); IQM with 95% "
+        "stratified-bootstrap CI and P(OURS > method) with its 95% CI are rliable's, on the AUC.",
+        "",
+        f"| method |{solve_header} final return, median [IQR] | AUC, median [IQR] | IQM AUC [95% CI] "
+        "| P(OURS > method) [95% CI] | OURS beats it |",
+        "|---|---|---|---|---|---|" + ("---|" if solve_header else ""),
+    ]
+    for name, entry in methods.items():
+        beats = ours_beats(entry["probability_of_improvement"])
+        verdict = "-" if beats is None else ("yes" if beats else "**no**")
+        solve = ""
+        if solve_header:
+            solve = f" {entry['solve_ratio']['mean'][-1]:.3f} ± {entry['solve_ratio']['std'][-1]:.3f} |"
+        lines.append(f"| {_label(name)} |{solve} {_quartile_text(entry['final_return'])} "
+                     f"| {_quartile_text(entry['auc'])} | {describe_interval(entry['iqm_auc'])} "
+                     f"| {describe_interval(entry['probability_of_improvement'])} | {verdict} |")
+    lines += ["", "## Where OURS does not beat a baseline", ""]
+    if REFERENCE not in methods:
+        lines.append("OURS was not part of this sweep.")
+    else:
+        verdicts = _verdicts(methods)
+        lines += verdicts or ["OURS beats every other method here: the 95% CI of P(OURS > method) lies above 0.5 "
+                              "for all of them."]
+    if "figure2" in summary:
+        correlation = summary["figure2"]
+        lines += ["", "## Figure 2: what is learned", "",
+                  f"Spearman correlation of the meta-learned V_theta (OURS) with the true V* over the cells of each "
+                  f"test maze: median {correlation['median']:.3f}, mean {correlation['mean']:.3f} over "
+                  f"{correlation['n_maps']} test mazes of all seeds."]
+    lines += ["", "## Figures", "", *[f"- `{path}`" for path in summary["figures"]]]
+    if run["scale"] == "smoke":
+        lines += ["", "*Smoke scale checks the pipeline; its numbers say nothing about the methods.*"]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,416 @@
+"""The jobs of a sweep and the backends that run them: in this process, a local process pool, or a Ray cluster.
+
+A job is an independent unit: meta-train one method on one seed, or meta-test one method on one task of a seed.
+Each job writes its result file atomically when it finishes (:mod:`~sb3_metashape.experiments.results`), and a
+job whose valid result file exists is not run again, so an interrupted sweep loses at most the jobs in flight.
+Meta-train jobs are scheduled first; a meta-test job starts as soon as the meta-training it reads has finished.
+
+Layout under the output folder::
+
+    seed<k>/meta/<method>/        model.zip, prior.pt, result.json   (a meta-train job)
+    seed<k>/test/<case>/<method>/task<i>.json                         (a meta-test job)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import socket
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch as th
+from stable_baselines3.common.utils import set_random_seed
+from tqdm import tqdm
+
+from sb3_metashape.experiments.config import merge
+from sb3_metashape.experiments.domains import get_domain
+from sb3_metashape.experiments.evaluation import meta_test
+from sb3_metashape.experiments.methods import Context, get_method
+from sb3_metashape.experiments.results import RESULT_FORMAT, file_digest, read_result, write_result
+from sb3_metashape.tasks import TaskSet
+from sb3_metashape.version import __version__
+
+__all__ = ["META_TRAIN", "META_TEST", "Job", "JobError", "Split", "Backend", "InProcessBackend", "LocalPoolBackend",
+           "RayBackend", "make_backend", "plan", "run_jobs", "execute_job", "init_worker", "checkpoints"]
+
+META_TRAIN = "meta_train"
+META_TEST = "meta_test"
+RESULT_FILE = "result.json"  # of a meta-train job, next to its artifacts
+
+
+class JobError(RuntimeError):
+    """A job of the sweep raised; the jobs finished before it keep their results."""
+
+
+def checkpoints(config: dict[str, Any]) -> list[int]:
+    """The gradient-step counts at which meta-testing evaluates (``0, eval_interval, ..., total_gradient_steps``)."""
+    test = config["test"]
+    return list(range(0, test["total_gradient_steps"] + 1, test["eval_interval"]))
+
+
+@dataclass(frozen=True)
+class Split:
+    """The meta-train / meta-test split of one seed (task indices), drawn once and shared by all methods."""
+
+    seed: int
+    train: tuple[int, ...]
+    test: tuple[int, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class Job:
+    """One unit of a sweep.
+
+    :param kind: :data:`META_TRAIN` or :data:`META_TEST`
+    :param domain: domain name
+    :param method: the method (a meta-train job: the method whose meta-training it is)
+    :param seed: the run's seed
+    :param config: the resolved config of the sweep
+    :param case: meta-test case (``"shaping"`` or ``"adaptation"``)
+    :param task_index: meta-test task
+    :param train_indices: meta-training tasks
+    :param dependency: the meta-train job whose artifacts a meta-test job reads
+    """
+
+    kind: str
+    domain: str
+    method: str
+    seed: int
+    config: dict[str, Any]
+    case: str | None = None
+    task_index: int | None = None
+    train_indices: tuple[int, ...] = ()
+    dependency: Job | None = None
+
+    @property
+    def id(self) -> str:
+        """The job's path under the output folder, e.g. ``seed0/meta/ours`` or ``seed0/test/shaping/ours/task7``."""
+        if self.kind == META_TRAIN:
+            return f"seed{self.seed}/meta/{self.method}"
+        return f"seed{self.seed}/test/{self.case}/{self.method}/task{self.task_index}"
+
+    @property
+    def key(self) -> str:
+        """A hash of everything the result depends on (a stale result of other inputs is refused on load)."""
+        config = self.config
+        inputs: dict[str, Any] = {"kind": self.kind, "domain": self.domain, "method": self.method, "seed": self.seed,
+                                  "distribution": config.get("distribution")}
+        if self.kind == META_TRAIN:
+            inputs.update(meta=config["meta"], rainbow=config.get("rainbow"), train=list(self.train_indices))
+        else:
+            inputs.update(case=self.case, task=self.task_index, test=config["test"],
+                          random_noise_scale=config.get("random_noise_scale"),
+                          meta_train=self.dependency.key if self.dependency else None)
+        return hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:20]
+
+    def folder(self, out: Path) -> Path:
+        """The folder of a meta-train job's artifacts."""
+        return out / self.id
+
+    def result_path(self, out: Path) -> Path:
+        """The job's result file."""
+        return out / self.id / RESULT_FILE if self.kind == META_TRAIN else out / f"{self.id}.json"
+
+    def load(self, out: Path) -> dict[str, Any]:
+        """The job's validated result (:func:`~sb3_metashape.experiments.results.read_result`)."""
+        n = len(checkpoints(self.config)) if self.kind == META_TEST else None
+        return read_result(self.result_path(out), self.id, self.key, n)
+
+    def context(self, verbose: int = 0) -> Context:
+        """The :class:`~sb3_metashape.experiments.methods.Context` the method runs with (SB3's logs at verbose 2)."""
+        domain = get_domain(self.domain)
+        config = self.config
+        if verbose >= 2:
+            loud = {"verbose": 1}
+            config = merge(config, {"meta": loud, "test": {"agent": loud, "ddpg_agent": loud}})
+        return Context(domain, config, self.seed, domain.make_distribution(config.get("distribution")))
+
+
+def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int],
+         methods: list[str]) -> tuple[list[Job], list[Split]]:
+    """The jobs of a sweep, in the order they should start, and the split of each seed.
+
+    :param domain: domain name
+    :param case: ``"shaping"`` or ``"adaptation"``
+    :param config: resolved config
+    :param seeds: the runs' seeds (each draws its own split at the start)
+    :param methods: the methods to meta-test (all must apply to the domain and case)
+    :raises ValueError: a method that does not take part in ``case`` on ``domain``
+    """
+    spec = get_domain(domain)
+    if case not in spec.cases:
+        raise ValueError(f"{domain} has no {case!r} case; its cases are {list(spec.cases)}")
+    for name in methods:
+        if not get_method(name).applies_to(domain, case):
+            raise ValueError(f"method {name!r} does not take part in {domain}/{case}")
+    distribution = spec.make_distribution(config.get("distribution"))
+    split_config = config["split"]
+    trainers: list[Job] = []
+    testers: list[Job] = []
+    splits = []
+    for seed in seeds:
+        train, test = distribution.split(split_config["n_train"], split_config["n_test"], seed=seed)
+        split = Split(seed, tuple(t.index for t in train), tuple(t.index for t in test))
+        splits.append(split)
+        meta_jobs: dict[str, Job] = {}
+        for name in methods:
+            artifact = get_method(name).artifact_key
+            if artifact is not None and artifact not in meta_jobs:
+                meta_jobs[artifact] = Job(META_TRAIN, domain, artifact, seed, config, train_indices=split.train)
+        trainers += meta_jobs.values()
+        for name in methods:
+            artifact = get_method(name).artifact_key
+            testers += [Job(META_TEST, domain, name, seed, config, case=case, task_index=index,
+                            dependency=meta_jobs.get(artifact) if artifact else None) for index in split.test]
+    return trainers + testers, splits
+
+
+# --- executing one job (in whichever process the backend chose) ---------------------------------------------
+def init_worker(torch_threads: int) -> None:
+    """Per-worker setup: torch on ``torch_threads`` threads (workers share the machine's cores)."""
+    os.environ["OMP_NUM_THREADS"] = str(torch_threads)
+    th.set_num_threads(torch_threads)
+
+
+def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int = 0) -> dict[str, Any]:
+    """Run ``job`` and write its result file atomically (artifacts first, the result last).
+
+    :param job: the job
+    :param out: the sweep's output folder
+    :param torch_threads: torch threads of this job
+    :param verbose: at 2, the agents print SB3's logs
+    :return: the result record
+    """
+    init_worker(torch_threads)
+    out = Path(out)
+    start = time.perf_counter()
+    set_random_seed(job.seed)
+    ctx = job.context(verbose)
+    method = get_method(job.method)
+    extra: dict[str, Any] = {}
+    if job.kind == META_TRAIN:
+        assert method.meta_train is not None, f"{method.name} does not meta-train"
+        folder = job.folder(out)
+        folder.mkdir(parents=True, exist_ok=True)
+        distribution = ctx.distribution
+        train = TaskSet(distribution, [distribution.task(k) for k in job.train_indices],
+                        name=f"{distribution.name}-train{job.seed}")
+        trained = method.meta_train(ctx, train, folder)
+        env_steps, updates = trained.env_steps, trained.updates
+        extra["train_indices"] = list(job.train_indices)
+        extra["artifacts"] = {p.name: file_digest(p) for p in sorted(folder.iterdir())
+                              if p.is_file() and p.name != RESULT_FILE and not p.name.startswith(".")}
+    else:
+        assert job.case is not None and job.task_index is not None
+        folder = job.dependency.folder(out) if job.dependency is not None else None
+        curve = meta_test(method, ctx, job.case, job.task_index, folder)
+        env_steps, updates = curve["env_steps"], curve["updates"]
+        extra.update(case=job.case, task_index=job.task_index,
+                     curve={name: curve[name] for name in ("gradient_steps", "returns", "env_steps_at")})
+    result = {
+        "format": RESULT_FORMAT, "job": job.id, "kind": job.kind, "key": job.key, "domain": job.domain,
+        "method": job.method, "seed": job.seed, "config": job.config, "package_version": __version__,
+        "wall_time_s": round(time.perf_counter() - start, 3), "env_steps": int(env_steps), "updates": int(updates),
+        "host": socket.gethostname(), "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **extra,
+    }
+    write_result(job.result_path(out), result)
+    return result
+
+
+# --- backends --------------------------------------------------------------------------------------------------
+class Backend:
+    """Where jobs run: :meth:`submit` returns a future of the job's result; at most :attr:`slots` run at once.
+
+    :param torch_threads: torch threads of each job
+    :param verbose: verbosity passed to the jobs
+    """
+
+    slots: int = 1
+
+    def __init__(self, torch_threads: int = 1, verbose: int = 0) -> None:
+        self.torch_threads = torch_threads
+        self.verbose = verbose
+
+    def submit(self, job: Job, out: Path) -> Future:
+        raise NotImplementedError
+
+    def shutdown(self, cancel: bool = False) -> None:
+        """Release the workers (``cancel``: stop the jobs in flight)."""
+
+    def __enter__(self) -> Backend:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown(cancel=exc[0] is not None)
+
+
+class InProcessBackend(Backend):
+    """One job at a time in this process (``--workers 1``: no start-up cost, easiest to debug)."""
+
+    def submit(self, job: Job, out: Path) -> Future:
+        future: Future = Future()
+        try:
+            future.set_result(execute_job(job, out, self.torch_threads, self.verbose))
+        except Exception as exc:  # the scheduler reports it; KeyboardInterrupt and the like stop the sweep
+            future.set_exception(exc)
+        return future
+
+
+class LocalPoolBackend(Backend):
+    """A pool of ``workers`` processes (spawned, torch at ``torch_threads`` threads each via the initializer).
+
+    :param workers: number of processes
+    """
+
+    def __init__(self, workers: int, torch_threads: int = 1, verbose: int = 0) -> None:
+        super().__init__(torch_threads, verbose)
+        self.slots = workers
+        os.environ.setdefault("OMP_NUM_THREADS", str(torch_threads))  # inherited by the spawned workers
+        self.pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                        initializer=init_worker, initargs=(torch_threads,))
+
+    def submit(self, job: Job, out: Path) -> Future:
+        return self.pool.submit(execute_job, job, out, self.torch_threads, self.verbose)
+
+    def shutdown(self, cancel: bool = False) -> None:
+        if cancel:
+            for process in list(getattr(self.pool, "_processes", {}).values()):
+                process.terminate()  # jobs in flight die without a result file: they run again next time
+        self.pool.shutdown(wait=not cancel, cancel_futures=True)
+
+
+class RayBackend(Backend):
+    """Every job is a Ray task (one CPU each) on the cluster at ``address``.
+
+    The output folder must be on a filesystem every node sees (artifacts and results are files), and the package
+    must be installed on every node. A Ray session that is already initialised (e.g. ``ray.init(num_cpus=2)``) is
+    used as it is.
+
+    :param address: ``"auto"``, ``"HOST:PORT"``, or ``None`` (the current session, else a new local one)
+    :param workers: jobs in flight at once (``None``: the cluster's CPUs)
+    """
+
+    def __init__(self, address: str | None = None, workers: int | None = None, torch_threads: int = 1,
+                 verbose: int = 0) -> None:
+        super().__init__(torch_threads, verbose)
+        try:
+            import ray
+        except ImportError as exc:
+            raise RuntimeError("the Ray backend needs ray: pip install 'sb3-metashape[ray]'") from exc
+        self.ray = ray
+        self.owns_session = not ray.is_initialized()
+        if self.owns_session:
+            ray.init(address=address, runtime_env={"env_vars": {"OMP_NUM_THREADS": str(torch_threads)}},
+                     log_to_driver=verbose > 0)
+        self.slots = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        self.remote = ray.remote(num_cpus=1, max_retries=0)(execute_job)
+        self.in_flight: list[Any] = []
+
+    def submit(self, job: Job, out: Path) -> Future:
+        ref = self.remote.remote(job, str(out), self.torch_threads, self.verbose)
+        self.in_flight = [r for r in self.in_flight if not self.ray.wait([r], timeout=0)[0]] + [ref]
+        return ref.future()
+
+    def shutdown(self, cancel: bool = False) -> None:
+        if cancel:
+            for ref in self.in_flight:
+                self.ray.cancel(ref, force=True)
+        if self.owns_session:
+            self.ray.shutdown()
+
+
+def make_backend(backend: str, workers: int | None, torch_threads: int = 1, verbose: int = 0,
+                 ray_address: str | None = None) -> Backend:
+    """The backend called ``backend`` (``"local"`` or ``"ray"``; a Ray address implies ``"ray"``).
+
+    :param backend: ``"local"`` (one process for ``workers == 1``, else a process pool) or ``"ray"``
+    :param workers: parallel jobs (``None``: the machine's CPUs, or the Ray cluster's)
+    :param torch_threads: torch threads per job
+    :param verbose: verbosity of the jobs
+    :param ray_address: Ray cluster address (``auto`` or ``HOST:PORT``)
+    """
+    if backend == "ray" or ray_address is not None:
+        return RayBackend(ray_address, workers, torch_threads, verbose)
+    if backend != "local":
+        raise ValueError(f"unknown backend {backend!r}; choose 'local' or 'ray'")
+    workers = workers or len(os.sched_getaffinity(0))
+    if workers == 1:
+        return InProcessBackend(torch_threads, verbose)
+    return LocalPoolBackend(workers, torch_threads, verbose)
+
+
+# --- the scheduler -------------------------------------------------------------------------------------------
+def run_jobs(jobs: list[Job], out: Path, backend: Backend, progress: bool = True, verbose: int = 0,
+             description: str = "jobs") -> dict[str, dict[str, Any]]:
+    """Run the jobs that have no valid result yet, in order, each as soon as its dependency has finished.
+
+    On a failing job no new job starts; the jobs in flight finish (and keep their results), then :class:`JobError`
+    is raised. An interrupt (Ctrl-C) stops the jobs in flight.
+
+    :param jobs: the jobs, in priority order (:func:`plan`)
+    :param out: the output folder
+    :param backend: where the jobs run
+    :param progress: show a tqdm progress bar over the jobs
+    :param verbose: at 1 and above, a line per finished job
+    :param description: the progress bar's label
+    :return: the result of every job, by job id
+    :raises ResultFileError: an existing result file is corrupt or stale
+    :raises JobError: a job raised
+    """
+    results = {job.id: job.load(out) for job in jobs if job.result_path(out).exists()}
+    pending = [job for job in jobs if job.id not in results]
+    running: dict[Future, Job] = {}
+    failed: tuple[Job, BaseException] | None = None
+    bar = tqdm(total=len(jobs), initial=len(results), desc=description, unit="job", disable=not progress,
+               dynamic_ncols=True)
+    if verbose and results:
+        bar.write(f"{len(results)} of {len(jobs)} jobs already finished, skipping them")
+    try:
+        while pending or running:
+            for job in [j for j in pending if j.dependency is None or j.dependency.id in results]:
+                if failed is not None or len(running) >= backend.slots:
+                    break
+                if verbose >= 2:
+                    bar.write(f"start {job.id}")
+                pending.remove(job)
+                running[backend.submit(job, out)] = job
+            if not running:
+                if failed is None:
+                    raise RuntimeError(f"jobs whose meta-training is not part of the sweep: {pending[0].id}, ...")
+                break  # what is left waits for the failed job
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
+                job = running.pop(future)
+                error = future.exception()
+                if error is not None:
+                    failed = failed or (job, error)
+                    bar.write(f"FAILED {job.id}: {type(error).__name__}: {error}")
+                    continue
+                results[job.id] = future.result()
+                bar.update(1)
+                if verbose:
+                    bar.write(_describe(results[job.id]))
+    except BaseException:
+        backend.shutdown(cancel=True)
+        raise
+    finally:
+        bar.close()
+    if failed is not None:
+        job, error = failed
+        raise JobError(f"job {job.id} failed ({type(error).__name__}: {error}); the {len(results)} finished jobs "
+                       "kept their results: run the same command again to go on") from error
+    return results
+
+
+def _describe(result: dict[str, Any]) -> str:
+    text = (f"done {result['job']}: {result['wall_time_s']:.1f} s, {result['env_steps']} env steps, "
+            f"{result['updates']} updates")
+    if "curve" in result:
+        text += f", final return {result['curve']['returns'][-1]:.2f}"
+    return text

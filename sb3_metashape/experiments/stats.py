@@ -1,0 +1,196 @@
+"""Statistics of a sweep: the paper's aggregates and, beyond the paper, rliable's robust ones.
+
+The paper (section 5.1) pools all meta-test tasks of all seeds (e.g. 5 x 40 = 200 tasks on CartPoles) and plots the
+median and interquartile range at each gradient-step checkpoint; on CoinRun it takes the mean and standard
+deviation over runs of the solve ratio (the fraction of test levels solved). Beyond the paper, each task's learning
+curve is reduced to its area under the curve (AUC, normalised by the x-range: the average return over meta-testing)
+and its final return, and ``rliable`` gives their interquartile mean (IQM) with 95% stratified-bootstrap confidence
+intervals and the probability of improvement of OURS over each baseline, P(OURS > baseline).
+
+For rliable a method's scores are a matrix of shape ``(tasks per seed, seeds)``: the seeds are the strata (each
+seed has its own split, so the bootstrap resamples the tasks of a seed among themselves), and P(X > Y) is the
+Mann-Whitney probability over the tasks of a seed, averaged over seeds.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy import integrate
+from scipy.stats import spearmanr
+
+from sb3_metashape.tasks import GridMazes, Task
+
+__all__ = ["Curves", "collect_curves", "auc", "summarize", "describe_interval", "ours_beats", "value_correlations",
+           "REFERENCE"]
+
+#: the method whose improvement over the others is measured
+REFERENCE = "ours"
+
+
+@dataclass(frozen=True)
+class Curves:
+    """One method's meta-test learning curves, on the original return.
+
+    :param gradient_steps: the checkpoints (x-axis)
+    :param returns: shape ``(seeds, tasks per seed, checkpoints)``
+    :param seeds: the seeds (first axis)
+    :param task_indices: shape ``(seeds, tasks per seed)``, the task of each curve
+    """
+
+    gradient_steps: np.ndarray
+    returns: np.ndarray
+    seeds: tuple[int, ...]
+    task_indices: np.ndarray
+
+    @property
+    def pooled(self) -> np.ndarray:
+        """All tasks of all seeds, shape ``(seeds * tasks, checkpoints)``."""
+        return self.returns.reshape(-1, self.returns.shape[-1])
+
+
+def collect_curves(results: list[dict[str, Any]], splits: dict[int, tuple[int, ...]]) -> Curves:
+    """Arrange one method's meta-test results by seed and task (the split's order).
+
+    :param results: the method's meta-test result records
+    :param splits: the meta-test task indices of each seed
+    :raises ValueError: a task of a split without a result, or curves on other checkpoints
+    """
+    by_task = {(r["seed"], r["task_index"]): r for r in results}
+    seeds = tuple(sorted(splits))
+    missing = [(s, t) for s in seeds for t in splits[s] if (s, t) not in by_task]
+    if missing:
+        raise ValueError(f"no result for (seed, task) {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+    steps = by_task[(seeds[0], splits[seeds[0]][0])]["curve"]["gradient_steps"]
+    returns = np.empty((len(seeds), len(splits[seeds[0]]), len(steps)))
+    for i, seed in enumerate(seeds):
+        for j, task in enumerate(splits[seed]):
+            curve = by_task[(seed, task)]["curve"]
+            if curve["gradient_steps"] != steps:
+                raise ValueError(f"{by_task[(seed, task)]['job']}: checkpoints {curve['gradient_steps']} != {steps}")
+            returns[i, j] = curve["returns"]
+    return Curves(np.asarray(steps), returns, seeds, np.asarray([splits[s] for s in seeds]))
+
+
+def auc(curves: Curves) -> np.ndarray:
+    """Area under each learning curve (trapezoids over gradient steps) divided by the x-range: ``(seeds, tasks)``."""
+    x = curves.gradient_steps
+    if len(x) < 2:
+        return curves.returns[..., 0]
+    return integrate.trapezoid(curves.returns, x, axis=-1) / float(x[-1] - x[0])
+
+
+def _quartiles(values: np.ndarray, axis: int | None = None) -> dict[str, Any]:
+    q25, median, q75 = np.percentile(values, [25, 50, 75], axis=axis)
+    return {"median": _list(median), "q25": _list(q25), "q75": _list(q75)}
+
+
+def _list(value: np.ndarray | float) -> Any:
+    return np.asarray(value, dtype=float).round(6).tolist()
+
+
+def _interval(point: Any, interval: np.ndarray) -> dict[str, float]:
+    return {"point": round(float(np.asarray(point).reshape(-1)[0]), 6),
+            "ci_low": round(float(interval[0].reshape(-1)[0]), 6),
+            "ci_high": round(float(interval[1].reshape(-1)[0]), 6)}
+
+
+def _rliable_scores(scores: np.ndarray) -> np.ndarray:
+    """``(seeds, tasks)`` -> rliable's ``(runs, tasks)`` with the seeds as strata: ``(tasks per seed, seeds)``."""
+    return np.ascontiguousarray(scores.T)
+
+
+def _bootstrap(estimates: dict[str, Any], func: Any, reps: int) -> dict[str, dict[str, float]]:
+    from rliable import library as rly
+
+    intervals = {}
+    for name, scores in estimates.items():  # a fresh generator each: a method's CI does not depend on the others
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # arch: RandomState is deprecated in favour of Generator
+            point, interval = rly.get_interval_estimates({name: scores}, func, reps=reps,
+                                                         random_state=np.random.RandomState(0))
+        intervals[name] = _interval(point[name], interval[name])
+    return intervals
+
+
+def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], config: dict[str, Any]) -> dict[str, Any]:
+    """Per method: the paper's aggregate curves, AUC and final-return statistics, IQM with CIs, P(OURS > method).
+
+    :param curves: each method's curves (all on the same seeds, tasks and checkpoints)
+    :param counts: each method's checked counts (``meta_train`` and ``meta_test`` env steps and updates)
+    :param config: the sweep's config (``stats.bootstrap_reps``; ``stats.solved_return`` adds CoinRun's solve ratios)
+    :return: ``{"gradient_steps": [...], "reference": "ours", "methods": {name: {...}}}``
+    """
+    from rliable import metrics
+
+    reps = int(config["stats"]["bootstrap_reps"])
+    solved = config["stats"].get("solved_return")
+    aucs = {name: auc(c) for name, c in curves.items()}
+    finals = {name: c.returns[..., -1] for name, c in curves.items()}
+    iqm = lambda scores: np.array([metrics.aggregate_iqm(scores)])  # noqa: E731
+    iqm_auc = _bootstrap({n: _rliable_scores(a) for n, a in aucs.items()}, iqm, reps)
+    iqm_final = _bootstrap({n: _rliable_scores(f) for n, f in finals.items()}, iqm, reps)
+    improvement: dict[str, dict[str, float]] = {}
+    if REFERENCE in curves:
+        pairs = {n: (_rliable_scores(aucs[REFERENCE]), _rliable_scores(a)) for n, a in aucs.items() if n != REFERENCE}
+        improvement = _bootstrap(pairs, lambda x, y: np.array([metrics.probability_of_improvement(x, y)]), reps)
+    methods = {}
+    for name, c in curves.items():
+        entry: dict[str, Any] = {
+            "curve": _quartiles(c.pooled, axis=0),
+            "mean_curve": {"mean": _list(c.pooled.mean(axis=0)), "std": _list(c.pooled.std(axis=0))},
+            "auc": {**_quartiles(aucs[name]), "mean": _list(aucs[name].mean())},
+            "final_return": {**_quartiles(finals[name]), "mean": _list(finals[name].mean())},
+            "iqm_auc": iqm_auc[name],
+            "iqm_final_return": iqm_final[name],
+            "probability_of_improvement": improvement.get(name),
+            "counts": counts[name],
+            "n_seeds": len(c.seeds),
+            "n_tasks": int(c.pooled.shape[0]),
+        }
+        if solved is not None:
+            ratios = (c.returns >= solved).mean(axis=1)  # per seed: the fraction of test levels solved
+            entry["solve_ratio"] = {"mean": _list(ratios.mean(axis=0)), "std": _list(ratios.std(axis=0))}
+        methods[name] = entry
+    first = next(iter(curves.values()))
+    return {"gradient_steps": first.gradient_steps.tolist(), "reference": REFERENCE,
+            "aggregation": "solve_ratio" if solved is not None else "median_iqr", "methods": methods}
+
+
+def ours_beats(improvement: dict[str, float] | None) -> bool | None:
+    """Whether OURS beats a method: the 95% CI of P(OURS > method) lies above 0.5 (``None``: not measured)."""
+    return None if improvement is None else improvement["ci_low"] > 0.5
+
+
+def describe_interval(estimate: dict[str, float] | None, digits: int = 2) -> str:
+    """``"0.62 [0.51, 0.73]"`` for a point estimate and its CI (``"-"`` for none)."""
+    if estimate is None:
+        return "-"
+    return f"{estimate['point']:.{digits}f} [{estimate['ci_low']:.{digits}f}, {estimate['ci_high']:.{digits}f}]"
+
+
+def value_correlations(prior: Any, tasks: list[Task]) -> list[float]:
+    """Spearman correlation of a prior with the true V* over the cells of each maze that can reach the goal.
+
+    The goal (terminal, ``V* = 0``), walls and cells cut off from the goal are left out; a maze with fewer than three
+    such cells, or whose prior is constant on them, gives no value.
+
+    :param prior: a potential ``prior(observations) -> values`` (a :class:`~sb3_metashape.Prior`)
+    :param tasks: GridMazes tasks
+    :return: one correlation per maze that has one
+    """
+    correlations = []
+    for task in tasks:
+        cells, observations = GridMazes.free_cell_observations(task)
+        true = GridMazes.optimal_values(task)[cells[:, 0], cells[:, 1]]
+        keep = true > 0
+        if keep.sum() < 3:
+            continue
+        predicted = np.asarray(prior(observations[keep]))
+        if np.ptp(predicted) == 0 or np.ptp(true[keep]) == 0:
+            continue
+        correlations.append(float(spearmanr(predicted, true[keep]).statistic))
+    return correlations

@@ -1,0 +1,162 @@
+"""One reproduction sweep (a domain, a case, a scale, seeds and methods): plan, run, check, summarise, draw, report.
+
+:func:`reproduce` is what ``sb3-metashape reproduce`` runs. Its outputs under ``out``: the per-job result files
+(:mod:`~sb3_metashape.experiments.runner`), ``run.json`` (what the folder holds: domain, case, scale, seeds, splits),
+``summary.json``, ``REPORT.md`` and ``figures/*.png``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+
+from sb3_metashape.experiments import figures, stats
+from sb3_metashape.experiments.config import load_config
+from sb3_metashape.experiments.domains import get_domain
+from sb3_metashape.experiments.methods import METHODS, PRIOR_FILE
+from sb3_metashape.experiments.report import render_report
+from sb3_metashape.experiments.results import check_counts
+from sb3_metashape.experiments.runner import META_TRAIN, Job, Split, make_backend, plan, run_jobs
+from sb3_metashape.files import atomic_write_text
+from sb3_metashape.prior import Prior
+from sb3_metashape.version import __version__
+
+__all__ = ["SweepFolderError", "default_methods", "reproduce", "summarize_sweep"]
+
+
+class SweepFolderError(ValueError):
+    """The output folder holds a sweep of another domain or case."""
+
+
+def default_methods(domain: str, case: str) -> list[str]:
+    """Every registered method that takes part in ``case`` on ``domain``, in registry order."""
+    return [name for name, method in METHODS.items() if method.applies_to(domain, case)]
+
+
+def _claim(out: Path, record: dict[str, Any]) -> None:
+    """Write ``run.json``, refusing a folder that holds another domain or case (its summary would be replaced)."""
+    path = out / "run.json"
+    if path.exists():
+        try:
+            previous = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise SweepFolderError(f"{path}: unreadable ({exc}); delete it if the folder is yours") from exc
+        theirs = (previous.get("domain"), previous.get("case"))
+        if theirs != (record["domain"], record["case"]):
+            raise SweepFolderError(f"{out} holds the sweep {theirs[0]}/{theirs[1]}; use another --out for "
+                                   f"{record['domain']}/{record['case']}")
+    atomic_write_text(path, json.dumps(record, indent=1) + "\n")
+
+
+def summarize_sweep(jobs: list[Job], results: dict[str, dict[str, Any]], splits: list[Split],
+                    config: dict[str, Any]) -> dict[str, Any]:
+    """Check the counts and compute the statistics of every meta-tested method.
+
+    :param jobs: the sweep's jobs
+    :param results: their results, by job id
+    :param splits: the split of each seed
+    :param config: the sweep's config
+    :raises CountsMismatchError: methods that used different env interactions or updates
+    """
+    meta = [results[job.id] for job in jobs if job.kind == META_TRAIN]
+    tests = [results[job.id] for job in jobs if job.kind != META_TRAIN]
+    check_counts(meta, "meta-training", ("seed",))
+    check_counts(tests, "meta-testing", ("seed", "task_index"))
+    by_method: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for result in tests:
+        by_method[result["method"]].append(result)
+    meta_by_method: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for result in meta:
+        meta_by_method[result["method"]].append(result)
+    test_tasks = {split.seed: split.test for split in splits}
+    curves, counts = {}, {}
+    for name, method_results in by_method.items():
+        curves[name] = stats.collect_curves(method_results, test_tasks)
+        trained = sorted(meta_by_method.get(METHODS[name].artifact_key or "", []), key=lambda r: r["seed"])
+        counts[name] = {
+            "meta_train": {"env_steps": [r["env_steps"] for r in trained],
+                           "updates": [r["updates"] for r in trained]} if trained else None,
+            "meta_test": {key: [sum(r[key] for r in method_results if r["seed"] == s) for s in sorted(test_tasks)]
+                          for key in ("env_steps", "updates")},
+        }
+    summary = stats.summarize(curves, counts, config)
+    summary["wall_time_s"] = {kind: round(sum(r["wall_time_s"] for r in group), 1)
+                              for kind, group in (("meta_train", meta), ("meta_test", tests))}
+    return summary
+
+
+def _figure2(out: Path, jobs: list[Job], config: dict[str, Any],
+             splits: list[Split]) -> tuple[dict[str, Any], Path] | None:
+    """Figure 2 from OURS' priors: V_theta beside V* on the first test maze of the first seed, and the Spearman
+    correlation over the test mazes of every seed (each with its own seed's prior); ``None`` without OURS' priors."""
+    priors = {job.seed: job.folder(out) / PRIOR_FILE for job in jobs
+              if job.kind == META_TRAIN and job.method == stats.REFERENCE}
+    if not priors:
+        return None
+    distribution = get_domain(jobs[0].domain).make_distribution(config.get("distribution"))
+    correlations = []
+    for split in splits:
+        prior = Prior.load(priors[split.seed])
+        correlations += stats.value_correlations(prior, [distribution.task(k) for k in split.test])
+    if not correlations:
+        return None
+    record = {"median": round(float(np.median(correlations)), 6), "mean": round(float(np.mean(correlations)), 6),
+              "n_maps": len(correlations), "prior_seed": splits[0].seed}
+    path = figures.value_map(Prior.load(priors[splits[0].seed]), distribution.task(splits[0].test[0]), record,
+                             out / "figures" / "figure2_mazes_value_map.png")
+    return record, path
+
+
+def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: list[int] | None = None,
+              methods: list[str] | None = None, out: str | Path = "results", workers: int | None = None,
+              backend: str = "local", ray_address: str | None = None, torch_threads: int = 1, verbose: int = 0,
+              progress: bool = True, config_file: str | Path | None = None) -> dict[str, Any]:
+    """Run (or resume) a sweep and write its summary, report and figures.
+
+    :param domain: ``cartpoles``, ``cartpoles-continuous``, ``mazes`` or ``coinrun``
+    :param case: ``shaping`` or ``adaptation``
+    :param scale: ``smoke``, ``small`` or ``paper`` (a block of the domain's config file)
+    :param seeds: the runs (default 0-4, as the paper)
+    :param methods: the methods (default: all that take part in the domain and case)
+    :param out: output folder (one per domain and case); finished jobs found there are not run again
+    :param workers: parallel jobs (default: the machine's CPUs; 1 runs the jobs in this process)
+    :param backend: ``local`` or ``ray``
+    :param ray_address: Ray cluster address (``auto`` or ``HOST:PORT``; implies ``backend="ray"``)
+    :param torch_threads: torch threads per job
+    :param verbose: 1: a line per finished job; 2: also SB3's logs inside each job
+    :param progress: show the progress bar over jobs
+    :param config_file: a config file instead of the packaged one of ``domain``
+    :return: the summary (as written to ``summary.json``)
+    """
+    th.set_num_threads(torch_threads)
+    config = load_config(domain, scale, config_file)
+    if get_domain(domain).shaping_agent.__name__ == "DDPG" and "ddpg_agent" not in config["test"]:
+        raise ValueError(f"{domain} meta-tests with DDPG: its config needs test.ddpg_agent")
+    seeds = list(range(5)) if seeds is None else list(seeds)
+    methods = default_methods(domain, case) if methods is None else list(methods)
+    jobs, splits = plan(domain, case, config, seeds, methods)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _claim(out, {"domain": domain, "case": case, "scale": scale, "seeds": seeds, "methods": methods,
+                 "package_version": __version__, "config": config,
+                 "splits": {s.seed: {"train": list(s.train), "test": list(s.test)} for s in splits}})
+    with make_backend(backend, workers, torch_threads, verbose, ray_address) as runner:
+        results = run_jobs(jobs, out, runner, progress, verbose, f"{domain}/{case}")
+    summary = summarize_sweep(jobs, results, splits, config)
+    summary["run"] = {"domain": domain, "case": case, "scale": scale, "seeds": seeds, "methods": methods,
+                      "package_version": __version__}
+    paths = figures.domain_figures(summary, domain, case, out / "figures")
+    if get_domain(domain).has_optimal_values:
+        figure2 = _figure2(out, jobs, config, splits)
+        if figure2 is not None:
+            summary["figure2"], path = figure2
+            paths.append(path)
+    summary["figures"] = [str(path.relative_to(out)) for path in paths]
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+    atomic_write_text(out / "REPORT.md", render_report(summary))
+    return summary

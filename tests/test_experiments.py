@@ -1,0 +1,257 @@
+"""The reproduction pipeline (section 5) end to end at smoke scale: jobs, the counts check, resuming after an
+interruption, the statistics, figures and report, the command line, and the Ray backend."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sb3_metashape.experiments import runner, sweep
+from sb3_metashape.experiments.cli import main, parse_seeds
+from sb3_metashape.experiments.config import SCALES, ConfigError, config_path, load_config
+from sb3_metashape.experiments.report import render_report
+from sb3_metashape.experiments.results import CountsMismatchError, ResultFileError
+from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, JobError, plan
+from sb3_metashape.experiments.stats import Curves, auc, ours_beats, summarize
+
+DOMAINS = ("cartpoles", "cartpoles-continuous", "mazes", "coinrun")
+
+
+def reproduce(out: Path, domain: str = "cartpoles", case: str = "shaping", **kwargs):
+    kwargs.setdefault("seeds", [0])
+    kwargs.setdefault("workers", 1)
+    return sweep.reproduce(domain, case, "smoke", out=out, progress=False, **kwargs)
+
+
+def result_files(out: Path) -> list[Path]:
+    return sorted(p for p in out.glob("seed*/**/*.json"))
+
+
+@pytest.fixture(scope="module")
+def cartpoles(tmp_path_factory):
+    """One uninterrupted CartPoles smoke sweep (shaping, seed 0, all methods): its folder and summary."""
+    out = tmp_path_factory.mktemp("cartpoles")
+    return out, reproduce(out)
+
+
+# --- configs and the plan --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("domain", DOMAINS)
+def test_every_domain_has_every_scale(domain):
+    for scale in SCALES:
+        config = load_config(domain, scale)
+        assert config["split"]["n_test"] >= 1 and config["test"]["total_gradient_steps"] % config["test"][
+            "eval_interval"] == 0
+
+
+def test_paper_scale_has_the_papers_numbers():
+    def iterations(meta):
+        return meta["total_timesteps"] // (meta["meta_batch_size"] * meta["steps_per_task"])
+
+    expected = {"cartpoles": (500, 40, 200), "mazes": (1000, 40, 1000), "coinrun": (2000, 1000, 1500)}
+    for domain, (n_train, n_test, n_iterations) in expected.items():
+        config = load_config(domain, "paper")
+        assert (config["split"]["n_train"], config["split"]["n_test"]) == (n_train, n_test)
+        assert iterations(config["meta"]) == n_iterations and config["meta"]["meta_batch_size"] == 10
+
+
+def test_bad_config_is_refused(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("smoke:\n  split: {n_train: 2, n_test: 1}\n  typo: 1\n")
+    with pytest.raises(ConfigError, match="unknown sections"):
+        load_config("cartpoles", "smoke", path)
+    with pytest.raises(ConfigError, match="unknown scale"):
+        load_config("cartpoles", "huge")
+
+
+def test_plan_shares_the_split_and_schedules_meta_training_first():
+    config = load_config("cartpoles", "smoke")
+    jobs, splits = plan("cartpoles", "adaptation", config, [0, 1], ["ours", "vanilla_maml", "naive_averaging"])
+    kinds = [job.kind for job in jobs]
+    assert kinds == sorted(kinds, key=lambda k: k != META_TRAIN)  # every meta-train job before any meta-test job
+    assert sorted(j.method for j in jobs if j.kind == META_TRAIN and j.seed == 0) == ["naive_averaging", "ours"]
+    for job in jobs:
+        split = splits[job.seed]
+        if job.kind == META_TEST:
+            assert job.task_index in split.test
+            assert job.dependency.method == ("ours" if job.method == "vanilla_maml" else job.method)
+        else:
+            assert job.train_indices == split.train
+    assert not set(splits[0].train) & set(splits[0].test) and splits[0] != splits[1]
+    with pytest.raises(ValueError, match="does not take part"):
+        plan("cartpoles", "shaping", config, [0], ["vanilla_maml"])
+
+
+def test_command_line_arguments(tmp_path, capsys):
+    assert parse_seeds("0-4") == [0, 1, 2, 3, 4]
+    assert parse_seeds("0,2,5-6") == [0, 2, 5, 6]
+    with pytest.raises(Exception):
+        parse_seeds("a-b")
+    assert main(["reproduce", "--domain", "cartpoles", "--methods", "ours,manhattan", "--out", str(tmp_path)]) == 1
+    assert "'manhattan' does not take part in cartpoles/shaping" in capsys.readouterr().err
+
+
+# --- statistics --------------------------------------------------------------------------------------------------
+def test_statistics_by_hand():
+    steps = np.array([0, 10, 20])
+    returns = np.array([[[0, 1, 2], [0, 3, 6]], [[1, 1, 1], [0, 0, 9]]], dtype=float)  # 2 seeds x 2 tasks
+    curves = Curves(steps, returns, (0, 1), np.array([[0, 1], [2, 3]]))
+    np.testing.assert_allclose(auc(curves), [[1.0, 3.0], [1.0, 2.25]])  # trapezoids / 20
+    worse = Curves(steps, returns - 5, (0, 1), curves.task_indices)
+    counts = {"meta_train": None, "meta_test": {"env_steps": [1, 1], "updates": [1, 1]}}
+    config = {"stats": {"bootstrap_reps": 100}}
+    summary = summarize({"ours": curves, "worse": worse}, {"ours": counts, "worse": counts}, config)
+    ours = summary["methods"]["ours"]
+    assert ours["curve"]["median"] == [0.0, 1.0, 4.0]
+    assert ours["curve"]["q25"] == [0.0, 0.75, 1.75] and ours["curve"]["q75"] == [0.25, 1.5, 6.75]
+    assert ours["final_return"]["median"] == 4.0 and ours["auc"]["median"] == 1.625
+    improvement = summary["methods"]["worse"]["probability_of_improvement"]
+    assert improvement["point"] == 1.0 and ours_beats(improvement)
+    assert ours["probability_of_improvement"] is None
+
+
+def test_report_states_where_ours_does_not_beat_a_baseline(cartpoles):
+    _, summary = cartpoles
+    doctored = json.loads(json.dumps(summary))
+    doctored["methods"]["no_shaping"]["probability_of_improvement"] = {"point": 0.2, "ci_low": 0.1, "ci_high": 0.3}
+    doctored["methods"]["mddqn"]["probability_of_improvement"] = {"point": 0.9, "ci_low": 0.8, "ci_high": 0.95}
+    text = render_report(doctored)
+    assert "**NO SHAPING beats OURS**: P(OURS > NO SHAPING) = 0.20 [0.10, 0.30]" in text
+    assert "OURS does not beat MDDQN" not in text and "| MDDQN |" in text
+
+
+# --- the pipeline end to end ---------------------------------------------------------------------------------------
+def test_cartpoles_smoke_end_to_end(cartpoles):
+    out, summary = cartpoles
+    assert list(summary["methods"]) == sweep.default_methods("cartpoles", "shaping")
+    assert (out / "REPORT.md").read_text().count("| ") > 5
+    assert (out / "figures/figure3_cartpoles_shaping.png").stat().st_size > 1000
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["methods"] == summary["methods"]
+    checkpoints = summary["gradient_steps"]
+    for name, entry in summary["methods"].items():
+        results = [json.loads(p.read_text()) for p in (out / "seed0/test/shaping" / name).glob("*.json")]
+        returns = np.array([r["curve"]["returns"] for r in results])
+        assert returns.shape == (load_config("cartpoles", "smoke")["split"]["n_test"], len(checkpoints))
+        np.testing.assert_allclose(entry["curve"]["median"], np.median(returns, axis=0), atol=1e-6)
+        np.testing.assert_allclose(entry["final_return"]["median"], np.median(returns[:, -1]), atol=1e-6)
+        assert {r["updates"] for r in results} == {checkpoints[-1]}
+        assert all(r["config"]["split"] and r["package_version"] and r["wall_time_s"] >= 0 for r in results)
+        assert entry["iqm_auc"]["ci_low"] <= entry["iqm_auc"]["point"] <= entry["iqm_auc"]["ci_high"]
+    meta = [json.loads(p.read_text()) for p in out.glob("seed0/meta/*/result.json")]
+    assert len({(r["env_steps"], r["updates"]) for r in meta}) == 1 and len(meta) == 4
+
+
+def test_rerun_skips_every_finished_job(cartpoles, monkeypatch):
+    out, summary = cartpoles
+    monkeypatch.setattr(runner, "execute_job", lambda *args: pytest.fail("a finished job ran again"))
+    assert reproduce(out)["methods"] == summary["methods"]
+
+
+def test_interrupted_sweep_resumes_to_the_same_summary(cartpoles, tmp_path, monkeypatch):
+    calls = []
+    real = runner.execute_job
+
+    def crash_after_five(*args):
+        calls.append(args[0].id)
+        if len(calls) > 5:
+            raise RuntimeError("simulated crash")
+        return real(*args)
+
+    monkeypatch.setattr(runner, "execute_job", crash_after_five)
+    with pytest.raises(JobError, match="simulated crash"):
+        reproduce(tmp_path)
+    assert len(result_files(tmp_path)) == 5
+    monkeypatch.setattr(runner, "execute_job", real)
+    assert reproduce(tmp_path)["methods"] == cartpoles[1]["methods"]
+
+
+def test_sigkilled_command_resumes_to_the_same_summary(cartpoles, tmp_path):
+    """The console command with a process pool, killed (SIGKILL, workers included) midway, then run again."""
+    command = [sys.executable, "-m", "sb3_metashape", "reproduce", "--domain", "cartpoles", "--case", "shaping",
+               "--scale", "smoke", "--seeds", "0", "--workers", "2", "--no-progress", "--out", str(tmp_path)]
+    process = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while len(result_files(tmp_path)) < 3 and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if process.poll() is None:
+        os.killpg(process.pid, signal.SIGKILL)  # the command and its pool's workers
+    process.wait()
+    finished = len(result_files(tmp_path))
+    assert 3 <= finished < 14, process.stderr.read().decode()[-2000:]
+    assert main(["reproduce", "--domain", "cartpoles", "--scale", "smoke", "--seeds", "0", "--workers", "1",
+                 "--no-progress", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "summary.json").read_text())["methods"] == cartpoles[1]["methods"]
+
+
+def test_a_doctored_count_fails_the_check(cartpoles, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(cartpoles[0], out)
+    path = out / "seed0/test/shaping/mddqn" / sorted(p.name for p in (out / "seed0/test/shaping/mddqn").iterdir())[0]
+    result = json.loads(path.read_text())
+    result["env_steps"] += 4
+    path.write_text(json.dumps(result))
+    with pytest.raises(CountsMismatchError, match=f"(?s)meta-testing.*mddqn: {result['env_steps']} env steps"):
+        reproduce(out)
+    result["env_steps"] -= 4
+    path.write_text(json.dumps(result))
+    meta = out / "seed0/meta/naive_averaging/result.json"
+    result = json.loads(meta.read_text())
+    result["updates"] -= 1
+    meta.write_text(json.dumps(result))
+    with pytest.raises(CountsMismatchError, match=f"(?s)meta-training.*naive_averaging: .*, {result['updates']} upd"):
+        reproduce(out)
+
+
+def test_corrupt_or_stale_results_are_refused_by_name(cartpoles, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(cartpoles[0], out)
+    path = out / "seed0/meta/ours/result.json"
+    path.write_text(path.read_text()[:50])
+    with pytest.raises(ResultFileError, match=str(path)):
+        reproduce(out)
+    shutil.copy(cartpoles[0] / "seed0/meta/ours/result.json", path)
+    (out / "seed0/meta/mddqn/prior.pt").write_bytes(b"not a prior")
+    with pytest.raises(ResultFileError, match="prior.pt is missing or changed"):
+        reproduce(out)
+    shutil.copy(cartpoles[0] / "seed0/meta/mddqn/prior.pt", out / "seed0/meta/mddqn/prior.pt")
+    config = tmp_path / "other.yaml"
+    config.write_text(config_path("cartpoles").read_text().replace(
+        "total_gradient_steps: 60", "total_gradient_steps: 40"))
+    with pytest.raises(ResultFileError, match="other inputs"):
+        reproduce(out, config_file=config)
+    with pytest.raises(sweep.SweepFolderError, match="cartpoles/shaping"):
+        reproduce(out, case="adaptation")
+
+
+@pytest.mark.parametrize("domain, case", [("cartpoles", "adaptation"), ("cartpoles-continuous", "shaping"),
+                                          ("mazes", "shaping"), ("mazes", "adaptation")])
+def test_smoke_sweep(domain, case, tmp_path):
+    summary = reproduce(tmp_path, domain, case)
+    assert list(summary["methods"]) == sweep.default_methods(domain, case)
+    for path in summary["figures"]:
+        assert (tmp_path / path).stat().st_size > 1000
+    if domain == "mazes":
+        assert "figure2" in summary and -1.0 <= summary["figure2"]["median"] <= 1.0
+        assert {"oracle", "manhattan", "random_network"} <= set(summary["methods"]) or case == "adaptation"
+    if domain == "cartpoles-continuous":
+        assert "figures/figure4b_cartpoles_continuous_ddpg.png" in summary["figures"]
+    if (domain, case) == ("mazes", "shaping"):
+        assert "figures/figure4a_mazes_hand_designed.png" in summary["figures"]
+
+
+def test_ray_backend_gives_the_local_results(cartpoles, tmp_path):
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        summary = reproduce(tmp_path, methods=["ours", "no_shaping"], workers=None, backend="ray")
+    finally:
+        ray.shutdown()
+    for name in ("ours", "no_shaping"):
+        assert summary["methods"][name]["curve"] == cartpoles[1]["methods"][name]["curve"]
