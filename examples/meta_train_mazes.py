@@ -60,10 +60,10 @@ def main() -> None:
     args = parser.parse_args()
     set_torch_threads()
 
-    mazes = GridMazes()
+    mazes = GridMazes(random_start=True)  # episodes start anywhere: every part of a map is seen
     train, test = mazes.split(n_train=200, n_test=10, seed=args.seed)
     meta = MetaDQN("CnnPolicy", train, seed=args.seed, steps_per_task=50, gradient_steps=20,
-                   exploration_fraction=0.5)
+                   exploration_fraction=0.5, target_update_interval=500, buffer_size=2000)
     meta.learn(args.meta_timesteps, progress_bar=True)
     prior = meta.save_prior(args.out / "prior.pt")
     random_prior = RandomNetworkPotential(mazes.observation_space, seed=args.seed,

@@ -13,7 +13,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from sb3_metashape.experiments.methods import Context, Method
+from sb3_metashape.experiments.methods import Context, Method, policy_kwargs
 from sb3_metashape.shaping import PotentialShapingWrapper
 
 __all__ = ["GradientStepEvaluation", "make_agent", "meta_test"]
@@ -69,7 +69,7 @@ def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder:
     test = ctx.config["test"]
     if ctx.domain.shaping_agent.__name__ == "DDPG":
         return ctx.domain.shaping_agent("MlpPolicy", env, seed=ctx.seed, device="cpu", **test["ddpg_agent"])
-    kwargs: dict[str, Any] = {"policy_kwargs": dict(ctx.distribution.policy_kwargs), **test["agent"]}
+    kwargs: dict[str, Any] = {**test["agent"], "policy_kwargs": policy_kwargs(ctx)}
     policy = "CnnPolicy" if ctx.domain.policy == "CnnPolicy" else "MlpPolicy"
     return ctx.domain.shaping_agent(policy, env, gamma=ctx.distribution.gamma, seed=ctx.seed, device="cpu", **kwargs)
 

@@ -172,7 +172,14 @@ class OraclePotential:
 
 # --- adaptation agents ----------------------------------------------------------------------------------------
 def _test_agent_kwargs(ctx: Context) -> dict[str, Any]:
-    return {**ctx.config["test"]["agent"], "seed": ctx.seed, "device": "cpu"}
+    """The meta-test agent settings shared by every method (``policy_kwargs`` excepted: see :func:`policy_kwargs`)."""
+    agent = {k: v for k, v in ctx.config["test"]["agent"].items() if k != "policy_kwargs"}
+    return {**agent, "seed": ctx.seed, "device": "cpu"}
+
+
+def policy_kwargs(ctx: Context) -> dict[str, Any]:
+    """Network of an agent built from scratch: the distribution's defaults updated by ``test.agent.policy_kwargs``."""
+    return {**ctx.distribution.policy_kwargs, **ctx.config["test"]["agent"].get("policy_kwargs", {})}
 
 
 def _from_theta(cls: type[AdaptiveShapingDQN] | type[VanillaMAMLDQN]) -> AdaptFn:
@@ -186,7 +193,7 @@ def _from_theta(cls: type[AdaptiveShapingDQN] | type[VanillaMAMLDQN]) -> AdaptFn
 def _from_random_init(**kwargs: Any) -> AdaptFn:
     def adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicyAlgorithm:
         return AdaptiveShapingDQN(ctx.domain.policy, env, gamma=ctx.distribution.gamma,
-                                  policy_kwargs=dict(ctx.distribution.policy_kwargs), **kwargs,
+                                  policy_kwargs=policy_kwargs(ctx), **kwargs,
                                   **_test_agent_kwargs(ctx))
 
     return adapt
