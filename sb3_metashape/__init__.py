@@ -8,7 +8,7 @@ from sb3_metashape.meta_dqn import MetaDQN
 from sb3_metashape.naive_averaging import NaiveAveragingDQN
 from sb3_metashape.prior import Prior, PriorFileError
 from sb3_metashape.rainbow import Rainbow
-from sb3_metashape.shaping import PotentialShapingWrapper, VecPotentialShaping
+from sb3_metashape.shaping import OuterEpisodeStatisticsWarning, PotentialShapingWrapper, VecPotentialShaping
 from sb3_metashape.version import __version__
 
 __all__ = [
@@ -16,6 +16,7 @@ __all__ = [
     "VanillaMAMLDQN",
     "MetaDQN",
     "NaiveAveragingDQN",
+    "OuterEpisodeStatisticsWarning",
     "Prior",
     "PriorFileError",
     "Rainbow",
