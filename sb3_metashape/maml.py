@@ -14,8 +14,10 @@ import torch.nn.functional as F
 from torch import nn
 from torch.func import functional_call, grad_and_value, vmap
 
+from sb3_metashape.task_batched import task_batched_q
+
 __all__ = ["TDBatch", "double_dqn_targets", "td_loss", "inner_step", "meta_loss_loop", "meta_loss_vmap",
-           "stack_batches"]
+           "meta_loss_batched", "task_td_losses", "stack_batches", "unstack_batches"]
 
 Params = dict[str, th.Tensor]
 
@@ -103,6 +105,40 @@ def meta_loss_vmap(q_net: nn.Module, params: Params, inner: TDBatch, outer: TDBa
     return outer_losses.mean(), inner_losses.detach().mean()
 
 
+def task_td_losses(q_values: th.Tensor, actions: th.Tensor, targets: th.Tensor, huber: bool = False) -> th.Tensor:
+    """:func:`td_loss` of each task at once: ``(K, B, n_actions)`` Q-values, ``(K, B)`` actions and targets -> ``(K,)``."""
+    chosen = q_values.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+    errors = F.smooth_l1_loss(chosen, targets, reduction="none") if huber else (chosen - targets).square()
+    return errors.mean(dim=-1)
+
+
+def meta_loss_batched(q_net: nn.Module, params: Params, inner: TDBatch, outer: TDBatch, alpha: float,
+                      first_order: bool = False, huber: bool = False) -> tuple[th.Tensor, th.Tensor]:
+    """Eq. 9 batched over tasks by :func:`~sb3_metashape.task_batched.task_batched_q` (batched matmuls and grouped
+    convolutions in one autograd graph); same value and gradient as :func:`meta_loss_loop`, and the fastest form on
+    CPU for the networks it covers.
+
+    :param inner: the inner batches stacked over tasks (leading dim K, see :func:`stack_batches`)
+    :param outer: the outer batches stacked the same way
+    :return: ``(outer loss, mean inner loss)``
+    """
+    n_tasks = inner.observations.shape[0]
+    theta = {name: p.expand(n_tasks, *p.shape) for name, p in params.items()}
+    inner_losses = task_td_losses(task_batched_q(q_net, theta, inner.observations), inner.actions, inner.targets,
+                                  huber)
+    # eq. 8 for every task at once: the tasks' losses depend on disjoint slices of theta's expansion
+    grads = th.autograd.grad(inner_losses.sum(), list(theta.values()), create_graph=not first_order)
+    phi = {name: p - alpha * g for (name, p), g in zip(theta.items(), grads)}
+    outer_losses = task_td_losses(task_batched_q(q_net, phi, outer.observations), outer.actions, outer.targets, huber)
+    return outer_losses.mean(), inner_losses.detach().mean()
+
+
 def stack_batches(batches: list[TDBatch]) -> TDBatch:
     """Stack per-task batches of equal size into one :class:`TDBatch` with a leading task dimension."""
     return TDBatch(*(th.stack(parts) for parts in zip(*batches)))
+
+
+def unstack_batches(batch: TDBatch) -> list[TDBatch]:
+    """The per-task batches (views) of a :class:`TDBatch` with a leading task dimension; inverse of
+    :func:`stack_batches`."""
+    return [TDBatch(*parts) for parts in zip(*(x.unbind() for x in batch))]

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 from typing import Any
 
-
 from stable_baselines3.common.torch_layers import NatureCNN
 
-from sb3_metashape.maml import meta_loss_loop, meta_loss_vmap, stack_batches
+from sb3_metashape.maml import TDBatch, meta_loss_batched, meta_loss_loop, meta_loss_vmap, unstack_batches
 from sb3_metashape.multitask_dqn import MultiTaskDQN
+from sb3_metashape.task_batched import supports_task_batching
 
 __all__ = ["MetaDQN"]
+
+#: the forms of the eq. 9 meta-loss; all give the same meta-gradient
+META_LOSSES = {"batched": meta_loss_batched, "vmap": meta_loss_vmap, "loop": meta_loss_loop}
 
 
 class MetaDQN(MultiTaskDQN):
@@ -35,45 +38,50 @@ class MetaDQN(MultiTaskDQN):
 
     :param inner_learning_rate: step size alpha of the inner step (eq. 8)
     :param first_order: first-order MAML (no gradient through the inner step)
-    :param meta_gradient: ``"vmap"`` (``torch.func.vmap`` over tasks), ``"loop"`` (one task at a time) or
-        ``"auto"`` (loop for NatureCNN, vmap otherwise: the faster on CPU); both give the same meta-gradient
+    :param meta_gradient: ``"batched"`` (batched matmuls and grouped convolutions over tasks, for the layers
+        :func:`~sb3_metashape.task_batched.supports_task_batching` covers), ``"vmap"`` (``torch.func.vmap`` over
+        tasks), ``"loop"`` (one task at a time) or ``"auto"`` (the fastest on CPU: loop for NatureCNN, batched
+        where covered, vmap otherwise); all give the same meta-gradient
     :param kwargs: the arguments of :class:`~sb3_metashape.multitask_dqn.MultiTaskDQN`
     """
 
     def __init__(self, policy: Any, task_sampler: Any = None, inner_learning_rate: float = 0.01,
                  first_order: bool = False, meta_gradient: str = "auto", **kwargs: Any) -> None:
-        if meta_gradient not in ("auto", "vmap", "loop"):
-            raise ValueError(f"meta_gradient must be 'auto', 'vmap' or 'loop', got {meta_gradient!r}")
+        if meta_gradient != "auto" and meta_gradient not in META_LOSSES:
+            raise ValueError(f"meta_gradient must be 'auto', 'batched', 'vmap' or 'loop', got {meta_gradient!r}")
         self.inner_learning_rate = inner_learning_rate
         self.first_order = first_order
         self.meta_gradient = meta_gradient
         super().__init__(policy, task_sampler, **kwargs)
 
-    def _use_vmap(self) -> bool:
+    def _meta_gradient_form(self) -> str:
         if self.meta_gradient != "auto":
-            return self.meta_gradient == "vmap"
-        # measured on one CPU thread, meta-batch of 10: vmap is 5x faster for the CartPole MLP and 1.3-1.5x for the
-        # small maze CNN; for NatureCNN on 64x64 frames the per-task loop is as fast or faster
-        return not isinstance(self.q_net.features_extractor, NatureCNN)
+            return self.meta_gradient
+        # measured on one CPU thread, meta-batch of 10 (benchmarks/meta_gradient_forms.py): "batched" is the fastest
+        # for the CartPole MLP and the maze CNN; for NatureCNN on 64x64 frames the per-task loop is (oneDNN prefers
+        # many small convolutions to one grouped one); vmap takes the networks "batched" does not cover
+        if isinstance(self.q_net.features_extractor, NatureCNN):
+            return "loop"
+        return "batched" if supports_task_batching(self.q_net) else "vmap"
 
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
         """``gradient_steps`` meta-updates of theta on the current meta-batch (eq. 8 inside eq. 9)."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         task_ids = [task.task_id for task in self._meta_batch]
+        n_tasks = len(task_ids)
         params = dict(self.q_net.named_parameters())
+        form = self._meta_gradient_form()
+        meta_loss = META_LOSSES[form]
         outer_losses, inner_losses = [], []
         for _ in range(gradient_steps):
             # one gather for all tasks: rows of task i, then a second batch of each task for the outer loss
-            batches = self._td_batches(self.replay_buffer.sample(task_ids * 2, batch_size), 2 * len(task_ids))
-            inner, outer = batches[: len(task_ids)], batches[len(task_ids):]
-            if self._use_vmap():
-                outer_loss, inner_loss = meta_loss_vmap(self.q_net, params, stack_batches(inner),
-                                                        stack_batches(outer), self.inner_learning_rate,
-                                                        self.first_order, self.huber)
-            else:
-                outer_loss, inner_loss = meta_loss_loop(self.q_net, params, inner, outer, self.inner_learning_rate,
-                                                        self.first_order, self.huber)
+            batches = self._td_batches(self.replay_buffer.sample(task_ids * 2, batch_size), 2 * n_tasks)
+            inner, outer = TDBatch(*(x[:n_tasks] for x in batches)), TDBatch(*(x[n_tasks:] for x in batches))
+            if form == "loop":
+                inner, outer = unstack_batches(inner), unstack_batches(outer)  # type: ignore[assignment]
+            outer_loss, inner_loss = meta_loss(self.q_net, params, inner, outer, self.inner_learning_rate,
+                                               self.first_order, self.huber)
             self._apply_gradient(outer_loss)
             outer_losses.append(outer_loss.item())
             inner_losses.append(inner_loss.item())

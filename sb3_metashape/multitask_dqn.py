@@ -234,9 +234,9 @@ class MultiTaskDQN(DQN):
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
         raise NotImplementedError
 
-    def _td_batches(self, samples: ReplayBufferSamples, n_batches: int) -> list[TDBatch]:
-        """``samples`` cut into ``n_batches`` equal TD batches with fixed multi-step double-DQN targets (one forward
-        pass of each network for all of them)."""
+    def _td_batches(self, samples: ReplayBufferSamples, n_batches: int) -> TDBatch:
+        """``samples`` as ``n_batches`` equal TD batches stacked along a leading dim (views, no copy), with fixed
+        multi-step double-DQN targets (one forward pass of each network for all of them)."""
         with th.no_grad():
             targets = double_dqn_targets(
                 self.q_net(samples.next_observations),
@@ -245,9 +245,8 @@ class MultiTaskDQN(DQN):
                 samples.dones.flatten(),
                 samples.discounts.flatten(),
             )
-        parts = zip(*(th.chunk(x, n_batches) for x in (samples.observations, samples.actions.flatten().long(),
-                                                        targets)))
-        return [TDBatch(*part) for part in parts]
+        rows = (samples.observations, samples.actions.flatten().long(), targets)
+        return TDBatch(*(x.view(n_batches, -1, *x.shape[1:]) for x in rows))
 
     def _apply_gradient(self, loss: th.Tensor) -> None:
         self.policy.optimizer.zero_grad()

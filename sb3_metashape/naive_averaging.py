@@ -27,8 +27,8 @@ class NaiveAveragingDQN(MultiTaskDQN):
         self._update_learning_rate(self.policy.optimizer)
         losses = []
         for _ in range(gradient_steps):
-            (batch,) = self._td_batches(self.replay_buffer.sample(list(self.replay_buffer.slots), 2 * batch_size), 1)
-            loss = td_loss(self.q_net(batch.observations), batch.actions, batch.targets, self.huber)
+            batch = self._td_batches(self.replay_buffer.sample(list(self.replay_buffer.slots), 2 * batch_size), 1)
+            loss = td_loss(self.q_net(batch.observations[0]), batch.actions[0], batch.targets[0], self.huber)
             self._apply_gradient(loss)
             losses.append(loss.item())
         self._n_updates += gradient_steps

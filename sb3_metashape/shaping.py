@@ -3,15 +3,17 @@
 ``r' = r + gamma * Phi(s') - Phi(s)``, with ``Phi(s') = 0`` when the episode *terminates* and ``Phi(s')`` kept when it
 is only *truncated* by a time limit (so time limits do not bias the shaping).
 
-Episode statistics (``Monitor``, ``VecMonitor``, SB3's ``rollout/ep_rew_mean``) must be recorded *inside* the
-shaping, where rewards are still the original ones: the wrappers add a Monitor inside when there is none, and
-:class:`PotentialShapingWrapper` warns when a wrapper outside it overwrites ``info["episode"]`` (see docs/shaping.md).
+Episode statistics (``Monitor``, ``VecMonitor``, SB3's ``rollout/ep_rew_mean``) report the *original* returns
+whichever side of the shaping the Monitor is on: the wrappers add a Monitor inside when there is none, and make a
+Monitor (VecMonitor) found outside them sum the original rewards (see :class:`OriginalRewards`). Any other wrapper
+outside that overwrites ``info["episode"]`` is warned about (see docs/shaping.md).
 """
 
 from __future__ import annotations
 
 import math
 import os
+import sys
 import warnings
 from collections.abc import Callable
 from typing import Any, SupportsFloat, Union
@@ -25,8 +27,8 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from sb3_metashape.prior import Prior, check_gamma
 
-__all__ = ["PotentialShapingWrapper", "VecPotentialShaping", "OuterEpisodeStatisticsWarning", "Potential", "shaped_reward",
-           "resolve_potential"]
+__all__ = ["PotentialShapingWrapper", "VecPotentialShaping", "OuterEpisodeStatisticsWarning", "OriginalRewards",
+           "OriginalReturns", "Potential", "shaped_reward", "resolve_potential"]
 
 #: A potential: a :class:`Prior`, the path of a saved prior, or a callable mapping a batch of observations
 #: (array of shape ``(n, *obs_shape)``) to ``n`` floats.
@@ -103,15 +105,77 @@ class OuterEpisodeStatisticsWarning(UserWarning):
     """A wrapper outside :class:`PotentialShapingWrapper` recorded episode statistics from the *shaped* rewards."""
 
 
+#: how many wrapper frames above a shaping wrapper's ``reset`` / ``step_wait`` are searched for a Monitor
+_MAX_WRAPPER_DEPTH = 16
+
+
+def _outer_monitor(wrapper: Any, monitor_class: type, child: str, frame: Any) -> Any:
+    """The ``monitor_class`` instance (``Monitor`` or ``VecMonitor``) outside ``wrapper`` that is calling it now.
+
+    Wrappers call their inner env from their own methods, so the calling Monitor is the ``self`` of a frame up the
+    stack, with only wrappers in between; ``child`` (``"env"`` or ``"venv"``) is the attribute linking a wrapper to
+    the env it wraps. ``None`` if there is none.
+
+    :param frame: the frame that called the shaping wrapper's ``reset`` / ``step_wait``
+    """
+    for _ in range(_MAX_WRAPPER_DEPTH):
+        caller = frame.f_locals.get("self") if frame is not None else None
+        if caller is None or not hasattr(caller, child):
+            return None
+        if isinstance(caller, monitor_class):
+            inner = getattr(caller, child)
+            for _ in range(_MAX_WRAPPER_DEPTH):
+                if inner is wrapper:
+                    return caller
+                inner = getattr(inner, child, None)
+            return None
+        frame = frame.f_back
+    return None
+
+
+class OriginalRewards(list):
+    """The reward list of a ``Monitor`` outside a :class:`PotentialShapingWrapper`: it stores the env's original
+    reward of each step in place of the shaped one the Monitor is handed, so the Monitor's episode return (its file,
+    ``info["episode"]``, SB3's ``rollout/ep_rew_mean``) is the original return.
+
+    The wrapper installs it at each reset the Monitor passes on (``Monitor.reset`` starts a fresh list first).
+
+    :param wrapper: the shaping wrapper; its ``original_reward`` is the reward of the step the Monitor records
+    """
+
+    def __init__(self, wrapper: PotentialShapingWrapper) -> None:
+        super().__init__()
+        self.wrapper = wrapper
+
+    def append(self, shaped_reward: float) -> None:  # noqa: ARG002 - the shaped value is replaced
+        super().append(float(self.wrapper.original_reward))
+
+
+class OriginalReturns(np.ndarray):
+    """The running returns of a ``VecMonitor`` outside a :class:`VecPotentialShaping`: ``returns += shaped`` adds the
+    original rewards of the step instead, so the VecMonitor's episode returns are the original ones.
+
+    Made from the VecMonitor's array (a view, keeping what it holds) at the first step after each of its resets.
+    """
+
+    wrapper: VecPotentialShaping
+
+    def __iadd__(self, shaped_rewards: np.ndarray) -> OriginalReturns:  # noqa: ARG002 - replaced, as above
+        np.add(self, self.wrapper.original_rewards, out=self, casting="unsafe")
+        return self
+
+
 class PotentialShapingWrapper(gym.Wrapper):
     """Shape an env's reward with a potential: ``r' = r + gamma * Phi(s') - Phi(s)`` (Definition 1).
 
     ``Phi(s') = 0`` when ``terminated``; kept when only ``truncated``. ``info["original_reward"]`` holds the unshaped
     reward. If the env has no :class:`~stable_baselines3.common.monitor.Monitor`, one is added *inside* the wrapper,
-    so SB3 adds none outside and ``rollout/ep_rew_mean`` reports the original return. For a Monitor file, put the
-    Monitor inside: ``PotentialShapingWrapper(Monitor(env, filename), potential)``. A Monitor (or any wrapper
-    writing ``info["episode"]``) *outside* sees shaped rewards: the wrapper detects that it replaced the inner
-    Monitor's ``info["episode"]`` at the next reset and warns (:class:`OuterEpisodeStatisticsWarning`), once.
+    so SB3 adds none outside and ``rollout/ep_rew_mean`` reports the original return. A Monitor put outside,
+    ``Monitor(PotentialShapingWrapper(env, potential), filename)``, records the original rewards too: at each reset it
+    passes on, the wrapper gives it an :class:`OriginalRewards` list. Another wrapper outside that writes
+    ``info["episode"]`` (gymnasium's ``RecordEpisodeStatistics``) sees shaped rewards: the wrapper detects that it
+    replaced the inner Monitor's ``info["episode"]`` at the next reset and warns (:class:`OuterEpisodeStatisticsWarning`),
+    once.
 
     .. code-block:: python
 
@@ -133,6 +197,7 @@ class PotentialShapingWrapper(gym.Wrapper):
         super().__init__(env)
         self.potential, self.gamma = resolve_potential(potential, gamma, env.observation_space)
         self._phi = 0.0
+        self.original_reward: SupportsFloat = 0.0  #: the env's reward of the last step
         self._episode_end: tuple[dict[str, Any], Any] | None = None  # (info, info["episode"]) of the last episode end
         self._warned = False
 
@@ -151,6 +216,9 @@ class PotentialShapingWrapper(gym.Wrapper):
         :return: the env's ``(observation, info)``
         """
         self._check_outer_episode_statistics()
+        monitor = _outer_monitor(self, Monitor, "env", sys._getframe(1))
+        if monitor is not None:
+            monitor.rewards = OriginalRewards(self)
         observation, info = self.env.reset(seed=seed, options=options)
         self._phi = self._phi_of(observation)
         return observation, info
@@ -166,7 +234,7 @@ class PotentialShapingWrapper(gym.Wrapper):
         next_phi = 0.0 if terminated else self._phi_of(observation)
         shaped = shaped_reward(reward, self._phi, next_phi, bool(terminated), self.gamma)
         self._phi = next_phi
-        info["original_reward"] = reward
+        self.original_reward = info["original_reward"] = reward
         if terminated or truncated:
             self._episode_end = (info, info.get("episode"))
         return observation, shaped, terminated, truncated, info
@@ -177,7 +245,8 @@ class PotentialShapingWrapper(gym.Wrapper):
             return
         info, episode = self._episode_end
         self._episode_end = None
-        if info.get("episode") != episode and not self._warned:
+        recorded = info.get("episode")
+        if not self._warned and episode is not None and (recorded is None or recorded.get("r") != episode.get("r")):
             self._warned = True
             warnings.warn(
                 "a wrapper outside PotentialShapingWrapper replaced info['episode']: its episode statistics (and a "
@@ -194,8 +263,8 @@ class VecPotentialShaping(VecEnvWrapper):
 
     At an auto-reset ``Phi(s')`` is taken from ``infos[i]["terminal_observation"]``; termination versus truncation from
     ``infos[i]["TimeLimit.truncated"]`` (as SB3 VecEnvs report it). If the sub-envs have no Monitor and the VecEnv no
-    VecMonitor, a VecMonitor is added *inside*, so logged returns are the original ones; a VecMonitor put outside
-    would log shaped returns (it copies the infos, so this cannot be detected: put it inside).
+    VecMonitor, a VecMonitor is added *inside*, so logged returns are the original ones; a VecMonitor put outside,
+    ``VecMonitor(VecPotentialShaping(venv, potential))``, sums the original rewards too (:class:`OriginalReturns`).
 
     With a potential whose values do not depend on the batch (a numpy function of each observation, an MLP
     :class:`Prior`), the results equal those of :class:`PotentialShapingWrapper` on each sub-env bit for bit, as
@@ -218,6 +287,9 @@ class VecPotentialShaping(VecEnvWrapper):
         super().__init__(venv)
         self.potential, self.gamma = resolve_potential(potential, gamma, venv.observation_space)
         self._phi = np.zeros(self.num_envs)
+        self.original_rewards = np.zeros(self.num_envs, dtype=np.float32)  #: the envs' rewards of the last step
+        self._outer_monitor: VecMonitor | None = None
+        self._find_outer_monitor = True  # on the first step after a reset, when an outer VecMonitor calls
 
     def reset(self) -> np.ndarray:
         """Reset all envs and evaluate ``Phi`` of their first observations (one potential call).
@@ -226,6 +298,7 @@ class VecPotentialShaping(VecEnvWrapper):
         """
         observations = self.venv.reset()
         self._phi = self._potential_of(observations)
+        self._find_outer_monitor = True
         return observations
 
     def step_wait(self) -> VecEnvStepReturn:
@@ -254,7 +327,23 @@ class VecPotentialShaping(VecEnvWrapper):
         self._phi[done_idx] = values[self.num_envs:]
         for i in range(self.num_envs):
             infos[i]["original_reward"] = float(rewards[i])
+        self.original_rewards = rewards
+        self._redirect_outer_monitor(sys._getframe(1))
         return observations, shaped.astype(rewards.dtype), dones, infos
+
+    def _redirect_outer_monitor(self, caller: Any) -> None:
+        """Make a VecMonitor outside sum the original rewards (it resets its running returns after each reset).
+
+        :param caller: the frame that called :meth:`step_wait`
+        """
+        if self._find_outer_monitor:
+            self._outer_monitor = _outer_monitor(self, VecMonitor, "venv", caller)
+            self._find_outer_monitor = False
+        monitor = self._outer_monitor
+        if monitor is not None and not isinstance(monitor.episode_returns, OriginalReturns):
+            returns = monitor.episode_returns.view(OriginalReturns)
+            returns.wrapper = self
+            monitor.episode_returns = returns
 
     def _potential_of(self, observations: np.ndarray) -> np.ndarray:
         values = self.potential(observations)

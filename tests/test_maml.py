@@ -128,3 +128,106 @@ def test_inner_step_is_one_sgd_step_on_the_td_loss():
         assert th.allclose(value, expected, atol=1e-14), name
     chosen = net(batch.observations).gather(1, batch.actions[:, None]).squeeze(1)
     assert loss.item() == pytest.approx(((batch.targets - chosen) ** 2).mean().item())
+
+
+# --- the task-batched form (batched matmuls, grouped convolutions) ------------------------------------------
+def md3q_net(kind, seed=0):
+    """Float32 MD3QN networks of each kind the task-batched form covers, with their observations' shape."""
+    from stable_baselines3.common.torch_layers import NatureCNN
+
+    from sb3_metashape.extractors import MazeCNN
+
+    th.manual_seed(seed)
+    if kind in ("mlp", "mddqn"):
+        space = spaces.Box(-1, 1, (4,), np.float32)
+        return MD3QNetwork(space, spaces.Discrete(3), FlattenExtractor(space), 4, [32, 32], dueling=kind == "mlp")
+    shape = (3, 8, 8) if kind == "maze" else (3, 36, 36)
+    space = spaces.Box(0, 255, shape, np.uint8)
+    extractor = MazeCNN(space, features_dim=16, channels=(4, 4)) if kind == "maze" else NatureCNN(space, 32)
+    return MD3QNetwork(space, spaces.Discrete(3), extractor, extractor.features_dim, [8])
+
+
+def image_batches(k, b, shape, n_actions=3, seed=1):
+    g = th.Generator().manual_seed(seed)
+    return [TDBatch(th.randint(0, 256, (b, *shape), generator=g, dtype=th.uint8),
+                    th.randint(0, n_actions, (b,), generator=g), th.randn(b, generator=g)) for _ in range(k)]
+
+
+@pytest.mark.parametrize("kind", ["mlp", "mddqn", "maze", "nature"])
+@pytest.mark.parametrize("first_order,huber", [(False, False), (True, False), (False, True)])
+def test_batched_gives_the_loop_meta_gradient(kind, first_order, huber):
+    from sb3_metashape.maml import meta_loss_batched
+
+    net = md3q_net(kind)
+    shape = net.observation_space.shape
+    if kind in ("mlp", "mddqn"):
+        inner, outer = batches(5, 16, obs_dim=4, n_actions=3, dtype=th.float32, seed=1), \
+            batches(5, 16, obs_dim=4, n_actions=3, dtype=th.float32, seed=2)
+    else:
+        inner, outer = image_batches(3, 6, shape, seed=1), image_batches(3, 6, shape, seed=2)
+    params = dict(net.named_parameters())
+    loop, _ = meta_loss_loop(net, params, inner, outer, ALPHA, first_order, huber)
+    batched, _ = meta_loss_batched(net, params, stack_batches(inner), stack_batches(outer), ALPHA, first_order, huber)
+    assert batched.item() == pytest.approx(loop.item(), rel=1e-5)
+    for (name, _), a, b in zip(params.items(), th.autograd.grad(loop, list(params.values())),
+                               th.autograd.grad(batched, list(params.values()))):
+        assert th.allclose(a, b, atol=1e-5, rtol=1e-4), (name, (a - b).abs().max())
+
+
+def test_batched_cnn_meta_gradient_matches_finite_differences():
+    """Float64, a tiny MazeCNN with a linear read-out: the task-batched second-order MAML gradient (grouped
+    convolutions, batched matmuls) == the per-task loop == central differences, along a random direction."""
+    from torch.func import functional_call
+
+    from sb3_metashape.extractors import MazeCNN
+    from sb3_metashape.task_batched import task_batched_forward
+
+    th.manual_seed(0)
+    net = MazeCNN(spaces.Box(0, 255, (2, 4, 4), np.uint8), features_dim=5, channels=(3, 3)).double()
+    k, b = 2, 6
+    g = th.Generator().manual_seed(1)
+    x_in, x_out = th.randn(2, k, b, 2, 4, 4, generator=g, dtype=th.float64)
+    y_in, y_out = th.randn(2, k, b, generator=g, dtype=th.float64)
+    readout = th.randn(5, generator=g, dtype=th.float64)
+
+    def loop(params):
+        total = 0.0
+        for i in range(k):
+            inner = ((functional_call(net, params, (x_in[i],)) @ readout - y_in[i]) ** 2).mean()
+            grads = th.autograd.grad(inner, list(params.values()), create_graph=True)
+            phi = {name: p - ALPHA * grad for (name, p), grad in zip(params.items(), grads)}
+            total = total + ((functional_call(net, phi, (x_out[i],)) @ readout - y_out[i]) ** 2).mean()
+        return total / k
+
+    def batched(params):
+        theta = {name: p.expand(k, *p.shape) for name, p in params.items()}
+        inner = ((task_batched_forward(net, theta, "", x_in) @ readout - y_in) ** 2).mean(-1)
+        grads = th.autograd.grad(inner.sum(), list(theta.values()), create_graph=True)
+        phi = {name: p - ALPHA * grad for (name, p), grad in zip(theta.items(), grads)}
+        return ((task_batched_forward(net, phi, "", x_out) @ readout - y_out) ** 2).mean(-1).mean()
+
+    theta = {name: p.detach().clone().requires_grad_(True) for name, p in net.named_parameters()}
+    direction = {name: th.randn(p.shape, generator=g, dtype=th.float64) for name, p in theta.items()}
+
+    def along(fn):
+        grads = th.autograd.grad(fn(theta), list(theta.values()))
+        return sum((grad * direction[name]).sum() for grad, name in zip(grads, theta)).item()
+
+    def moved(step):
+        return {name: (p + step * direction[name]).detach().requires_grad_(True) for name, p in theta.items()}
+
+    eps = 1e-6
+    numeric = (loop(moved(eps)).item() - loop(moved(-eps)).item()) / (2 * eps)
+    assert along(batched) == pytest.approx(along(loop), rel=1e-12)
+    assert along(batched) == pytest.approx(numeric, rel=1e-6)
+
+
+def test_task_batching_coverage():
+    from sb3_metashape.task_batched import supports_task_batching, task_batched_forward
+
+    for kind in ("mlp", "mddqn", "maze", "nature"):
+        assert supports_task_batching(md3q_net(kind))
+    assert not supports_task_batching(th.nn.Sequential(th.nn.Linear(2, 2), th.nn.LayerNorm(2)))
+    assert not supports_task_batching(th.nn.Conv2d(1, 1, 3, padding="same"))
+    with pytest.raises(TypeError, match="LayerNorm is not covered"):
+        task_batched_forward(th.nn.LayerNorm(2), {}, "", th.zeros(1, 1, 2))

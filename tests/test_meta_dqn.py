@@ -7,8 +7,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 
 from sb3_metashape import MetaDQN, NaiveAveragingDQN, Prior
-from sb3_metashape.maml import meta_loss_loop, meta_loss_vmap, stack_batches
-from sb3_metashape.tasks import CartPoles
+from sb3_metashape.maml import meta_loss_loop, stack_batches, unstack_batches
+from sb3_metashape.meta_dqn import META_LOSSES
+from sb3_metashape.tasks import CartPoles, GridMazes
 
 SMALL = dict(meta_batch_size=4, steps_per_task=20, gradient_steps=3, batch_size=16, buffer_size=2_000,
              target_update_interval=200, seed=0)
@@ -56,21 +57,43 @@ def test_one_buffer_per_task_holds_that_tasks_data(splits):
             np.testing.assert_allclose(next_obs, buffers.next_observations[slot, i], rtol=1e-5, atol=1e-6)
 
 
-def test_meta_update_equals_independent_loop_computation(splits):
-    """MetaDQN's update == theta - Adam(meta-gradient of meta_loss_loop on the same batches)."""
+@pytest.mark.parametrize("form", ["batched", "vmap"])
+def test_meta_gradient_forms_equal_the_loop_on_sampled_batches(splits, form):
+    """On MetaDQN's own sampled batches, each fast form of the meta-loss gives the loop's value and gradient."""
     train, _ = splits
-    model = MetaDQN("MlpPolicy", train, meta_gradient="vmap", **SMALL).learn(4 * 20)
+    model = MetaDQN("MlpPolicy", train, meta_gradient=form, **SMALL).learn(4 * 20)
     np.random.seed(123)
     task_ids = [t.task_id for t in model._meta_batch]
-    batches = model._td_batches(model.replay_buffer.sample(task_ids * 2, 16), 8)
+    batches = unstack_batches(model._td_batches(model.replay_buffer.sample(task_ids * 2, 16), 8))
     params = dict(model.q_net.named_parameters())
     loop_loss, _ = meta_loss_loop(model.q_net, params, batches[:4], batches[4:], model.inner_learning_rate)
-    vmap_loss, _ = meta_loss_vmap(model.q_net, params, stack_batches(batches[:4]), stack_batches(batches[4:]),
-                                  model.inner_learning_rate)
+    fast_loss, _ = META_LOSSES[form](model.q_net, params, stack_batches(batches[:4]), stack_batches(batches[4:]),
+                                     model.inner_learning_rate)
+    assert fast_loss.item() == pytest.approx(loop_loss.item(), rel=1e-6)
     g_loop = th.autograd.grad(loop_loss, list(params.values()))
-    g_vmap = th.autograd.grad(vmap_loss, list(params.values()))
-    for a, b in zip(g_loop, g_vmap):
+    g_fast = th.autograd.grad(fast_loss, list(params.values()))
+    for a, b in zip(g_loop, g_fast):
         assert th.allclose(a, b, atol=1e-6)
+
+
+def test_auto_meta_gradient_picks_the_fastest_covered_form():
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    class Custom(BaseFeaturesExtractor):
+        def __init__(self, space):
+            super().__init__(space, 4)
+            self.net = th.nn.Sequential(th.nn.Flatten(), th.nn.Linear(int(np.prod(space.shape)), 4), th.nn.LayerNorm(4))
+
+        def forward(self, obs):
+            return self.net(obs)
+
+    cartpoles = CartPoles().split(4, 1, seed=0)[0]
+    mazes = GridMazes(size=5).split(4, 1, seed=0)[0]
+    assert MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2)._meta_gradient_form() == "batched"
+    assert MetaDQN("CnnPolicy", mazes, meta_batch_size=2)._meta_gradient_form() == "batched"
+    custom = MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, policy_kwargs={"features_extractor_class": Custom})
+    assert custom._meta_gradient_form() == "vmap"
+    assert MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, meta_gradient="loop")._meta_gradient_form() == "loop"
 
 
 def test_naive_averaging_uses_one_shared_buffer_and_no_inner_step(splits):

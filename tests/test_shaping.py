@@ -349,13 +349,57 @@ def test_dqn_and_monitor_file_report_original_returns_with_monitor_inside(tmp_pa
     assert [(ep["r"], ep["l"]) for ep in model.ep_info_buffer] == rows[-len(model.ep_info_buffer):]
 
 
-def test_monitor_outside_warns_that_it_logs_shaped_returns(tmp_path):
-    env = Monitor(PotentialShapingWrapper(gym.make("CartPole-v1"), cartpole_phi, 0.99), str(tmp_path / "outside"))
+@pytest.mark.parametrize("between", [False, True])
+def test_dqn_and_monitor_file_report_original_returns_with_monitor_outside(tmp_path, between, recwarn):
+    env = PotentialShapingWrapper(gym.make("CartPole-v1"), cartpole_phi, 0.99)
+    if between:  # another wrapper between the Monitor and the shaping
+        env = gym.wrappers.TimeLimit(env, 300)
+    env = Monitor(env, str(tmp_path / "outside"))
     model = _dqn(env)
-    with pytest.warns(OuterEpisodeStatisticsWarning, match=r"PotentialShapingWrapper\(Monitor\(env"):
-        model.learn(300)
+    model.learn(600)
     rows = _monitor_rows(tmp_path / "outside.monitor.csv")
-    assert any(abs(r - length) > 1.0 for r, length in rows)  # the documented pitfall: shaped returns
+    assert len(rows) >= 10 and all(r == length for r, length in rows)
+    assert [(ep["r"], ep["l"]) for ep in model.ep_info_buffer] == rows[-len(model.ep_info_buffer):]
+    assert env.get_episode_rewards() == [float(length) for _, length in rows]
+    assert not np.all(model.replay_buffer.rewards[:600, 0] == 1.0)  # the agent still learned from shaped rewards
+    assert not [w for w in recwarn if issubclass(w.category, OuterEpisodeStatisticsWarning)]
+
+
+def test_vec_monitor_outside_reports_original_returns(tmp_path):
+    venv = VecMonitor(VecPotentialShaping(DummyVecEnv([lambda: gym.make("CartPole-v1")] * 2), cartpole_phi, 0.99),
+                      str(tmp_path / "vec"))
+    model = _dqn(venv)
+    model.learn(600)
+    rows = _monitor_rows(tmp_path / "vec.monitor.csv")
+    assert len(rows) >= 10 and all(r == length for r, length in rows)
+    assert all(ep["r"] == ep["l"] for ep in model.ep_info_buffer)
+    assert not np.all(model.replay_buffer.rewards[:300] == 1.0)
+
+
+class EpisodeSums(gym.Wrapper):
+    """Some other wrapper that writes ``info["episode"]`` from the rewards it is handed."""
+
+    def reset(self, **kwargs):
+        self.total = 0.0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        observation, reward, terminated, truncated, info = self.env.step(action)
+        self.total += float(reward)
+        if terminated or truncated:
+            info["episode"] = {"r": self.total, "l": 0, "t": 0.0}
+        return observation, reward, terminated, truncated, info
+
+
+def test_other_outer_episode_statistics_warn_once():
+    env = EpisodeSums(PotentialShapingWrapper(gym.make("CartPole-v1"), cartpole_phi, 0.99))
+    env.reset(seed=0)
+    with pytest.warns(OuterEpisodeStatisticsWarning, match=r"PotentialShapingWrapper\(Monitor\(env") as caught:
+        for _ in range(300):
+            *_, terminated, truncated, info = env.step(env.action_space.sample())
+            if terminated or truncated:
+                env.reset()
+    assert len([w for w in caught if issubclass(w.category, OuterEpisodeStatisticsWarning)]) == 1
 
 
 def test_no_warning_without_outer_statistics(recwarn):
