@@ -22,6 +22,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import FlattenExtractor, NatureCNN
 
+from sb3_metashape.analytic_maml import supports_analytic_meta_gradient
 from sb3_metashape.extractors import MazeCNN
 from sb3_metashape.maml import TDBatch, stack_batches, td_loss
 from sb3_metashape.meta_dqn import META_LOSSES
@@ -89,7 +90,8 @@ def main() -> None:
               f"{median_ms(plain_gradient, repeats):8.2f} ms")
         for first_order in (False, True):
             reference = None
-            for form in ("loop", "vmap", "batched"):
+            forms = ["loop", "vmap", "batched"] + (["analytic"] if supports_analytic_meta_gradient(net) else [])
+            for form in forms:
                 stacked = form != "loop"
                 arguments = (stack_batches(inner), stack_batches(outer)) if stacked else (inner, outer)
 

@@ -6,6 +6,7 @@ from typing import Any
 
 from stable_baselines3.common.torch_layers import NatureCNN
 
+from sb3_metashape.analytic_maml import meta_loss_analytic, supports_analytic_meta_gradient
 from sb3_metashape.maml import TDBatch, meta_loss_batched, meta_loss_loop, meta_loss_vmap, unstack_batches
 from sb3_metashape.multitask_dqn import MultiTaskDQN
 from sb3_metashape.task_batched import supports_task_batching
@@ -13,7 +14,8 @@ from sb3_metashape.task_batched import supports_task_batching
 __all__ = ["MetaDQN"]
 
 #: the forms of the eq. 9 meta-loss; all give the same meta-gradient
-META_LOSSES = {"batched": meta_loss_batched, "vmap": meta_loss_vmap, "loop": meta_loss_loop}
+META_LOSSES = {"analytic": meta_loss_analytic, "batched": meta_loss_batched, "vmap": meta_loss_vmap,
+               "loop": meta_loss_loop}
 
 
 class MetaDQN(MultiTaskDQN):
@@ -38,17 +40,18 @@ class MetaDQN(MultiTaskDQN):
 
     :param inner_learning_rate: step size alpha of the inner step (eq. 8)
     :param first_order: first-order MAML (no gradient through the inner step)
-    :param meta_gradient: ``"batched"`` (batched matmuls and grouped convolutions over tasks, for the layers
-        :func:`~sb3_metashape.task_batched.supports_task_batching` covers), ``"vmap"`` (``torch.func.vmap`` over
-        tasks), ``"loop"`` (one task at a time) or ``"auto"`` (the fastest on CPU: loop for NatureCNN, batched
-        where covered, vmap otherwise); all give the same meta-gradient
+    :param meta_gradient: ``"analytic"`` (closed form, for ReLU MLPs), ``"batched"`` (batched matmuls and grouped
+        convolutions over tasks, for the layers :func:`~sb3_metashape.task_batched.supports_task_batching` covers),
+        ``"vmap"`` (``torch.func.vmap`` over tasks), ``"loop"`` (one task at a time) or ``"auto"`` (the fastest on
+        CPU: analytic for ReLU MLPs, loop for NatureCNN, batched where covered, vmap otherwise); all give the same
+        meta-gradient
     :param kwargs: the arguments of :class:`~sb3_metashape.multitask_dqn.MultiTaskDQN`
     """
 
     def __init__(self, policy: Any, task_sampler: Any = None, inner_learning_rate: float = 0.01,
                  first_order: bool = False, meta_gradient: str = "auto", **kwargs: Any) -> None:
         if meta_gradient != "auto" and meta_gradient not in META_LOSSES:
-            raise ValueError(f"meta_gradient must be 'auto', 'batched', 'vmap' or 'loop', got {meta_gradient!r}")
+            raise ValueError(f"meta_gradient must be 'auto' or one of {sorted(META_LOSSES)}, got {meta_gradient!r}")
         self.inner_learning_rate = inner_learning_rate
         self.first_order = first_order
         self.meta_gradient = meta_gradient
@@ -57,9 +60,11 @@ class MetaDQN(MultiTaskDQN):
     def _meta_gradient_form(self) -> str:
         if self.meta_gradient != "auto":
             return self.meta_gradient
-        # measured on one CPU thread, meta-batch of 10 (benchmarks/meta_gradient_forms.py): "batched" is the fastest
-        # for the CartPole MLP and the maze CNN; for NatureCNN on 64x64 frames the per-task loop is (oneDNN prefers
-        # many small convolutions to one grouped one); vmap takes the networks "batched" does not cover
+        # measured on one CPU thread, meta-batch of 10 (benchmarks/meta_gradient_forms.py): "analytic" is the fastest
+        # for the CartPole MLP, "batched" for the maze CNN; for NatureCNN on 64x64 frames the per-task loop is
+        # (oneDNN prefers many small convolutions to one grouped one); vmap takes the networks nothing else covers
+        if supports_analytic_meta_gradient(self.q_net):
+            return "analytic"
         if isinstance(self.q_net.features_extractor, NatureCNN):
             return "loop"
         return "batched" if supports_task_batching(self.q_net) else "vmap"

@@ -231,3 +231,40 @@ def test_task_batching_coverage():
     assert not supports_task_batching(th.nn.Conv2d(1, 1, 3, padding="same"))
     with pytest.raises(TypeError, match="LayerNorm is not covered"):
         task_batched_forward(th.nn.LayerNorm(2), {}, "", th.zeros(1, 1, 2))
+
+
+# --- the closed-form meta-gradient of ReLU MLPs -------------------------------------------------------------
+@pytest.mark.parametrize("dueling,net_arch", [(True, [32, 32]), (False, [32, 32]), (True, [])])
+@pytest.mark.parametrize("first_order,huber", [(False, False), (True, False), (False, True), (True, True)])
+def test_analytic_gives_the_loop_meta_gradient(dueling, net_arch, first_order, huber):
+    from sb3_metashape.analytic_maml import meta_loss_analytic
+
+    th.manual_seed(0)
+    space = spaces.Box(-1, 1, (4,), np.float32)
+    net = MD3QNetwork(space, spaces.Discrete(3), FlattenExtractor(space), 4, net_arch, dueling=dueling)
+    inner = batches(5, 16, obs_dim=4, n_actions=3, dtype=th.float32, seed=1)
+    outer = batches(5, 16, obs_dim=4, n_actions=3, dtype=th.float32, seed=2)
+    params = dict(net.named_parameters())
+    loop, loop_inner = meta_loss_loop(net, params, inner, outer, ALPHA, first_order, huber)
+    analytic, analytic_inner = meta_loss_analytic(net, params, stack_batches(inner), stack_batches(outer), ALPHA,
+                                                  first_order, huber)
+    assert analytic.item() == pytest.approx(loop.item(), rel=1e-6)
+    assert analytic_inner.item() == pytest.approx(loop_inner.item(), rel=1e-6)
+    for (name, _), a, b in zip(params.items(), th.autograd.grad(loop, list(params.values())),
+                               th.autograd.grad(analytic, list(params.values()))):
+        assert th.allclose(a, b, atol=1e-6, rtol=1e-5), (name, (a - b).abs().max())
+
+
+def test_analytic_coverage():
+    from sb3_metashape.analytic_maml import meta_loss_analytic, supports_analytic_meta_gradient
+
+    assert supports_analytic_meta_gradient(md3q_net("mlp")) and supports_analytic_meta_gradient(md3q_net("mddqn"))
+    assert not supports_analytic_meta_gradient(md3q_net("maze"))
+    space = spaces.Box(-1, 1, (4,), np.float32)
+    tanh = MD3QNetwork(space, spaces.Discrete(3), FlattenExtractor(space), 4, [8], activation_fn=th.nn.Tanh)
+    assert not supports_analytic_meta_gradient(tanh)
+    net = md3q_net("mlp")
+    params = dict(list(net.named_parameters())[:-1])
+    inner = stack_batches(batches(2, 4, obs_dim=4, n_actions=3, dtype=th.float32))
+    with pytest.raises(ValueError, match="every parameter"):
+        meta_loss_analytic(net, params, inner, inner, ALPHA)

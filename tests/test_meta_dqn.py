@@ -57,7 +57,7 @@ def test_one_buffer_per_task_holds_that_tasks_data(splits):
             np.testing.assert_allclose(next_obs, buffers.next_observations[slot, i], rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("form", ["batched", "vmap"])
+@pytest.mark.parametrize("form", ["analytic", "batched", "vmap"])
 def test_meta_gradient_forms_equal_the_loop_on_sampled_batches(splits, form):
     """On MetaDQN's own sampled batches, each fast form of the meta-loss gives the loop's value and gradient."""
     train, _ = splits
@@ -89,7 +89,9 @@ def test_auto_meta_gradient_picks_the_fastest_covered_form():
 
     cartpoles = CartPoles().split(4, 1, seed=0)[0]
     mazes = GridMazes(size=5).split(4, 1, seed=0)[0]
-    assert MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2)._meta_gradient_form() == "batched"
+    assert MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2)._meta_gradient_form() == "analytic"
+    tanh = MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, policy_kwargs={"activation_fn": th.nn.Tanh})
+    assert tanh._meta_gradient_form() == "batched"
     assert MetaDQN("CnnPolicy", mazes, meta_batch_size=2)._meta_gradient_form() == "batched"
     custom = MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, policy_kwargs={"features_extractor_class": Custom})
     assert custom._meta_gradient_form() == "vmap"
