@@ -414,9 +414,11 @@ def _numpy_mlp(modules: Iterable[nn.Module], input_rank: int) -> list[_Layer] | 
         if input_rank > 2 and index == 0:
             return None  # a network that does not start by flattening its image-like input
         if kind is nn.Linear:
-            layers.append(_numpy_linear(module))
+            fuse_relu = index + 1 < len(leaves) and type(leaves[index + 1]) is nn.ReLU
+            layers.append(_numpy_linear(module, fuse_relu))
         elif kind is nn.ReLU:
-            layers.append(_numpy_relu)
+            if index == 0 or type(leaves[index - 1]) is not nn.Linear:  # else fused into the linear layer
+                layers.append(_numpy_relu)
         elif kind is nn.Tanh:
             layers.append(np.tanh)
         elif kind is MaxOverActions and last:
@@ -426,8 +428,9 @@ def _numpy_mlp(modules: Iterable[nn.Module], input_rank: int) -> list[_Layer] | 
     return layers
 
 
-def _numpy_linear(module: nn.Linear) -> _Layer:
-    """``h @ W.T + b``; ``W`` and ``b`` are views of the parameters, so in-place updates of the module are seen."""
+def _numpy_linear(module: nn.Linear, relu: bool = False) -> _Layer:
+    """``h @ W.T + b`` (then ReLU, in place, if ``relu``); ``W`` and ``b`` are views of the parameters, so in-place
+    updates of the module are seen."""
     weight_t = module.weight.detach().numpy().T
     bias = None if module.bias is None else module.bias.detach().numpy()
 
@@ -435,13 +438,18 @@ def _numpy_linear(module: nn.Linear) -> _Layer:
         out = np.matmul(hidden, weight_t)
         if bias is not None:
             out += bias
+        if relu:
+            np.maximum(out, _ZERO, out=out)
         return out
 
     return linear
 
 
+_ZERO = np.float32(0.0)
+
+
 def _numpy_relu(hidden: np.ndarray) -> np.ndarray:
-    return np.maximum(hidden, np.float32(0.0))
+    return np.maximum(hidden, _ZERO)
 
 
 def _numpy_max_last(hidden: np.ndarray) -> np.ndarray:
