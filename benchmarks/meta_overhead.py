@@ -3,6 +3,7 @@ sizes, on CartPoles and GridMazes, in one run.
 
     python benchmarks/meta_overhead.py                 # both domains, default settings
     python benchmarks/meta_overhead.py --domain cartpoles --timesteps 50000 --repeats 3
+    python benchmarks/meta_overhead.py --first-order      # first-order MAML (the default is second order)
 
 Prints, per domain, each method's wall time, env steps/s and updates/s, and the ratio MetaDQN / naive averaging
 (median over interleaved repeats, so that background load hits both alike).
@@ -24,8 +25,8 @@ DOMAINS: dict[str, tuple[type[TaskSampler], str]] = {"cartpoles": (CartPoles, "M
 
 
 def timed_run(cls: type[MultiTaskDQN], policy: str, train: TaskSampler, timesteps: int,
-              settings: dict) -> tuple[float, int, int]:
-    model = cls(policy, train, seed=0, device="cpu", **settings)
+              settings: dict, meta_settings: dict) -> tuple[float, int, int]:
+    model = cls(policy, train, seed=0, device="cpu", **settings, **(meta_settings if cls is MetaDQN else {}))
     start = time.perf_counter()
     model.learn(timesteps)
     return time.perf_counter() - start, model.num_timesteps, model._n_updates
@@ -39,11 +40,14 @@ def main() -> None:
     parser.add_argument("--meta-batch-size", type=int, default=10)
     parser.add_argument("--steps-per-task", type=int, default=50)
     parser.add_argument("--gradient-steps", type=int, default=10)
+    parser.add_argument("--first-order", action="store_true", help="first-order MAML for MetaDQN")
     args = parser.parse_args()
     set_torch_threads()
     settings = dict(meta_batch_size=args.meta_batch_size, steps_per_task=args.steps_per_task,
                     gradient_steps=args.gradient_steps, batch_size=32)
-    print(f"settings: {settings}, {args.timesteps} env steps, {args.repeats} interleaved repeats")
+    meta_settings = dict(first_order=args.first_order)
+    print(f"settings: {settings}, MetaDQN {meta_settings}, {args.timesteps} env steps, {args.repeats} interleaved "
+          "repeats")
     for name in DOMAINS if args.domain == "all" else [args.domain]:
         distribution, policy = DOMAINS[name]
         train, _ = distribution().split(100, 1, seed=0)
@@ -51,7 +55,7 @@ def main() -> None:
         counts = {}
         for _ in range(args.repeats):
             for cls in (MetaDQN, NaiveAveragingDQN):
-                wall, steps, updates = timed_run(cls, policy, train, args.timesteps, settings)
+                wall, steps, updates = timed_run(cls, policy, train, args.timesteps, settings, meta_settings)
                 times[cls.__name__].append(wall)
                 counts[cls.__name__] = (steps, updates)
         assert counts["MetaDQN"] == counts["NaiveAveragingDQN"], counts
