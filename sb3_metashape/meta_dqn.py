@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from stable_baselines3.common.torch_layers import NatureCNN
+from torch import nn
 
 from sb3_metashape.analytic_maml import meta_loss_analytic, supports_analytic_meta_gradient
 from sb3_metashape.maml import TDBatch, meta_loss_batched, meta_loss_loop, meta_loss_vmap, unstack_batches
@@ -43,8 +44,8 @@ class MetaDQN(MultiTaskDQN):
     :param meta_gradient: ``"analytic"`` (closed form, for ReLU MLPs), ``"batched"`` (batched matmuls and grouped
         convolutions over tasks, for the layers :func:`~sb3_metashape.task_batched.supports_task_batching` covers),
         ``"vmap"`` (``torch.func.vmap`` over tasks), ``"loop"`` (one task at a time) or ``"auto"`` (the fastest on
-        CPU: analytic for ReLU MLPs, loop for NatureCNN, batched where covered, vmap otherwise); all give the same
-        meta-gradient
+        CPU: analytic for ReLU MLPs, batched for other covered MLPs, loop for NatureCNN, vmap otherwise); all give the
+        same meta-gradient
     :param kwargs: the arguments of :class:`~sb3_metashape.multitask_dqn.MultiTaskDQN`
     """
 
@@ -60,14 +61,16 @@ class MetaDQN(MultiTaskDQN):
     def _meta_gradient_form(self) -> str:
         if self.meta_gradient != "auto":
             return self.meta_gradient
-        # measured on one CPU thread, meta-batch of 10 (benchmarks/meta_gradient_forms.py): "analytic" is the fastest
-        # for the CartPole MLP, "batched" for the maze CNN; for NatureCNN on 64x64 frames the per-task loop is
-        # (oneDNN prefers many small convolutions to one grouped one); vmap takes the networks nothing else covers
+        # measured on one CPU thread, meta-batch of 10 (benchmarks/meta_gradient_forms.py, and whole runs of
+        # benchmarks/meta_overhead.py): "analytic" is the fastest for ReLU MLPs and "batched" for other MLPs; for
+        # CNNs vmap is (25.8 s against 30.1 s batched for a GridMazes run), except NatureCNN on 64x64 frames, where
+        # the per-task loop is (oneDNN prefers many small convolutions to one grouped one)
         if supports_analytic_meta_gradient(self.q_net):
             return "analytic"
         if isinstance(self.q_net.features_extractor, NatureCNN):
             return "loop"
-        return "batched" if supports_task_batching(self.q_net) else "vmap"
+        has_conv = any(isinstance(module, nn.Conv2d) for module in self.q_net.modules())
+        return "batched" if supports_task_batching(self.q_net) and not has_conv else "vmap"
 
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
         """``gradient_steps`` meta-updates of theta on the current meta-batch (eq. 8 inside eq. 9)."""

@@ -4,8 +4,9 @@
 and observations ``obs`` of shape ``(K, B, *obs_shape)``, the Q-values ``(K, B, n_actions)`` that
 ``functional_call(q_net, params_k, obs_k)`` gives for each task ``k``. Linear layers become ``baddbmm`` and
 convolutions one grouped convolution, so that the eq. 8/9 meta-gradient is a single small autograd graph. On one
-CPU thread that is about 2x faster than ``torch.func.vmap`` for the CartPole MLP, whose per-operator dispatch
-dominates at these sizes, and a little faster for the maze CNN (``benchmarks/meta_gradient_forms.py``).
+CPU thread that is about 2x faster than ``torch.func.vmap`` for the CartPole MLP, where vmap's per-operator
+dispatch dominates (``benchmarks/meta_gradient_forms.py``). For CNNs it is no faster than vmap, so ``MetaDQN`` uses
+it for the MLPs that :mod:`~sb3_metashape.analytic_maml` does not cover.
 
 It covers the layers SB3's and this package's networks are built of (``Linear``, ``Conv2d``, ``Flatten``,
 ``Sequential``, parameter-free activations, ``FlattenExtractor``, ``NatureCNN``, ``MazeCNN``);

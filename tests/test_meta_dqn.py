@@ -92,7 +92,7 @@ def test_auto_meta_gradient_picks_the_fastest_covered_form():
     assert MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2)._meta_gradient_form() == "analytic"
     tanh = MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, policy_kwargs={"activation_fn": th.nn.Tanh})
     assert tanh._meta_gradient_form() == "batched"
-    assert MetaDQN("CnnPolicy", mazes, meta_batch_size=2)._meta_gradient_form() == "batched"
+    assert MetaDQN("CnnPolicy", mazes, meta_batch_size=2)._meta_gradient_form() == "vmap"
     custom = MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, policy_kwargs={"features_extractor_class": Custom})
     assert custom._meta_gradient_form() == "vmap"
     assert MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, meta_gradient="loop")._meta_gradient_form() == "loop"
