@@ -121,6 +121,19 @@ class Case:
         model.learn(steps)
         return time.perf_counter() - wall, time.process_time() - cpu
 
+    def prior_call_seconds(self, calls: int = 500) -> float:
+        """Median seconds of one call of the prior on one observation (the shaping's own work per step), on a
+        warm cache; inside DQN the caches are colder."""
+        env = self.make_env()
+        prior = self.make_prior(env.observation_space)
+        batch = env.reset(seed=0)[0][None]
+        times = []
+        for _ in range(calls):
+            start = time.perf_counter()
+            prior(batch)
+            times.append(time.perf_counter() - start)
+        return statistics.median(times[calls // 10:])
+
     def shaping_share(self) -> tuple[float, float]:
         """Thread CPU seconds of one shaped ``learn(steps)`` and the part spent in the shaping wrapper itself."""
         inner = ThreadTimer(Monitor(self.make_env()))
@@ -173,6 +186,7 @@ def main() -> None:
         print(f"{name}: {case.steps} DQN steps, {args.reps} interleaved (plain, shaped) pairs, seconds")
         ratio = _report("wall", [t[0] for t in plain], [t[0] for t in shaped])
         _report("cpu ", [t[1] for t in plain], [t[1] for t in shaped])
+        print(f"  one prior call on one observation (warm cache): {case.prior_call_seconds() * 1e6:.0f} us")
         total, shaping = case.shaping_share()
         print(f"  shaping wrapper's own CPU time: {shaping / case.steps * 1e6:.0f} us/step, "
               f"{shaping / total:.1%} of a shaped run: overhead without others' noise {total / (total - shaping):.3f}x")
