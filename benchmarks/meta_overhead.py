@@ -4,6 +4,7 @@ sizes, on CartPoles and GridMazes, in one run.
     python benchmarks/meta_overhead.py                 # both domains, default settings
     python benchmarks/meta_overhead.py --domain cartpoles --timesteps 50000 --repeats 3
     python benchmarks/meta_overhead.py --first-order      # first-order MAML (the default is second order)
+    python benchmarks/meta_overhead.py --meta-gradient batched   # another form of the meta-gradient than "auto"
 
 Prints, per domain, each method's wall time, env steps/s and updates/s, and the ratio MetaDQN / naive averaging
 (median over interleaved repeats, so that background load hits both alike).
@@ -16,6 +17,7 @@ import statistics
 import time
 
 from sb3_metashape import MetaDQN, NaiveAveragingDQN
+from sb3_metashape.meta_dqn import META_LOSSES
 from sb3_metashape.multitask_dqn import MultiTaskDQN
 from sb3_metashape.tasks import CartPoles, GridMazes, TaskSampler
 from sb3_metashape.threads import set_torch_threads
@@ -41,11 +43,13 @@ def main() -> None:
     parser.add_argument("--steps-per-task", type=int, default=50)
     parser.add_argument("--gradient-steps", type=int, default=10)
     parser.add_argument("--first-order", action="store_true", help="first-order MAML for MetaDQN")
+    parser.add_argument("--meta-gradient", choices=["auto", *META_LOSSES], default="auto",
+                        help="MetaDQN's form of the meta-gradient")
     args = parser.parse_args()
     set_torch_threads()
     settings = dict(meta_batch_size=args.meta_batch_size, steps_per_task=args.steps_per_task,
                     gradient_steps=args.gradient_steps, batch_size=32)
-    meta_settings = dict(first_order=args.first_order)
+    meta_settings = dict(first_order=args.first_order, meta_gradient=args.meta_gradient)
     print(f"settings: {settings}, MetaDQN {meta_settings}, {args.timesteps} env steps, {args.repeats} interleaved "
           "repeats")
     for name in DOMAINS if args.domain == "all" else [args.domain]:
