@@ -25,6 +25,7 @@ from torch import nn
 
 from sb3_metashape.maml import TDBatch
 from sb3_metashape.policies import MD3QNetwork
+from sb3_metashape.task_batched import task_linear
 
 __all__ = ["meta_loss_analytic", "supports_analytic_meta_gradient"]
 
@@ -58,21 +59,14 @@ def _layers(q_net: MD3QNetwork, params: Params) -> Layers:
     return layers
 
 
-def _linear(x: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:
-    """``x W^T + b`` for ``x`` of shape ``(K, B, in)`` and a shared ``(out, in)`` or per-task ``(K, out, in)`` weight."""
-    if weight.dim() == 2:
-        return th.addmm(bias, x.reshape(-1, x.shape[-1]), weight.t()).view(*x.shape[:-1], -1)
-    return th.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
-
-
 def _forward(layers: Layers, x: th.Tensor) -> tuple[th.Tensor, list[th.Tensor], list[th.Tensor]]:
     """Head output ``(K, B, n_out)``, each layer's input, and the ReLU masks (0/1 floats)."""
     inputs, masks = [x], []
     for weight, bias in layers[:-1]:
-        z = _linear(inputs[-1], weight, bias)
+        z = task_linear(inputs[-1], weight, bias)
         masks.append((z > 0).to(z.dtype))
         inputs.append(z * masks[-1])
-    return _linear(inputs[-1], *layers[-1]), inputs, masks
+    return task_linear(inputs[-1], *layers[-1]), inputs, masks
 
 
 def _selector(head: th.Tensor, actions: th.Tensor, dueling: bool) -> th.Tensor:
@@ -122,7 +116,7 @@ def _hessian_vector_product(layers: Layers, inputs: list[th.Tensor], masks: list
     r_input = None  # R{input of the layer}; the observations do not depend on theta
     r_inputs = [r_input]
     for index, ((weight, _), (v_weight, v_bias)) in enumerate(zip(layers, direction)):
-        r_z = _linear(inputs[index], v_weight, v_bias)
+        r_z = task_linear(inputs[index], v_weight, v_bias)
         if r_input is not None:
             r_z = r_z + th.matmul(r_input, weight.transpose(-1, -2))
         if index < len(layers) - 1:

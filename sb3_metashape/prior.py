@@ -18,7 +18,6 @@ import hashlib
 import io
 import os
 import re
-from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -26,13 +25,12 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
-from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.common.vec_env import VecTransposeImage
 from torch import nn
 from torch.nn import functional as F
 
 from sb3_metashape.files import atomic_write_bytes
-from sb3_metashape.policies import MaxOverActions, SqueezeLast
+from sb3_metashape.numpy_mlp import NumpyLayer, numpy_mlp
 from sb3_metashape.version import __version__
 
 __all__ = ["Prior", "PriorFileError", "check_gamma", "describe_space_mismatch"]
@@ -43,7 +41,6 @@ _HEADER = re.compile(re.escape(_FORMAT).encode("ascii") + rb" (\d+) sha256=([0-9
 _PAYLOAD_KEYS = ("features_extractor", "value_head", "observation_space", "gamma", "normalize_images",
                  "transpose_images", "metadata")
 
-_Layer = Callable[[np.ndarray], np.ndarray]
 
 
 class PriorFileError(ValueError):
@@ -230,11 +227,11 @@ class Prior:
                              "values per observation")
         return hidden.reshape(len(obs)).astype(np.float64)
 
-    def _compile_numpy(self) -> list[_Layer] | None:
+    def _compile_numpy(self) -> list[NumpyLayer] | None:
         """The networks as numpy layers if they are a plain MLP on a Box space on the CPU, else ``None`` (torch)."""
         if not isinstance(self.observation_space, spaces.Box) or self.device.type != "cpu":
             return None
-        return _numpy_mlp([self.features_extractor, self.value_head], 1 + len(self.network_observation_space.shape))
+        return numpy_mlp([self.features_extractor, self.value_head], 1 + len(self.network_observation_space.shape))
 
     def _probe(self) -> None:
         """Evaluate one observation of the space, so that a prior whose networks do not fit fails now, not later."""
@@ -371,86 +368,3 @@ class Prior:
     def __repr__(self) -> str:
         return (f"Prior(observation_space={self.observation_space}, gamma={self.gamma}, "
                 f"trained_by={self.metadata.get('algorithm')})")
-
-
-# --- the numpy path -------------------------------------------------------------------------------------------
-def _leaves(modules: Iterable[nn.Module]) -> list[nn.Module] | None:
-    """The modules that ``modules`` apply in order, containers expanded; ``None`` if one has forward hooks.
-
-    Containers are ``Sequential`` and SB3's ``FlattenExtractor``, whose forward applies their children in order.
-    """
-    leaves: list[nn.Module] = []
-    for module in modules:
-        if module._forward_hooks or module._forward_pre_hooks:
-            return None
-        if type(module) in (nn.Sequential, FlattenExtractor):
-            inner = _leaves(module.children())
-            if inner is None:
-                return None
-            leaves += inner
-        elif type(module) is not nn.Identity:
-            leaves.append(module)
-    return leaves
-
-
-def _numpy_mlp(modules: Iterable[nn.Module], input_rank: int) -> list[_Layer] | None:
-    """``modules`` as numpy functions on the ``(n, 1, features)`` layout, or ``None`` if they are not a plain MLP.
-
-    Supported: ``Flatten()`` (first, or anywhere on flat features), ``Linear``, ``ReLU``, ``Tanh``, and last the value
-    tails of :meth:`~sb3_metashape.policies.MD3QNetwork.prior_modules`. Types are matched exactly, so a subclass with
-    its own ``forward`` goes to torch.
-
-    :param modules: the modules, applied in order
-    :param input_rank: rank of the network's input batch (2 for flat observations)
-    """
-    leaves = _leaves(modules)
-    if leaves is None:
-        return None
-    layers: list[_Layer] = []
-    for index, module in enumerate(leaves):
-        kind, last = type(module), index == len(leaves) - 1
-        if kind is nn.Flatten and module.start_dim == 1 and module.end_dim == -1:
-            continue  # the (n, 1, features) layout is already flat
-        if input_rank > 2 and index == 0:
-            return None  # a network that does not start by flattening its image-like input
-        if kind is nn.Linear:
-            fuse_relu = index + 1 < len(leaves) and type(leaves[index + 1]) is nn.ReLU
-            layers.append(_numpy_linear(module, fuse_relu))
-        elif kind is nn.ReLU:
-            if index == 0 or type(leaves[index - 1]) is not nn.Linear:  # else fused into the linear layer
-                layers.append(_numpy_relu)
-        elif kind is nn.Tanh:
-            layers.append(np.tanh)
-        elif kind is MaxOverActions and last:
-            layers.append(_numpy_max_last)
-        elif not (kind is SqueezeLast and last):  # the final reshape to (n,) squeezes
-            return None
-    return layers
-
-
-def _numpy_linear(module: nn.Linear, relu: bool = False) -> _Layer:
-    """``h @ W.T + b`` (then ReLU, in place, if ``relu``); ``W`` and ``b`` are views of the parameters, so in-place
-    updates of the module are seen."""
-    weight_t = module.weight.detach().numpy().T
-    bias = None if module.bias is None else module.bias.detach().numpy()
-
-    def linear(hidden: np.ndarray) -> np.ndarray:
-        out = np.matmul(hidden, weight_t)
-        if bias is not None:
-            out += bias
-        if relu:
-            np.maximum(out, _ZERO, out=out)
-        return out
-
-    return linear
-
-
-_ZERO = np.float32(0.0)
-
-
-def _numpy_relu(hidden: np.ndarray) -> np.ndarray:
-    return np.maximum(hidden, _ZERO)
-
-
-def _numpy_max_last(hidden: np.ndarray) -> np.ndarray:
-    return hidden.max(axis=-1)
