@@ -16,8 +16,10 @@ gradient attached, like the other forms in :mod:`sb3_metashape.maml`; the tests 
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
+import numpy as np
 import torch as th
 from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.torch_layers import FlattenExtractor
@@ -25,12 +27,11 @@ from torch import nn
 
 from sb3_metashape.maml import TDBatch
 from sb3_metashape.policies import MD3QNetwork
-from sb3_metashape.task_batched import task_linear
 
-__all__ = ["meta_loss_analytic", "supports_analytic_meta_gradient"]
+__all__ = ["analytic_meta_gradient", "meta_loss_analytic", "supports_analytic_meta_gradient"]
 
 Params = dict[str, th.Tensor]
-Layers = list[tuple[th.Tensor, th.Tensor]]  # (weight (.., out, in), bias (.., out)) per linear layer
+Layers = list[tuple[np.ndarray, np.ndarray]]  # (weight (.., out, in), bias (.., out)) per linear layer
 
 
 def supports_analytic_meta_gradient(q_net: nn.Module) -> bool:
@@ -51,118 +52,210 @@ def _head_names(q_net: MD3QNetwork) -> list[str]:
     return ["value_head", "advantage_head"] if q_net.dueling else ["q_head"]
 
 
+def _numpy(tensor: th.Tensor) -> np.ndarray:
+    return tensor.detach().cpu().numpy()
+
+
 def _layers(q_net: MD3QNetwork, params: Params) -> Layers:
     """Trunk layers, then the head(s) as one layer (dueling: output 0 is V, the others A)."""
-    layers = [(params[f"trunk.{i}.weight"], params[f"trunk.{i}.bias"]) for i in range(0, len(q_net.trunk), 2)]
+    layers = [(_numpy(params[f"trunk.{i}.weight"]), _numpy(params[f"trunk.{i}.bias"]))
+              for i in range(0, len(q_net.trunk), 2)]
     heads = _head_names(q_net)
-    layers.append((th.cat([params[f"{h}.weight"] for h in heads]), th.cat([params[f"{h}.bias"] for h in heads])))
+    layers.append((np.concatenate([_numpy(params[f"{h}.weight"]) for h in heads]),
+                   np.concatenate([_numpy(params[f"{h}.bias"]) for h in heads])))
     return layers
 
 
-def _forward(layers: Layers, x: th.Tensor) -> tuple[th.Tensor, list[th.Tensor], list[th.Tensor]]:
-    """Head output ``(K, B, n_out)``, each layer's input, and the ReLU masks (0/1 floats)."""
+def _linear(x: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> np.ndarray:
+    """``x W^T + b`` for inputs ``(K, B, in)`` and a weight shared by the tasks, ``(out, in)`` (one matrix product for
+    all tasks), or one per task, ``(K, out, in)`` (bias ``(out,)`` or ``(K, out)`` likewise)."""
+    if weight.ndim == 2:
+        out = x.reshape(-1, x.shape[-1]) @ weight.T
+        out += bias
+        return out.reshape(*x.shape[:-1], -1)
+    out = np.matmul(x, weight.transpose(0, 2, 1))
+    out += bias[:, None, :]
+    return out
+
+
+def _back_linear(delta: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """``delta W``: the gradient at a linear layer's input from the gradient at its output, ``(K, B, out)``."""
+    if weight.ndim == 2:
+        return (delta.reshape(-1, delta.shape[-1]) @ weight).reshape(*delta.shape[:-1], -1)
+    return np.matmul(delta, weight)
+
+
+def _outer_product(delta: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+    """Per-task weight gradient ``delta^T x``, ``(K, out, in)``."""
+    return np.matmul(delta.transpose(0, 2, 1), inputs)
+
+
+@functools.lru_cache(maxsize=32)
+def _ones(n: int, dtype: np.dtype) -> np.ndarray:
+    ones = np.ones(n, dtype)
+    ones.flags.writeable = False
+    return ones
+
+
+@functools.lru_cache(maxsize=32)
+def _eye(n: int, dtype: np.dtype) -> np.ndarray:
+    eye = np.eye(n, dtype=dtype)
+    eye.flags.writeable = False
+    return eye
+
+
+def _row_sum(x: np.ndarray) -> np.ndarray:
+    """``x.sum(-2)`` as a product with a vector of ones: several times faster than numpy's reduction on these shapes."""
+    return _ones(x.shape[-2], x.dtype) @ x
+
+
+def _selected(selector: np.ndarray, head: np.ndarray) -> np.ndarray:
+    """``sum(S * head, -1)``, ``(K, B)``."""
+    return np.einsum("kbo,kbo->kb", selector, head)
+
+
+def _forward(layers: Layers, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+    """Head output ``(K, B, n_out)``, each layer's input, and the ReLU masks (booleans)."""
     inputs, masks = [x], []
     for weight, bias in layers[:-1]:
-        z = task_linear(inputs[-1], weight, bias)
-        masks.append((z > 0).to(z.dtype))
-        inputs.append(z * masks[-1])
-    return task_linear(inputs[-1], *layers[-1]), inputs, masks
+        z = _linear(inputs[-1], weight, bias)
+        masks.append(z > 0)
+        inputs.append(np.maximum(z, 0, out=z))
+    return _linear(inputs[-1], *layers[-1]), inputs, masks
 
 
-def _selector(head: th.Tensor, actions: th.Tensor, dueling: bool) -> th.Tensor:
+def _selector(head: np.ndarray, actions: np.ndarray, dueling: bool) -> np.ndarray:
     """``S`` with ``Q(s, a_taken) = sum(S * head)``: eq. 7 ``V + A(a) - A(argmax A)``, or the plain Q head's ``Q(a)``."""
-    n_out = head.shape[-1]
     if not dueling:
-        return th.nn.functional.one_hot(actions, n_out).to(head.dtype)
-    advantage = head[..., 1:]
-    selector = th.zeros_like(head)
+        return _eye(head.shape[-1], head.dtype)[actions]
+    one_hot = _eye(head.shape[-1] - 1, head.dtype)
+    selector = np.empty_like(head)
     selector[..., 0] = 1.0
-    selector[..., 1:].scatter_add_(-1, actions.unsqueeze(-1), th.ones_like(head[..., :1]))
-    selector[..., 1:].scatter_add_(-1, advantage.argmax(dim=-1, keepdim=True), -th.ones_like(head[..., :1]))
+    selector[..., 1:] = one_hot[actions] - one_hot[head[..., 1:].argmax(-1)]
     return selector
 
 
-def _td_terms(head: th.Tensor, batch: TDBatch, dueling: bool, huber: bool
-              ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | float]:
+def _td_terms(head: np.ndarray, batch: TDBatch, dueling: bool, huber: bool
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | float]:
     """Per-task loss ``(K,)``, the selector, and the loss's first and second derivatives in ``Q(s, a)`` (``(K, B)``,
     divided by B for the mean)."""
-    selector = _selector(head, batch.actions.long(), dueling)
-    error = (selector * head).sum(-1) - batch.targets
+    selector = _selector(head, _numpy(batch.actions), dueling)
+    error = _selected(selector, head) - _numpy(batch.targets).astype(head.dtype, copy=False)
     n = error.shape[-1]
     if huber:  # smooth L1 with beta 1, as F.smooth_l1_loss
-        small = error.abs() < 1.0
-        loss = th.where(small, 0.5 * error.square(), error.abs() - 0.5)
-        return loss.mean(-1), selector, th.where(small, error, error.sign()) / n, small.to(error.dtype) / n
-    return error.square().mean(-1), selector, 2.0 * error / n, 2.0 / n
+        size = np.abs(error)
+        small = size < 1.0
+        loss = np.where(small, 0.5 * error * error, size - 0.5)
+        return loss.mean(-1), selector, np.where(small, error, np.sign(error)) / n, small.astype(error.dtype) / n
+    return (error * error).mean(-1), selector, (2.0 / n) * error, 2.0 / n
 
 
-def _backward(layers: Layers, inputs: list[th.Tensor], masks: list[th.Tensor], delta: th.Tensor
-              ) -> tuple[Layers, list[th.Tensor]]:
-    """Per-task gradients ``(K, out, in)``, ``(K, out)`` of each layer, and the gradient at each layer's output."""
+def _backward(layers: Layers, inputs: list[np.ndarray], masks: list[np.ndarray], delta: np.ndarray,
+              per_task: bool = True) -> tuple[Layers, list[np.ndarray]]:
+    """Gradients of each layer, per task ``(K, out, in)``, ``(K, out)`` or (``per_task=False``) their mean over tasks
+    (one matrix product over all tasks' rows), and the gradient at each layer's output."""
     grads: Layers = []
     deltas = []
     for index in reversed(range(len(layers))):
         deltas.append(delta)
-        grads.append((th.matmul(delta.transpose(-1, -2), inputs[index]), delta.sum(-2)))
+        grads.append(_weight_gradient(delta, inputs[index], per_task))
         if index:
-            delta = th.matmul(delta, layers[index][0]) * masks[index - 1]
+            delta = _back_linear(delta, layers[index][0])
+            delta *= masks[index - 1]
     return grads[::-1], deltas[::-1]
 
 
-def _hessian_vector_product(layers: Layers, inputs: list[th.Tensor], masks: list[th.Tensor], deltas: list[th.Tensor],
-                            selector: th.Tensor, second: th.Tensor | float, direction: Layers) -> Layers:
-    """``H_i v_i`` of the inner loss at theta for each task's direction ``v_i``: the R-operator along ``v_i`` of the
-    forward pass, then of the backward pass (ReLU's second derivative is 0)."""
+def _weight_gradient(delta: np.ndarray, inputs: np.ndarray, per_task: bool) -> tuple[np.ndarray, np.ndarray]:
+    """A linear layer's weight and bias gradients from the gradient at its output: per task, or their task mean."""
+    if per_task:
+        return _outer_product(delta, inputs), _row_sum(delta)
+    n_tasks = len(delta)
+    rows = delta.reshape(-1, delta.shape[-1])
+    weight = rows.T @ inputs.reshape(-1, inputs.shape[-1])
+    weight /= n_tasks
+    bias = _row_sum(rows)
+    bias /= n_tasks
+    return weight, bias
+
+
+def _hessian_vector_product(layers: Layers, inputs: list[np.ndarray], masks: list[np.ndarray],
+                            deltas: list[np.ndarray], selector: np.ndarray, second: np.ndarray | float,
+                            direction: Layers) -> Layers:
+    """``mean_i H_i v_i`` of the inner loss at theta, for each task's direction ``v_i``: the R-operator along ``v_i``
+    of the forward pass, then of the backward pass (ReLU's second derivative is 0), averaged over tasks."""
     r_input = None  # R{input of the layer}; the observations do not depend on theta
-    r_inputs = [r_input]
+    r_inputs: list[np.ndarray | None] = [r_input]
     for index, ((weight, _), (v_weight, v_bias)) in enumerate(zip(layers, direction)):
-        r_z = task_linear(inputs[index], v_weight, v_bias)
+        r_z = _linear(inputs[index], v_weight, v_bias)
         if r_input is not None:
-            r_z = r_z + th.matmul(r_input, weight.transpose(-1, -2))
+            r_z += _back_linear(r_input, weight.T)
         if index < len(layers) - 1:
             r_input = r_z * masks[index]
             r_inputs.append(r_input)
-    r_delta = (second * (selector * r_z).sum(-1)).unsqueeze(-1) * selector
+    r_delta = (second * _selected(selector, r_z))[..., None] * selector
     products: Layers = []
     for index in reversed(range(len(layers))):
-        r_weight = th.matmul(r_delta.transpose(-1, -2), inputs[index])
+        r_weight, r_bias = _weight_gradient(r_delta, inputs[index], per_task=False)
         if r_inputs[index] is not None:
-            r_weight = r_weight + th.matmul(deltas[index].transpose(-1, -2), r_inputs[index])
-        products.append((r_weight, r_delta.sum(-2)))
+            r_weight += _weight_gradient(deltas[index], r_inputs[index], per_task=False)[0]
+        products.append((r_weight, r_bias))
         if index:
-            r_delta = (th.matmul(r_delta, layers[index][0])
-                       + th.matmul(deltas[index], direction[index][0])) * masks[index - 1]
+            r_delta = _back_linear(r_delta, layers[index][0]) + np.matmul(deltas[index], direction[index][0])
+            r_delta *= masks[index - 1]
     return products[::-1]
 
 
-def _observations(q_net: MD3QNetwork, obs: th.Tensor) -> th.Tensor:
-    return preprocess_obs(obs, q_net.observation_space, q_net.normalize_images).flatten(start_dim=2)
+def _observations(q_net: MD3QNetwork, obs: th.Tensor, dtype: np.dtype) -> np.ndarray:
+    flat = preprocess_obs(obs, q_net.observation_space, q_net.normalize_images).flatten(start_dim=2)
+    return _numpy(flat).astype(dtype, copy=False)
 
 
-def _meta_gradient(q_net: MD3QNetwork, params: Params, inner: TDBatch, outer: TDBatch, alpha: float,
-                   first_order: bool, huber: bool) -> tuple[th.Tensor, th.Tensor, Params]:
-    """``(outer loss, mean inner loss, meta-gradient by parameter name)``."""
+def analytic_meta_gradient(q_net: MD3QNetwork, params: Params, inner: TDBatch, outer: TDBatch, alpha: float,
+                           first_order: bool = False, huber: bool = False) -> tuple[float, float, Params]:
+    """The eq. 9 outer loss, the mean inner loss and the meta-gradient of a network
+    :func:`supports_analytic_meta_gradient` covers, without autograd; :func:`meta_loss_analytic` attaches it to the
+    loss instead.
+
+    :param inner: the inner batches stacked over tasks (leading dim K)
+    :param outer: the outer batches stacked the same way
+    :return: ``(outer loss, mean inner loss, meta-gradient by parameter name)``
+    """
     theta = _layers(q_net, params)
-    head, inputs, masks = _forward(theta, _observations(q_net, inner.observations))
+    dtype = theta[0][0].dtype
+    head, inputs, masks = _forward(theta, _observations(q_net, inner.observations, dtype))
     inner_losses, selector, first, second = _td_terms(head, inner, q_net.dueling, huber)
-    grads, deltas = _backward(theta, inputs, masks, first.unsqueeze(-1) * selector)
+    grads, deltas = _backward(theta, inputs, masks, first[..., None] * selector)
     phi = [(w - alpha * gw, b - alpha * gb) for (w, b), (gw, gb) in zip(theta, grads)]  # eq. 8, all tasks
-    outer_head, outer_inputs, outer_masks = _forward(phi, _observations(q_net, outer.observations))
+    outer_head, outer_inputs, outer_masks = _forward(phi, _observations(q_net, outer.observations, dtype))
     outer_losses, outer_selector, outer_first, _ = _td_terms(outer_head, outer, q_net.dueling, huber)
-    at_phi, _ = _backward(phi, outer_inputs, outer_masks, outer_first.unsqueeze(-1) * outer_selector)
+    at_phi, _ = _backward(phi, outer_inputs, outer_masks, outer_first[..., None] * outer_selector,
+                          per_task=not first_order)  # u_i: per task as the directions of H_i u_i
     if first_order:
         meta = at_phi
-    else:  # (I - alpha H_i) u_i
+    else:  # mean_i (I - alpha H_i) u_i
         products = _hessian_vector_product(theta, inputs, masks, deltas, selector, second, at_phi)
-        meta = [(uw - alpha * hw, ub - alpha * hb) for (uw, ub), (hw, hb) in zip(at_phi, products)]
-    by_name: Params = {}
+        n_tasks = len(head)
+        meta = []
+        for u_and_h in zip(at_phi, products):
+            for u, h in zip(*u_and_h):  # weight, then bias: h <- mean(u) - alpha h, in place
+                h *= -alpha * n_tasks
+                h += u.sum(0)
+                h /= n_tasks
+            meta.append(u_and_h[1])
+    by_name: dict[str, np.ndarray] = {}
     for i, (weight, bias) in zip(range(0, len(q_net.trunk), 2), meta[:-1]):
-        by_name[f"trunk.{i}.weight"], by_name[f"trunk.{i}.bias"] = weight.mean(0), bias.mean(0)
+        by_name[f"trunk.{i}.weight"], by_name[f"trunk.{i}.bias"] = weight, bias
     head_weight, head_bias = meta[-1]
-    sizes = [params[f"{h}.bias"].shape[0] for h in _head_names(q_net)]
-    for name, weight, bias in zip(_head_names(q_net), head_weight.split(sizes, dim=1), head_bias.split(sizes, dim=1)):
-        by_name[f"{name}.weight"], by_name[f"{name}.bias"] = weight.mean(0), bias.mean(0)
-    return outer_losses.mean(), inner_losses.mean(), by_name
+    start = 0
+    for name in _head_names(q_net):
+        stop = start + params[f"{name}.bias"].shape[0]
+        by_name[f"{name}.weight"], by_name[f"{name}.bias"] = head_weight[start:stop], head_bias[start:stop]
+        start = stop
+    device = params[f"{_head_names(q_net)[0]}.bias"].device
+    tensors = {name: th.from_numpy(value) for name, value in by_name.items()}  # row slices: contiguous
+    if device.type != "cpu":
+        tensors = {name: tensor.to(device) for name, tensor in tensors.items()}
+    return float(outer_losses.mean()), float(inner_losses.mean()), tensors
 
 
 class _MetaLoss(th.autograd.Function):
@@ -172,10 +265,11 @@ class _MetaLoss(th.autograd.Function):
     def forward(ctx: Any, q_net: MD3QNetwork, names: list[str], inner: TDBatch, outer: TDBatch, alpha: float,
                 first_order: bool, huber: bool, *values: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         params = dict(zip(names, values))
-        outer_loss, inner_loss, grads = _meta_gradient(q_net, params, inner, outer, alpha, first_order, huber)
+        outer_loss, inner_loss, grads = analytic_meta_gradient(q_net, params, inner, outer, alpha, first_order, huber)
         ctx.grads = [grads[name] for name in names]
-        ctx.mark_non_differentiable(inner_loss)
-        return outer_loss, inner_loss
+        inner_tensor = values[0].new_tensor(inner_loss)
+        ctx.mark_non_differentiable(inner_tensor)
+        return values[0].new_tensor(outer_loss), inner_tensor
 
     @staticmethod
     def backward(ctx: Any, grad_outer: th.Tensor, _grad_inner: th.Tensor) -> tuple[Any, ...]:

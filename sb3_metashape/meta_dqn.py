@@ -7,7 +7,7 @@ from typing import Any
 from stable_baselines3.common.torch_layers import NatureCNN
 from torch import nn
 
-from sb3_metashape.analytic_maml import meta_loss_analytic, supports_analytic_meta_gradient
+from sb3_metashape.analytic_maml import analytic_meta_gradient, meta_loss_analytic, supports_analytic_meta_gradient
 from sb3_metashape.maml import TDBatch, meta_loss_batched, meta_loss_loop, meta_loss_vmap, unstack_batches
 from sb3_metashape.multitask_dqn import MultiTaskDQN
 from sb3_metashape.task_batched import supports_task_batching
@@ -86,13 +86,19 @@ class MetaDQN(MultiTaskDQN):
             # one gather for all tasks: rows of task i, then a second batch of each task for the outer loss
             batches = self._td_batches(self.replay_buffer.sample(task_ids * 2, batch_size), 2 * n_tasks)
             inner, outer = TDBatch(*(x[:n_tasks] for x in batches)), TDBatch(*(x[n_tasks:] for x in batches))
-            if form == "loop":
-                inner, outer = unstack_batches(inner), unstack_batches(outer)  # type: ignore[assignment]
-            outer_loss, inner_loss = meta_loss(self.q_net, params, inner, outer, self.inner_learning_rate,
-                                               self.first_order, self.huber)
-            self._apply_gradient(outer_loss)
-            outer_losses.append(outer_loss.item())
-            inner_losses.append(inner_loss.item())
+            if form == "analytic":  # the closed form gives the gradient itself: no autograd graph to go through
+                outer_loss, inner_loss, grads = analytic_meta_gradient(
+                    self.q_net, params, inner, outer, self.inner_learning_rate, self.first_order, self.huber)
+                self._apply_gradient(grads=grads)
+            else:
+                if form == "loop":
+                    inner, outer = unstack_batches(inner), unstack_batches(outer)  # type: ignore[assignment]
+                outer_tensor, inner_tensor = meta_loss(self.q_net, params, inner, outer, self.inner_learning_rate,
+                                                       self.first_order, self.huber)
+                self._apply_gradient(outer_tensor)
+                outer_loss, inner_loss = outer_tensor.item(), inner_tensor.item()
+            outer_losses.append(outer_loss)
+            inner_losses.append(inner_loss)
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/inner_loss", sum(inner_losses) / len(inner_losses))

@@ -248,9 +248,15 @@ class MultiTaskDQN(DQN):
         rows = (samples.observations, samples.actions.flatten().long(), targets)
         return TDBatch(*(x.view(n_batches, -1, *x.shape[1:]) for x in rows))
 
-    def _apply_gradient(self, loss: th.Tensor) -> None:
+    def _apply_gradient(self, loss: th.Tensor | None = None, grads: dict[str, th.Tensor] | None = None) -> None:
+        """One optimizer step of the online network, with gradient clipping, on the gradient of ``loss`` or on
+        ``grads`` (by parameter name of ``q_net``), given."""
         self.policy.optimizer.zero_grad()
-        loss.backward()
+        if grads is not None:
+            for name, parameter in self.q_net.named_parameters():
+                parameter.grad = grads[name]
+        else:
+            loss.backward()
         th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
         self.policy.optimizer.step()
 

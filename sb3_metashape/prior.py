@@ -30,7 +30,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_metashape.files import atomic_write_bytes
-from sb3_metashape.numpy_mlp import NumpyLayer, numpy_mlp
+from sb3_metashape.numpy_network import NumpyNetwork, numpy_network
 from sb3_metashape.version import __version__
 
 __all__ = ["Prior", "PriorFileError", "check_gamma", "describe_space_mismatch"]
@@ -101,12 +101,14 @@ class Prior:
         values = prior(np.zeros((5, 4), dtype=np.float32))   # shape (5,)
         env = PotentialShapingWrapper(gym.make("CartPole-v1"), prior)
 
-    Networks that are plain stacks of ``Flatten``/``Linear``/``ReLU``/``Tanh`` on a Box space (MLP MD3QN priors) are
-    evaluated on the CPU by a numpy path (:attr:`numpy_fast_path`), several times faster than torch on one
-    observation, that multiplies each observation as its own one-row matrix: a value never depends on the batch it is
-    evaluated in. It agrees with the torch modules to float32 rounding. Other networks (CNNs) are evaluated batched by
-    torch (channels_last memory for images), whose kernels depend on the batch size: the value of one observation in
-    batches of different sizes may differ in the last float32 bits (about 1e-7 relative).
+    Networks that are plain stacks of ``Conv2d``/``Flatten``/``Linear``/``ReLU``/``Tanh`` on a Box space (the MLP,
+    NatureCNN and MazeCNN MD3QN priors) are evaluated on the CPU by a numpy path (:attr:`numpy_fast_path`,
+    :mod:`sb3_metashape.numpy_network`), about 2x (CNN) to several times (MLP) faster than torch on one observation,
+    that multiplies each observation on its own: a value never depends on the batch it is evaluated in. It agrees with
+    the torch modules to float32 rounding. CNNs on batches of more than
+    :data:`~sb3_metashape.numpy_network.MAX_CONV_BATCH` observations, and other networks, are evaluated batched by
+    torch (channels_last memory for images), whose kernels depend on the batch size: there the value of one
+    observation may differ from its value alone in the last float32 bits (about 1e-7 relative).
 
     :param features_extractor: module mapping preprocessed observations to features
     :param value_head: module mapping features to one value per observation (shape ``(n,)`` or ``(n, 1)``)
@@ -157,7 +159,7 @@ class Prior:
         self._scale_images = self.normalize_images and is_image_space(self.network_observation_space)
         self.metadata = dict(metadata or {})
         self.metadata.setdefault("package_version", __version__)
-        self._numpy_layers = self._compile_numpy()
+        self._numpy_network = self._compile_numpy()
         # Torch runs image networks on channels_last memory: faster convolutions, and a channel-last observation batch
         # is then a view, not a copy.
         self._channels_last = len(self.network_observation_space.shape) == 3
@@ -175,14 +177,15 @@ class Prior:
         """
         obs = np.asarray(observations)
         channel_last = self._check_batch(obs)
-        if self._numpy_layers is not None:
+        if self._numpy_network is not None and self._numpy_network.takes(len(obs)):
             return self._numpy_values(np.transpose(obs, (0, 3, 1, 2)) if channel_last else obs)
         return self._torch_values(obs, channel_last)
 
     @property
     def numpy_fast_path(self) -> bool:
-        """Whether the prior is evaluated by the numpy path (a plain MLP on a Box space, on the CPU)."""
-        return self._numpy_layers is not None
+        """Whether the prior is evaluated by the numpy path (networks of the numpy subset on a Box space, on the CPU;
+        CNNs only on batches of up to :data:`~sb3_metashape.numpy_network.MAX_CONV_BATCH` observations)."""
+        return self._numpy_network is not None
 
     def _check_batch(self, obs: np.ndarray) -> bool:
         """Check the batch's shape; return whether it is channel-last images the network takes channel-first."""
@@ -215,23 +218,17 @@ class Prior:
         return values.reshape(len(obs)).cpu().numpy().astype(np.float64)
 
     def _numpy_values(self, obs: np.ndarray) -> np.ndarray:
-        # Layout (n, 1, features): each observation is a 1-row matrix, so every matmul is a stack of vector-matrix
-        # products and BLAS runs the same kernel on each observation whatever the batch size.
-        hidden = np.ascontiguousarray(obs, dtype=np.float32).reshape(len(obs), 1, -1)
-        if self._scale_images:
-            hidden = hidden / np.float32(255.0)  # as preprocess_obs: float32 / 255
-        for layer in self._numpy_layers:  # type: ignore[union-attr]
-            hidden = layer(hidden)
-        if hidden.size != len(obs):
-            raise ValueError(f"the value head must give one value per observation, got {hidden.size // len(obs)} "
-                             "values per observation")
-        return hidden.reshape(len(obs)).astype(np.float64)
+        values = self._numpy_network(obs, 255.0 if self._scale_images else None)  # type: ignore[misc]
+        if values.shape[1] != 1:
+            raise ValueError(f"the value head must give one value per observation, got {values.shape[1]} values "
+                             "per observation")
+        return values.reshape(len(obs)).astype(np.float64)
 
-    def _compile_numpy(self) -> list[NumpyLayer] | None:
-        """The networks as numpy layers if they are a plain MLP on a Box space on the CPU, else ``None`` (torch)."""
+    def _compile_numpy(self) -> NumpyNetwork | None:
+        """The networks as numpy layers if they are in the numpy subset on a Box space on the CPU, else ``None``."""
         if not isinstance(self.observation_space, spaces.Box) or self.device.type != "cpu":
             return None
-        return numpy_mlp([self.features_extractor, self.value_head], 1 + len(self.network_observation_space.shape))
+        return numpy_network([self.features_extractor, self.value_head], 1 + len(self.network_observation_space.shape))
 
     def _probe(self) -> None:
         """Evaluate one observation of the space, so that a prior whose networks do not fit fails now, not later."""
@@ -273,18 +270,18 @@ class Prior:
         self.device = th.device(device)
         self.features_extractor.to(self.device)
         self.value_head.to(self.device)
-        self._numpy_layers = self._compile_numpy()
+        self._numpy_network = self._compile_numpy()
         return self
 
     def __getstate__(self) -> dict[str, Any]:
         # The numpy layers are views of the parameters: rebuild them from the copied modules, never copy them.
         state = dict(self.__dict__)
-        del state["_numpy_layers"]
+        del state["_numpy_network"]
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
-        self._numpy_layers = self._compile_numpy()
+        self._numpy_network = self._compile_numpy()
 
     # --- files ----------------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:

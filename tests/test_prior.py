@@ -20,6 +20,8 @@ from stable_baselines3.common.vec_env import VecTransposeImage
 from torch import nn
 
 import sb3_metashape.files
+from sb3_metashape.extractors import MazeCNN
+from sb3_metashape.numpy_network import MAX_CONV_BATCH
 from sb3_metashape.policies import MD3QNetwork
 from sb3_metashape.potentials import RandomNetworkPotential
 from sb3_metashape.prior import Prior, PriorFileError, check_gamma
@@ -114,11 +116,12 @@ def test_networks_outside_the_numpy_subset_use_torch():
     assert not leaky.numpy_fast_path
 
 
-def test_image_prior_same_values_channel_last_and_first_and_as_sb3_feeds_the_cnn():
+@pytest.mark.parametrize("n", [3, 6])  # the numpy path (n <= MAX_CONV_BATCH), then torch
+def test_image_prior_same_values_channel_last_and_first_and_as_sb3_feeds_the_cnn(n):
     prior = RandomNetworkPotential(IMAGE, seed=0, n_actions=4)
     assert prior.transpose_images and prior.network_observation_space.shape == (3, 64, 64)
-    assert not prior.numpy_fast_path
-    obs = batch(IMAGE, 6)
+    assert prior.numpy_fast_path and (n <= MAX_CONV_BATCH) == (n == 3)
+    obs = batch(IMAGE, n)
     channel_first = np.ascontiguousarray(obs.transpose(0, 3, 1, 2))
     values = prior(obs)
     np.testing.assert_array_equal(values, prior(channel_first))
@@ -133,6 +136,57 @@ def test_image_prior_same_values_channel_last_and_first_and_as_sb3_feeds_the_cnn
     np.testing.assert_allclose(values, expected, rtol=1e-5, atol=1e-6)
     prior.check_observation_space(IMAGE)
     prior.check_observation_space(transposed)
+
+
+def maze_cnn_network(seed=0, space=spaces.Box(0, 255, (3, 8, 8), np.uint8)):
+    th.manual_seed(seed)
+    extractor = MazeCNN(space, features_dim=32, channels=(8, 16))  # 3x3 convolutions with padding 1
+    return MD3QNetwork(space, spaces.Discrete(4), extractor, extractor.features_dim, [16])
+
+
+@pytest.mark.parametrize("kind", ["nature", "maze"])
+def test_numpy_cnn_path_agrees_with_torch_and_does_not_depend_on_the_batch(kind):
+    if kind == "nature":
+        prior, space = RandomNetworkPotential(IMAGE, seed=1, n_actions=4), IMAGE
+    else:
+        space = spaces.Box(0, 255, (8, 8, 3), np.uint8)
+        prior = Prior(*maze_cnn_network().prior_modules(), space, 0.9)
+    assert prior.numpy_fast_path
+    obs = batch(space, 9, seed=2)
+    single = np.array([prior(obs[i:i + 1])[0] for i in range(9)])
+    expected = prior._torch_values(obs, channel_last=True)
+    np.testing.assert_allclose(single, expected, rtol=1e-5, atol=1e-6)
+    assert not np.array_equal(single, prior(np.zeros_like(obs[:9])))  # the values depend on the frames
+    for n in range(2, MAX_CONV_BATCH + 1):
+        np.testing.assert_array_equal(prior(obs[:n]), single[:n])
+        np.testing.assert_array_equal(prior(obs[9 - n:]), single[9 - n:])  # rows at another memory offset
+    np.testing.assert_allclose(prior(obs), single, rtol=1e-5, atol=1e-6)  # a larger batch: torch
+
+
+def test_numpy_cnn_path_sees_in_place_and_replaced_conv_weights():
+    space = spaces.Box(0, 255, (8, 8, 3), np.uint8)
+    prior = Prior(*maze_cnn_network().prior_modules(), space, 0.9)
+    obs = batch(space, 2)
+    conv = prior.features_extractor.cnn[0]
+    for change in (lambda: conv.weight.mul_(0.5), lambda: setattr(conv.weight, "data", conv.weight.data * 2.0)):
+        with th.no_grad():
+            change()
+        np.testing.assert_allclose(prior(obs), prior._torch_values(obs, channel_last=True), rtol=1e-5, atol=1e-6)
+
+
+def test_convolutions_outside_the_numpy_subset_use_torch():
+    space = spaces.Box(0.0, 1.0, (2, 6, 6), np.float32)
+    for conv in (nn.Conv2d(2, 4, 3, dilation=2), nn.Conv2d(2, 4, 3, groups=2), nn.Conv2d(2, 4, 3, padding="same"),
+                 nn.Conv2d(2, 4, 3, padding=1, padding_mode="reflect")):
+        head = nn.Sequential(conv, nn.ReLU(), nn.Flatten(), nn.LazyLinear(1))
+        head(th.zeros(1, 2, 6, 6))  # materialise the lazy layer
+        prior = Prior(nn.Identity(), head, space, 0.9)
+        assert not prior.numpy_fast_path
+    plain = Prior(nn.Identity(), nn.Sequential(nn.Conv2d(2, 4, 3, stride=2, padding=1), nn.Tanh(), nn.Flatten(),
+                                               nn.Linear(36, 1)), space, 0.9)
+    assert plain.numpy_fast_path
+    obs = batch(space, 3)
+    np.testing.assert_allclose(plain(obs), plain._torch_values(obs, channel_last=False), rtol=1e-5, atol=1e-6)
 
 
 def test_image_mlp_prior_scales_and_transposes_like_sb3():

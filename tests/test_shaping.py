@@ -19,6 +19,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, is_vecenv_wrapped
 
+from sb3_metashape.numpy_network import MAX_CONV_BATCH
 from sb3_metashape.potentials import RandomNetworkPotential
 from sb3_metashape.prior import PriorFileError
 from sb3_metashape.shaping import (
@@ -191,8 +192,11 @@ def test_vec_equals_per_env_wrapper_bit_for_bit(case):
     assert n_done > 20  # many auto-resets were exercised
 
 
-def test_vec_with_cnn_prior_agrees_with_per_env_to_float_tolerance():
-    """CNN priors are evaluated batched by torch: equal to float32 rounding, not bit for bit (docs/prior.md)."""
+@pytest.mark.parametrize("n_envs", [2, 6])
+def test_vec_with_cnn_prior_agrees_with_per_env(n_envs):
+    """CNN priors take batches of up to MAX_CONV_BATCH observations by numpy, one observation at a time (bit for bit
+    the per-env values), larger ones batched by torch (equal to float32 rounding; docs/prior.md). The vec wrapper's
+    batch holds up to 2 * n_envs observations (the first observations of auto-reset envs too)."""
 
     class Frames(gym.Env):
         observation_space = spaces.Box(0, 255, (64, 64, 3), np.uint8)
@@ -211,15 +215,19 @@ def test_vec_with_cnn_prior_agrees_with_per_env_to_float_tolerance():
             return self.np_random.integers(0, 256, (64, 64, 3), dtype=np.uint8)
 
     prior = RandomNetworkPotential(Frames.observation_space, seed=0)
-    per_env = DummyVecEnv([lambda: PotentialShapingWrapper(Frames(), prior) for _ in range(3)])
-    vec = VecPotentialShaping(DummyVecEnv([Frames for _ in range(3)]), prior)
+    per_env = DummyVecEnv([lambda: PotentialShapingWrapper(Frames(), prior) for _ in range(n_envs)])
+    vec = VecPotentialShaping(DummyVecEnv([Frames for _ in range(n_envs)]), prior)
     per_env.seed(1)
     vec.seed(1)
-    actions = np.random.default_rng(1).integers(0, 2, size=(12, 3))
+    actions = np.random.default_rng(1).integers(0, 2, size=(12, n_envs))
     _, out_a = _rollout(per_env, actions)
     _, out_b = _rollout(vec, actions)
+    exact = 2 * n_envs <= MAX_CONV_BATCH
     for (ra, da, _, _), (rb, db, _, _) in zip(out_a, out_b):
-        np.testing.assert_allclose(ra, rb, rtol=1e-5, atol=1e-6)
+        if exact:
+            np.testing.assert_array_equal(ra, rb)
+        else:
+            np.testing.assert_allclose(ra, rb, rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(da, db)
 
 
