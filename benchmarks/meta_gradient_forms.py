@@ -7,7 +7,8 @@ against a plain TD-loss gradient on the same transitions.
 The networks are MetaDQN's defaults: the CartPole MLP (two hidden layers of 32), the GridMazes ``MazeCNN`` and
 ``NatureCNN`` on 64x64x3 frames (CoinRun's size). Batches are random, ``--tasks`` tasks of ``--batch-size``
 transitions for the inner step and as many for the outer loss. Each time is the median over ``--repeats`` calls,
-after two warm-up calls; ``maxdiff`` is the largest difference of the meta-gradient from the loop form's.
+after two warm-up calls; ``maxdiff`` is the largest difference of the meta-gradient from the loop form's. The
+``analytic`` row times ``analytic_meta_gradient``, the gradient without autograd, as ``MetaDQN`` uses it.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import FlattenExtractor, NatureCNN
 
-from sb3_metashape.analytic_maml import supports_analytic_meta_gradient
+from sb3_metashape.analytic_maml import analytic_meta_gradient, supports_analytic_meta_gradient
 from sb3_metashape.extractors import MazeCNN
 from sb3_metashape.maml import TDBatch, stack_batches, td_loss
 from sb3_metashape.meta_dqn import META_LOSSES
@@ -96,6 +97,9 @@ def main() -> None:
                 arguments = (stack_batches(inner), stack_batches(outer)) if stacked else (inner, outer)
 
                 def meta_gradient() -> tuple[th.Tensor, ...]:
+                    if form == "analytic":  # what MetaDQN calls: the gradient itself, no autograd
+                        grads = analytic_meta_gradient(net, params, *arguments, 0.01, first_order)[2]
+                        return tuple(grads[name] for name in params)
                     loss, _ = META_LOSSES[form](net, params, *arguments, 0.01, first_order)
                     return th.autograd.grad(loss, list(params.values()))
 

@@ -6,8 +6,9 @@ sizes, on CartPoles and GridMazes, in one run.
     python benchmarks/meta_overhead.py --first-order      # first-order MAML (the default is second order)
     python benchmarks/meta_overhead.py --meta-gradient batched   # another form of the meta-gradient than "auto"
 
-Prints, per domain, each method's wall time, env steps/s and updates/s, and the ratio MetaDQN / naive averaging
-(median over interleaved repeats, so that background load hits both alike).
+Prints, per domain, each method's median wall time, env steps/s and updates/s, and the ratio MetaDQN / naive
+averaging two ways: the median of the ratios of interleaved pairs (so that background load hits both alike) and the
+ratio of each method's fastest run (the least disturbed: other processes only add time to these deterministic runs).
 """
 
 from __future__ import annotations
@@ -68,7 +69,9 @@ def main() -> None:
             wall = statistics.median(walls)
             print(f"{name:<10} {method:<18} {wall:7.2f} s  {steps / wall:9.0f} env steps/s  {updates / wall:7.1f} updates/s")
         ratio = statistics.median(m / n for m, n in zip(times["MetaDQN"], times["NaiveAveragingDQN"]))
-        print(f"{name:<10} ratio MetaDQN / naive averaging: {ratio:.2f}x  ({steps} env steps, {updates} updates each)")
+        fastest = min(times["MetaDQN"]) / min(times["NaiveAveragingDQN"])
+        print(f"{name:<10} ratio MetaDQN / naive averaging: {ratio:.2f}x median of pairs, {fastest:.2f}x fastest runs "
+              f"({steps} env steps, {updates} updates each)")
 
 
 if __name__ == "__main__":

@@ -8,9 +8,13 @@ default DQN hyper-parameters) on
 * ``cnn``: a synthetic 64x64x3 uint8 image env with ``CnnPolicy``, shaped by a NatureCNN MD3QN prior (the CoinRun
   architecture, evaluated by torch).
 
-Runs are interleaved (plain, shaped, plain, shaped, ...) after one untimed warm-up of each, and the median of the
-per-pair ratios ``shaped / plain`` is reported, so that load from other processes hits both alike. The targets, at
-most 1.05x (MLP) and 1.10x (CNN), apply to the wall-time ratio; the process CPU-time ratio is printed too.
+Runs are interleaved (plain, shaped, plain, shaped, ...) after one untimed warm-up of each, so that load from other
+processes hits both alike. Two ratios are printed: the median of the per-pair ratios ``shaped / plain`` and the
+ratio of the fastest shaped run to the fastest plain run. The runs are deterministic (same seed, same work), and on a
+shared machine other processes only ever add time (identical runs here spread by 25%, in CPU time too), so the
+fastest run of each kind is the least disturbed one and their ratio is the steadier estimate, as ``timeit``
+recommends for timings. The targets, at most 1.05x (MLP) and 1.10x (CNN), are checked on that wall-time ratio; the
+process CPU-time ratios are printed too.
 
 On a busy machine single runs vary by +-15%, more than the effect measured. One more, instrumented shaped run
 therefore measures the thread CPU time spent in the shaping wrapper itself (its ``step``/``reset`` less the env it
@@ -158,11 +162,14 @@ def _cases(mlp_steps: int, cnn_steps: int) -> dict[str, Case]:
 
 
 def _report(label: str, plain: list[float], shaped: list[float]) -> float:
-    """Print the times of one measure and return the median per-pair ratio."""
+    """Print the times of one measure, the median per-pair ratio and the ratio of the fastest runs; return the
+    latter."""
     ratios = [s / p for p, s in zip(plain, shaped)]
+    fastest = min(shaped) / min(plain)
     print(f"  {label}: plain {' '.join(f'{t:.2f}' for t in plain)} | shaped {' '.join(f'{t:.2f}' for t in shaped)}")
-    print(f"        pair ratios {' '.join(f'{r:.3f}' for r in ratios)} | median {statistics.median(ratios):.3f}x")
-    return statistics.median(ratios)
+    print(f"        pair ratios {' '.join(f'{r:.3f}' for r in ratios)} | median {statistics.median(ratios):.3f}x"
+          f" | fastest shaped / fastest plain {fastest:.3f}x")
+    return fastest
 
 
 def main() -> None:
@@ -192,7 +199,7 @@ def main() -> None:
               f"{shaping / total:.1%} of a shaped run: overhead without others' noise {total / (total - shaping):.3f}x")
         ok = ratio <= TARGETS[name]
         failed |= not ok
-        print(f"  => wall-time overhead (median ratio) {ratio:.3f}x, target <= {TARGETS[name]:.2f}x: "
+        print(f"  => wall-time overhead (fastest runs) {ratio:.3f}x, target <= {TARGETS[name]:.2f}x: "
               f"{'ok' if ok else 'MISSED'}")
     raise SystemExit(1 if failed else 0)
 

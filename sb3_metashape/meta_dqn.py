@@ -44,8 +44,8 @@ class MetaDQN(MultiTaskDQN):
     :param meta_gradient: ``"analytic"`` (closed form, for ReLU MLPs), ``"batched"`` (batched matmuls and grouped
         convolutions over tasks, for the layers :func:`~sb3_metashape.task_batched.supports_task_batching` covers),
         ``"vmap"`` (``torch.func.vmap`` over tasks), ``"loop"`` (one task at a time) or ``"auto"`` (the fastest on
-        CPU: analytic for ReLU MLPs, batched for other covered MLPs, loop for NatureCNN, vmap otherwise); all give the
-        same meta-gradient
+        CPU: analytic for ReLU MLPs, batched for other covered MLPs and for ReLU MLPs on other devices, loop for
+        NatureCNN, vmap otherwise); all give the same meta-gradient
     :param kwargs: the arguments of :class:`~sb3_metashape.multitask_dqn.MultiTaskDQN`
     """
 
@@ -57,16 +57,26 @@ class MetaDQN(MultiTaskDQN):
         self.first_order = first_order
         self.meta_gradient = meta_gradient
         super().__init__(policy, task_sampler, **kwargs)
+        if hasattr(self, "q_net"):
+            self._meta_gradient_form()  # an explicit form that does not cover the network fails now, not in learn()
 
     def _meta_gradient_form(self) -> str:
+        """The form of the meta-gradient to use; raises ``ValueError`` for a form that does not cover the network."""
+        if self.meta_gradient == "analytic" and not supports_analytic_meta_gradient(self.q_net):
+            raise ValueError("meta_gradient='analytic' covers ReLU MLPs on flat observations (see "
+                             f"supports_analytic_meta_gradient), not this network: {type(self.q_net).__name__} with "
+                             f"{type(self.q_net.features_extractor).__name__}; use 'auto'")
+        if self.meta_gradient == "batched" and not supports_task_batching(self.q_net):
+            raise ValueError("meta_gradient='batched' does not cover a layer of this network (see "
+                             "supports_task_batching); use 'auto'")
         if self.meta_gradient != "auto":
             return self.meta_gradient
         # measured on one CPU thread, meta-batch of 10 (benchmarks/meta_gradient_forms.py, and whole runs of
         # benchmarks/meta_overhead.py): "analytic" is the fastest for ReLU MLPs and "batched" for other MLPs; for
         # CNNs vmap is (25.8 s against 30.1 s batched for a GridMazes run), except NatureCNN on 64x64 frames, where
         # the per-task loop is (oneDNN prefers many small convolutions to one grouped one)
-        if supports_analytic_meta_gradient(self.q_net):
-            return "analytic"
+        if supports_analytic_meta_gradient(self.q_net):  # numpy: on the CPU; elsewhere batched, on the device
+            return "analytic" if self.device.type == "cpu" else "batched"
         if isinstance(self.q_net.features_extractor, NatureCNN):
             return "loop"
         has_conv = any(isinstance(module, nn.Conv2d) for module in self.q_net.modules())

@@ -96,6 +96,11 @@ def test_auto_meta_gradient_picks_the_fastest_covered_form():
     custom = MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, policy_kwargs={"features_extractor_class": Custom})
     assert custom._meta_gradient_form() == "vmap"
     assert MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, meta_gradient="loop")._meta_gradient_form() == "loop"
+    with pytest.raises(ValueError, match="'analytic' covers ReLU MLPs"):
+        MetaDQN("CnnPolicy", mazes, meta_batch_size=2, meta_gradient="analytic")
+    with pytest.raises(ValueError, match="'batched' does not cover"):
+        MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, meta_gradient="batched",
+                policy_kwargs={"features_extractor_class": Custom})
 
 
 def test_naive_averaging_uses_one_shared_buffer_and_no_inner_step(splits):
