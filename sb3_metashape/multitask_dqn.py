@@ -27,7 +27,7 @@ from sb3_metashape.maml import TDBatch, double_dqn_targets
 from sb3_metashape.policies import CnnPolicy, MD3QNPolicy, MlpPolicy
 from sb3_metashape.prior import Prior
 from sb3_metashape.task_buffers import TaskReplayBuffers
-from sb3_metashape.tasks.base import Task, TaskSampler
+from sb3_metashape.tasks.base import Task, TaskSampler, TaskSet
 
 __all__ = ["MultiTaskDQN", "CheckpointError"]
 
@@ -131,7 +131,8 @@ class MultiTaskDQN(DQN):
             train_freq=(steps_per_task, "step"),
             gradient_steps=gradient_steps,
             replay_buffer_class=TaskReplayBuffers,
-            replay_buffer_kwargs={"n_steps": n_steps, "shared": self.shared_buffer},
+            replay_buffer_kwargs={"n_steps": n_steps, "shared": self.shared_buffer,
+                                  "n_tasks": len(task_sampler) if isinstance(task_sampler, TaskSet) else None},
             n_steps=1,  # n-step returns live in TaskReplayBuffers
             target_update_interval=target_update_interval,
             exploration_fraction=exploration_fraction,

@@ -39,6 +39,9 @@ class TaskReplayBuffers:
     :param n_steps: multi-step return length
     :param gamma: discount of the n-step returns
     :param shared: one pool for all tasks (naive averaging): the slots are the env columns
+    :param n_tasks: how many distinct tasks will be stored, if known (the train split's size): the slots for all of
+        them are allocated at once (``np.zeros``: memory is committed as rows are written), instead of doubling and
+        copying the arrays as new tasks come
     """
 
     def __init__(
@@ -52,6 +55,7 @@ class TaskReplayBuffers:
         n_steps: int = 1,
         gamma: float = 0.99,
         shared: bool = False,
+        n_tasks: int | None = None,
     ) -> None:
         if optimize_memory_usage:
             raise ValueError("TaskReplayBuffers does not support optimize_memory_usage")
@@ -69,7 +73,7 @@ class TaskReplayBuffers:
         self.action_dim = get_action_dim(action_space)
         self.slots: dict[str, int] = {}
         self.current: np.ndarray = np.arange(n_envs) if shared else np.zeros(0, dtype=np.int64)
-        self._allocate(n_envs)
+        self._allocate(n_envs if shared or n_tasks is None else max(n_envs, n_tasks))
         if shared:
             self.slots = {f"env{i}": i for i in range(n_envs)}
 

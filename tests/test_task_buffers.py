@@ -59,3 +59,26 @@ def test_tasks_get_their_own_rings_and_the_cut_is_a_time_limit():
     assert batch.observations.shape == (12, 2)
     assert (batch.observations[4:8] == 2.0).all()  # b only ever saw env 1
     assert set(batch.observations[:4, 0].tolist()) <= {1.0, 2.0}  # a: env 0, then env 1
+
+
+@pytest.mark.parametrize("n_tasks", [None, 5])
+def test_slots_grow_or_are_allocated_once_keeping_the_data(n_tasks):
+    buffers = TaskReplayBuffers(4, OBS, ACT, device="cpu", n_envs=2, n_tasks=n_tasks)
+    assert len(buffers.pos) == (2 if n_tasks is None else 5)
+    for round_ in range(3):  # tasks t0..t5: six slots, more than allocated either way
+        buffers.set_tasks([f"t{2 * round_}", f"t{2 * round_ + 1}"])
+        obs = np.array([[2.0 * round_, 0.0], [2.0 * round_ + 1, 0.0]], dtype=np.float32)
+        buffers.add(obs, obs, np.zeros((2, 1)), np.zeros(2), np.array([False, False]), [{}, {}])
+    assert len(buffers.slots) == 6 and len(buffers.pos) >= 6
+    for i in range(6):
+        assert buffers.size(f"t{i}") == 1
+        assert buffers.observations[buffers.slots[f"t{i}"], 0, 0] == i
+
+
+def test_meta_training_allocates_a_slot_per_task_of_the_split():
+    from sb3_metashape import MetaDQN, NaiveAveragingDQN
+    from sb3_metashape.tasks import CartPoles
+
+    train, _ = CartPoles().split(12, 1, seed=0)
+    assert len(MetaDQN("MlpPolicy", train, meta_batch_size=3).replay_buffer.pos) == 12
+    assert len(NaiveAveragingDQN("MlpPolicy", train, meta_batch_size=3).replay_buffer.pos) == 3
