@@ -7,11 +7,17 @@ meta-gradient of ``mean_i L_i(phi_i(theta))``, ``phi_i = theta - alpha grad L_i(
 
 (first order: ``G = mean_i u_i``). This module writes out the forward pass, the backward pass and the
 Hessian-vector product ``H_i u_i`` (Pearlmutter's R-operator: the backward pass differentiated along ``u_i``) as
-batched matmuls over tasks. Within a linear region of the network (fixed ReLU pattern and fixed greedy action of the
-``max`` in eq. 7) the TD loss is a quadratic in each layer's output, so the product needs only the masks of the
-inner forward pass. At the sizes of the paper's CartPole net this is several times faster than autograd's double
-backward, whose per-operator cost dominates there. :func:`meta_loss_analytic` returns the outer loss with this
-gradient attached, like the other forms in :mod:`sb3_metashape.maml`; the tests check it against them.
+numpy matrix products: one product over all tasks' rows where the weights are theta's, a stack of per-task products
+where they are ``phi_i``'s or ``u_i``'s. Within a linear region of the network (fixed ReLU pattern and fixed greedy
+action of the ``max`` in eq. 7) the TD loss is a quadratic in each layer's output, so the product needs only the
+masks of the inner forward pass. At the sizes of the paper's CartPole net the cost is the number of array
+operations, not arithmetic, and numpy's per-call cost is a fraction of torch's. So this is about 6x faster than
+autograd's double backward through vmap, and costs 1.3-1.5x a plain TD gradient
+(``benchmarks/meta_gradient_forms.py``).
+
+:func:`analytic_meta_gradient` returns the gradient itself, which ``MetaDQN`` hands to its optimizer.
+:func:`meta_loss_analytic` returns the outer loss with this gradient attached, like the other forms in
+:mod:`sb3_metashape.maml`; the tests check it against them.
 """
 
 from __future__ import annotations
@@ -216,9 +222,15 @@ def analytic_meta_gradient(q_net: MD3QNetwork, params: Params, inner: TDBatch, o
     :func:`supports_analytic_meta_gradient` covers, without autograd; :func:`meta_loss_analytic` attaches it to the
     loss instead.
 
+    :param q_net: the network (its structure; the values are ``params``)
+    :param params: theta, every parameter of ``q_net`` by name (CPU tensors are read without a copy)
     :param inner: the inner batches stacked over tasks (leading dim K)
     :param outer: the outer batches stacked the same way
-    :return: ``(outer loss, mean inner loss, meta-gradient by parameter name)``
+    :param alpha: the inner step size of eq. 8
+    :param first_order: drop the Hessian term (first-order MAML)
+    :param huber: Huber (smooth L1) TD loss instead of the squared error
+    :return: ``(outer loss, mean inner loss, meta-gradient by parameter name)``, the gradients on ``params``'
+        device
     """
     theta = _layers(q_net, params)
     dtype = theta[0][0].dtype
