@@ -247,13 +247,9 @@ def analytic_meta_gradient(q_net: MD3QNetwork, params: Params, inner: TDBatch, o
     else:  # mean_i (I - alpha H_i) u_i
         products = _hessian_vector_product(theta, inputs, masks, deltas, selector, second, at_phi)
         n_tasks = len(head)
-        meta = []
-        for u_and_h in zip(at_phi, products):
-            for u, h in zip(*u_and_h):  # weight, then bias: h <- mean(u) - alpha h, in place
-                h *= -alpha * n_tasks
-                h += u.sum(0)
-                h /= n_tasks
-            meta.append(u_and_h[1])
+        meta = [((u_weight.sum(0) - alpha * n_tasks * h_weight) / n_tasks,
+                 (u_bias.sum(0) - alpha * n_tasks * h_bias) / n_tasks)
+                for (u_weight, u_bias), (h_weight, h_bias) in zip(at_phi, products)]
     by_name: dict[str, np.ndarray] = {}
     for i, (weight, bias) in zip(range(0, len(q_net.trunk), 2), meta[:-1]):
         by_name[f"trunk.{i}.weight"], by_name[f"trunk.{i}.bias"] = weight, bias

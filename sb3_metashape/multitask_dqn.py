@@ -249,9 +249,11 @@ class MultiTaskDQN(DQN):
         rows = (samples.observations, samples.actions.flatten().long(), targets)
         return TDBatch(*(x.view(n_batches, -1, *x.shape[1:]) for x in rows))
 
-    def _apply_gradient(self, loss: th.Tensor | None = None, grads: dict[str, th.Tensor] | None = None) -> None:
+    def _apply_gradient(self, loss: th.Tensor | None = None, *, grads: dict[str, th.Tensor] | None = None) -> None:
         """One optimizer step of the online network, with gradient clipping, on the gradient of ``loss`` or on
-        ``grads`` (by parameter name of ``q_net``), given."""
+        ``grads`` (by parameter name of ``q_net``): exactly one of them."""
+        if (loss is None) == (grads is None):
+            raise ValueError("give either loss or grads")
         self.policy.optimizer.zero_grad()
         if grads is not None:
             for name, parameter in self.q_net.named_parameters():

@@ -7,10 +7,12 @@ numpy's per-call cost is far below torch's, which is most of what shaping costs:
 Every product is a stack of one matrix product per observation (numpy's ``matmul`` on an ``(n, rows, features)``
 stack calls BLAS once per observation), so a value never depends on the batch it is evaluated in. That re-reads
 the weights once per observation: for networks with convolutions torch's batched kernels win from about 5
-observations on (NatureCNN on 64x64 frames), so :attr:`NumpyNetwork.max_batch` caps the batches numpy takes. Two
-layouts flow
-between the layers: images as ``(n, height, width, channels)`` float32 (channel-last, so that a convolution's
-patches are copied in long contiguous runs) and flat features as ``(n, 1, features)``.
+observations on (NatureCNN on 64x64 frames), so :attr:`NumpyNetwork.max_batch` caps the batches numpy takes.
+
+Two layouts flow between the layers: images as ``(n, height, width, channels)`` float32 (channel-last, so that a
+convolution's patches are copied in long contiguous runs) and flat features as ``(n, 1, features)``. All weights
+are views of the parameters (convolutions need them in ``channels_last`` memory), so in-place updates of the
+modules are seen; a parameter given a new tensor (``p.data = ...``) is not, and needs the network compiled again.
 """
 
 from __future__ import annotations
@@ -164,28 +166,22 @@ def _numpy_linear(module: nn.Linear, relu: bool = False) -> NumpyLayer:
 
 def _numpy_conv(module: nn.Conv2d, relu: bool = False) -> NumpyLayer | None:
     """A convolution on ``(n, h, w, c)`` as one matrix product per observation of its patches (im2col), then the
-    bias (and ReLU, in place, if ``relu``); ``None`` for dilated, grouped or non-zero-padded convolutions.
+    bias (and ReLU, in place, if ``relu``); ``None`` for dilated, grouped or non-zero-padded convolutions, and for a
+    weight not in ``channels_last`` memory.
 
-    The patches are copied in ``(kh, kw, c)`` order, contiguous runs of channel-last memory, which needs the weight
-    permuted to that order: a copy, remade whenever the parameter changes (in place or replaced), so that in-place
-    updates of the module are seen as with the linear layers.
+    The patches are copied in ``(kh, kw, c)`` order, contiguous runs of channel-last memory. A ``channels_last``
+    weight ``(out, c, kh, kw)`` is stored in ``(out, kh, kw, c)`` order, so its matrix is a view of the parameter,
+    as with the linear layers: in-place updates of the module are seen.
     """
     if (module.groups != 1 or module.dilation != (1, 1) or module.padding_mode != "zeros"
             or isinstance(module.padding, str)):
         return None
     (kh, kw), (sh, sw), (ph, pw) = module.kernel_size, module.stride, module.padding
-    parameter = module.weight
+    by_patch = module.weight.detach().numpy().transpose(0, 2, 3, 1)  # (out, kh, kw, c)
+    if not by_patch.flags.c_contiguous:
+        return None  # reshaping would copy, and the copy would not see updates
+    weight_t = by_patch.reshape(len(by_patch), -1).T  # (kh * kw * c, out), a view
     bias = None if module.bias is None else module.bias.detach().numpy()
-    cache: dict[str, object] = {"key": None}
-
-    def weight_t() -> np.ndarray:
-        key = (parameter._version, parameter.data_ptr())
-        if cache["key"] != key:  # (out, c, kh, kw) -> (kh * kw * c, out)
-            out_channels = parameter.shape[0]
-            cache["weight"] = np.ascontiguousarray(parameter.detach().numpy().transpose(2, 3, 1, 0)).reshape(
-                -1, out_channels)
-            cache["key"] = key
-        return cache["weight"]  # type: ignore[return-value]
 
     def conv(image: np.ndarray) -> np.ndarray:
         n, height, width, channels = image.shape
@@ -196,7 +192,7 @@ def _numpy_conv(module: nn.Conv2d, relu: bool = False) -> NumpyLayer | None:
         out_h, out_w = (height - kh) // sh + 1, (width - kw) // sw + 1
         s_n, s_h, s_w, s_c = image.strides
         patches = as_strided(image, (n, out_h, out_w, kh, kw, channels), (s_n, s_h * sh, s_w * sw, s_h, s_w, s_c))
-        out = np.matmul(patches.reshape(n, out_h * out_w, kh * kw * channels), weight_t())
+        out = np.matmul(patches.reshape(n, out_h * out_w, kh * kw * channels), weight_t)
         if bias is not None:
             out += bias
         if relu:

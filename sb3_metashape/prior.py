@@ -159,12 +159,8 @@ class Prior:
         self._scale_images = self.normalize_images and is_image_space(self.network_observation_space)
         self.metadata = dict(metadata or {})
         self.metadata.setdefault("package_version", __version__)
-        self._numpy_network = self._compile_numpy()
-        # Torch runs image networks on channels_last memory: faster convolutions, and a channel-last observation batch
-        # is then a view, not a copy.
         self._channels_last = len(self.network_observation_space.shape) == 3
-        if self._channels_last:
-            self.features_extractor.to(memory_format=th.channels_last)
+        self._numpy_network = self._compile_numpy()
         self._probe()
 
     # --- evaluation -----------------------------------------------------------------------------------
@@ -177,6 +173,8 @@ class Prior:
         """
         obs = np.asarray(observations)
         channel_last = self._check_batch(obs)
+        if len(obs) == 0:
+            return np.zeros(0)
         if self._numpy_network is not None and self._numpy_network.takes(len(obs)):
             return self._numpy_values(np.transpose(obs, (0, 3, 1, 2)) if channel_last else obs)
         return self._torch_values(obs, channel_last)
@@ -226,6 +224,11 @@ class Prior:
 
     def _compile_numpy(self) -> NumpyNetwork | None:
         """The networks as numpy layers if they are in the numpy subset on a Box space on the CPU, else ``None``."""
+        if self._channels_last:
+            # Image networks on channels_last memory: torch's convolutions are faster on it, a channel-last batch is
+            # a view, and numpy's convolution matrices are views of the weights.
+            for module in (self.features_extractor, self.value_head):
+                module.to(memory_format=th.channels_last)
         if not isinstance(self.observation_space, spaces.Box) or self.device.type != "cpu":
             return None
         return numpy_network([self.features_extractor, self.value_head], 1 + len(self.network_observation_space.shape))
@@ -239,10 +242,15 @@ class Prior:
             probe = np.asarray(space.start, dtype=space.dtype)
         try:
             values = self(probe[None])
-        except (RuntimeError, ValueError) as exc:  # torch's and numpy's shape errors
+            # the torch path too, which takes what numpy does not (large CNN batches, other devices after to())
+            reference = self._torch_values(probe[None], self._check_batch(probe[None]))
+        except (RuntimeError, ValueError) as exc:  # torch's and numpy's shape and dtype errors
             raise ValueError(f"the networks cannot evaluate an observation of {space}: {exc}") from exc
         if not np.isfinite(values).all():
             raise ValueError(f"the networks give a non-finite value ({values[0]}) for an observation of {space}")
+        if not np.allclose(values, reference, rtol=1e-4, atol=1e-5):
+            raise ValueError(f"the numpy evaluation of the networks gives {values[0]} and torch gives {reference[0]} "
+                             f"for an observation of {space}: a module numpy mistakes for another")
 
     def check_observation_space(self, observation_space: spaces.Space, what: str = "env") -> None:
         """Check that ``observation_space`` is the prior's, as the env emits it or transposed as SB3 feeds a CNN.

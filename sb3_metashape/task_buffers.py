@@ -26,6 +26,9 @@ from stable_baselines3.common.utils import get_device
 
 __all__ = ["TaskReplayBuffers"]
 
+#: the arrays that hold one row per slot
+_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts", "pos", "full")
+
 
 class TaskReplayBuffers:
     """Per-task n-step replay rings behind SB3's ``ReplayBuffer.add`` interface.
@@ -90,13 +93,28 @@ class TaskReplayBuffers:
         self.pos = np.zeros(capacity, dtype=np.int64)
         self.full = np.zeros(capacity, dtype=bool)
 
+    def _resize(self, capacity: int, stored: dict[str, np.ndarray]) -> None:
+        """Allocate ``capacity`` slots and copy ``stored`` (arrays by name, for the first slots) into them."""
+        self._allocate(capacity)
+        for name, array in stored.items():
+            getattr(self, name)[: len(array)] = array
+
     def _grow(self) -> None:
         """Double the number of slots, keeping what is stored."""
-        old = {name: getattr(self, name) for name in ("observations", "next_observations", "actions", "rewards",
-                                                        "dones", "timeouts", "pos", "full")}
-        self._allocate(2 * len(self.pos))
-        for name, array in old.items():
-            getattr(self, name)[: len(array)] = array
+        self._resize(2 * len(self.pos), {name: getattr(self, name) for name in _ARRAYS})
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Pickle (checkpoints) only the slots in use, not the ones allocated for tasks not met yet.
+        state = dict(self.__dict__)
+        used = len(self.slots)
+        state.update({name: state[name][:used] for name in _ARRAYS}, capacity=len(self.pos))
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        capacity = state.pop("capacity")
+        stored = {name: state.pop(name) for name in _ARRAYS}
+        self.__dict__.update(state)
+        self._resize(capacity, stored)
 
     def slot(self, key: str) -> int:
         """The slot of ``key`` (a task id; ``"env<i>"`` when shared), created on first use."""

@@ -16,6 +16,7 @@ from gymnasium import spaces
 from stable_baselines3 import DQN
 from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.torch_layers import FlattenExtractor, NatureCNN
+from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecTransposeImage
 from torch import nn
 
@@ -163,15 +164,25 @@ def test_numpy_cnn_path_agrees_with_torch_and_does_not_depend_on_the_batch(kind)
     np.testing.assert_allclose(prior(obs), single, rtol=1e-5, atol=1e-6)  # a larger batch: torch
 
 
-def test_numpy_cnn_path_sees_in_place_and_replaced_conv_weights():
+def test_numpy_cnn_path_sees_in_place_updates_of_every_kind():
     space = spaces.Box(0, 255, (8, 8, 3), np.uint8)
     prior = Prior(*maze_cnn_network().prior_modules(), space, 0.9)
     obs = batch(space, 2)
-    conv = prior.features_extractor.cnn[0]
-    for change in (lambda: conv.weight.mul_(0.5), lambda: setattr(conv.weight, "data", conv.weight.data * 2.0)):
+    conv, linear = prior.features_extractor.cnn[2], prior.features_extractor.linear[0]
+    target = copy.deepcopy(conv)
+    with th.no_grad():
+        target.weight.mul_(-1.0)
+    changes = (lambda: conv.weight.mul_(0.5), lambda: conv.weight.data.mul_(2.0),
+               lambda: conv.weight.data.__setitem__(slice(None), 0.01), lambda: conv.weight.detach().numpy().__imul__(3.0),
+               lambda: polyak_update([target.weight], [conv.weight], 0.5), lambda: linear.weight.data.mul_(0.5))
+    before = prior(obs)
+    for change in changes:
         with th.no_grad():
             change()
-        np.testing.assert_allclose(prior(obs), prior._torch_values(obs, channel_last=True), rtol=1e-5, atol=1e-6)
+        values = prior(obs)
+        np.testing.assert_allclose(values, prior._torch_values(obs, channel_last=True), rtol=1e-5, atol=1e-6)
+        assert not np.array_equal(values, before)
+        before = values
 
 
 def test_convolutions_outside_the_numpy_subset_use_torch():
@@ -220,6 +231,20 @@ def test_discrete_prior_one_hot_as_sb3():
         one_hot = head(extractor(preprocess_obs(th.as_tensor(obs), space))).numpy()
     np.testing.assert_allclose(prior(obs), expected, rtol=1e-6)
     np.testing.assert_array_equal(expected, one_hot)
+
+
+@pytest.mark.parametrize("kind", ["mlp", "cnn"])
+def test_an_empty_batch_gives_no_values(kind):
+    prior = mlp_prior()[0] if kind == "mlp" else RandomNetworkPotential(IMAGE, seed=0)
+    space = BOX if kind == "mlp" else IMAGE
+    values = prior(np.zeros((0, *space.shape), space.dtype))
+    assert values.shape == (0,) and values.dtype == np.float64
+
+
+def test_networks_numpy_would_evaluate_differently_from_torch_are_rejected():
+    double = mlp_network().double()  # numpy would compute in float64; torch cannot take the float32 input
+    with pytest.raises(ValueError, match="cannot evaluate an observation.*dtype"):
+        Prior(*double.prior_modules(), BOX, 0.9)
 
 
 def test_bad_batches_are_rejected():

@@ -82,3 +82,26 @@ def test_meta_training_allocates_a_slot_per_task_of_the_split():
     train, _ = CartPoles().split(12, 1, seed=0)
     assert len(MetaDQN("MlpPolicy", train, meta_batch_size=3).replay_buffer.pos) == 12
     assert len(NaiveAveragingDQN("MlpPolicy", train, meta_batch_size=3).replay_buffer.pos) == 3
+
+
+def test_pickling_keeps_the_used_slots_only_and_restores_the_capacity():
+    import pickle
+
+    images = spaces.Box(0, 255, (16, 16, 3), np.uint8)
+    sizes = {}
+    for n_tasks in (None, 40):
+        buffers = TaskReplayBuffers(100, images, ACT, device="cpu", n_envs=2, n_tasks=n_tasks)
+        buffers.set_tasks(["a", "b"])
+        frame = np.full((2, 16, 16, 3), 7, np.uint8)
+        for _ in range(3):
+            buffers.add(frame, frame, np.zeros((2, 1)), np.ones(2), np.array([False, False]), [{}, {}])
+        data = pickle.dumps(buffers)
+        sizes[n_tasks] = len(data)
+        restored = pickle.loads(data)
+        assert len(restored.pos) == len(buffers.pos) and restored.slots == buffers.slots
+        for name in ("observations", "rewards", "pos", "full", "dones"):
+            np.testing.assert_array_equal(getattr(restored, name), getattr(buffers, name))
+        restored.set_tasks(["c", "d"])  # new slots after the restore still work
+        restored.add(frame, frame, np.zeros((2, 1)), np.ones(2), np.array([False, False]), [{}, {}])
+        assert restored.size("c") == 1 and restored.size("a") == 3
+    assert sizes[40] < 1.1 * sizes[None]  # the 38 unused slots are not written
