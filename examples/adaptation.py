@@ -47,7 +47,9 @@ def main() -> None:
             lambda env: AdaptiveShapingDQN.from_meta(meta, env, seed=args.seed, **AGENT),
         ):
             model = make(task.make_env()).learn(args.test_timesteps)
-            mean, _ = evaluate_policy(model, Monitor(task.make_env()), n_eval_episodes=10, deterministic=True)
+            eval_env = Monitor(task.make_env())
+            eval_env.reset(seed=args.seed + 1000)  # the same evaluation episodes for every method and run
+            mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True)
             returns.append(mean)
         print(f"{task.task_id:<18}{task.params['pole_length']:>12.2f}" + "".join(f"{r:>14.1f}" for r in returns[:2])
               + f"{returns[2]:>10.1f}")

@@ -31,7 +31,9 @@ def train_dqn(task: Task, prior: Prior | None, timesteps: int, seed: int) -> flo
     """Stock DQN on ``task`` (shaped by ``prior`` if given); mean original return of the greedy policy."""
     env = task.make_env() if prior is None else PotentialShapingWrapper(task.make_env(), prior)
     model = DQN("MlpPolicy", env, seed=seed, device="cpu", **DQN_KWARGS).learn(timesteps)
-    mean, _ = evaluate_policy(model, Monitor(task.make_env()), n_eval_episodes=10, deterministic=True)
+    eval_env = Monitor(task.make_env())
+    eval_env.reset(seed=seed + 1000)  # the same evaluation episodes with and without the prior
+    mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True)
     return float(mean)
 
 

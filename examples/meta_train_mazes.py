@@ -87,7 +87,9 @@ def main() -> None:
             model = DQN("CnnPolicy", env, policy_kwargs=GridMazes.policy_kwargs, seed=args.seed, device="cpu",
                         learning_starts=500, exploration_fraction=0.3, target_update_interval=500)
             model.learn(args.test_timesteps)
-            mean, _ = evaluate_policy(model, Monitor(task.make_env()), n_eval_episodes=5, deterministic=True)
+            eval_env = Monitor(task.make_env())
+            eval_env.reset(seed=args.seed + 1000)  # the same evaluation episodes with and without the prior
+            mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=5, deterministic=True)
             returns.append(mean)
         print(f"{task.task_id:<18}{returns[0]:>8.2f}{returns[1]:>14.2f}")
 

@@ -51,7 +51,9 @@ def main() -> None:
         for shaped in (False, True):
             env = PotentialShapingWrapper(ctask.make_env(), prior) if shaped else ctask.make_env()
             model = DDPG("MlpPolicy", env, seed=args.seed, device="cpu", **DDPG_KWARGS).learn(args.test_timesteps)
-            mean, _ = evaluate_policy(model, Monitor(ctask.make_env()), n_eval_episodes=10, deterministic=True)
+            eval_env = Monitor(ctask.make_env())
+            eval_env.reset(seed=args.seed + 1000)  # the same evaluation episodes with and without the prior
+            mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True)
             returns.append(mean)
         print(f"{ctask.task_id:<26}{ctask.params['pole_length']:>12.2f}{returns[0]:>10.1f}{returns[1]:>15.1f}")
 
