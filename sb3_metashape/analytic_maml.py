@@ -131,7 +131,8 @@ def _forward(layers: Layers, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray
 
 
 def _selector(head: np.ndarray, actions: np.ndarray, dueling: bool) -> np.ndarray:
-    """``S`` with ``Q(s, a_taken) = sum(S * head)``: eq. 7 ``V + A(a) - A(argmax A)``, or the plain Q head's ``Q(a)``."""
+    """``S`` with ``Q(s, a_taken) = sum(S * head)``: eq. 7 ``V + A(a) - A(argmax A)``, or the plain Q head's
+    ``Q(a)``."""
     if not dueling:
         return _eye(head.shape[-1], head.dtype)[actions]
     one_hot = _eye(head.shape[-1] - 1, head.dtype)

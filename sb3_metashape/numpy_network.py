@@ -2,7 +2,7 @@
 
 A :class:`~sb3_metashape.Prior` with such networks evaluates them this way on the CPU. For one observation per step
 numpy's per-call cost is far below torch's, which is most of what shaping costs: a CartPole MLP prior takes about
-9 µs, a NatureCNN prior on a 64x64 frame 240-258 µs against 431-665 µs in torch (``benchmarks/shaping_overhead.py``).
+9 µs, a NatureCNN prior on a 64x64 frame 222-258 µs against 431-665 µs in torch (``benchmarks/shaping_overhead.py``).
 
 Every product is a stack of one matrix product per observation (numpy's ``matmul`` on an ``(n, rows, features)``
 stack calls BLAS once per observation), so a value never depends on the batch it is evaluated in. That re-reads

@@ -172,9 +172,12 @@ def test_numpy_cnn_path_sees_in_place_updates_of_every_kind():
     target = copy.deepcopy(conv)
     with th.no_grad():
         target.weight.mul_(-1.0)
-    changes = (lambda: conv.weight.mul_(0.5), lambda: conv.weight.data.mul_(2.0),
-               lambda: conv.weight.data.__setitem__(slice(None), 0.01), lambda: conv.weight.detach().numpy().__imul__(3.0),
-               lambda: polyak_update([target.weight], [conv.weight], 0.5), lambda: linear.weight.data.mul_(0.5))
+    changes = (lambda: conv.weight.mul_(0.5),
+               lambda: conv.weight.data.mul_(2.0),
+               lambda: conv.weight.data.__setitem__(slice(None), 0.01),
+               lambda: conv.weight.detach().numpy().__imul__(3.0),  # through a numpy view
+               lambda: polyak_update([target.weight], [conv.weight], 0.5),  # SB3's target-network update
+               lambda: linear.weight.data.mul_(0.5))
     before = prior(obs)
     for change in changes:
         with th.no_grad():
