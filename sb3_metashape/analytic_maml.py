@@ -159,7 +159,7 @@ def _td_terms(head: np.ndarray, batch: TDBatch, dueling: bool, huber: bool
 
 def _backward(layers: Layers, inputs: list[np.ndarray], masks: list[np.ndarray], delta: np.ndarray,
               per_task: bool = True) -> tuple[Layers, list[np.ndarray]]:
-    """Gradients of each layer, per task ``(K, out, in)``, ``(K, out)`` or (``per_task=False``) their mean over tasks
+    """Gradients of each layer, per task ``(K, out, in)``, ``(K, out)`` or (``per_task=False``) their sum over tasks
     (one matrix product over all tasks' rows), and the gradient at each layer's output."""
     grads: Layers = []
     deltas = []
@@ -173,23 +173,19 @@ def _backward(layers: Layers, inputs: list[np.ndarray], masks: list[np.ndarray],
 
 
 def _weight_gradient(delta: np.ndarray, inputs: np.ndarray, per_task: bool) -> tuple[np.ndarray, np.ndarray]:
-    """A linear layer's weight and bias gradients from the gradient at its output: per task, or their task mean."""
+    """A linear layer's weight and bias gradients from the gradient at its output: per task, or their sum over tasks
+    (the caller divides once, at the end)."""
     if per_task:
         return _outer_product(delta, inputs), _row_sum(delta)
-    n_tasks = len(delta)
     rows = delta.reshape(-1, delta.shape[-1])
-    weight = rows.T @ inputs.reshape(-1, inputs.shape[-1])
-    weight /= n_tasks
-    bias = _row_sum(rows)
-    bias /= n_tasks
-    return weight, bias
+    return rows.T @ inputs.reshape(-1, inputs.shape[-1]), _row_sum(rows)
 
 
 def _hessian_vector_product(layers: Layers, inputs: list[np.ndarray], masks: list[np.ndarray],
                             deltas: list[np.ndarray], selector: np.ndarray, second: np.ndarray | float,
                             direction: Layers) -> Layers:
-    """``mean_i H_i v_i`` of the inner loss at theta, for each task's direction ``v_i``: the R-operator along ``v_i``
-    of the forward pass, then of the backward pass (ReLU's second derivative is 0), averaged over tasks."""
+    """``sum_i H_i v_i`` of the inner loss at theta, for each task's direction ``v_i``: the R-operator along ``v_i``
+    of the forward pass, then of the backward pass (ReLU's second derivative is 0), summed over tasks."""
     r_input = None  # R{input of the layer}; the observations do not depend on theta
     r_inputs: list[np.ndarray | None] = [r_input]
     for index, ((weight, _), (v_weight, v_bias)) in enumerate(zip(layers, direction)):
@@ -242,14 +238,13 @@ def analytic_meta_gradient(q_net: MD3QNetwork, params: Params, inner: TDBatch, o
     outer_head, outer_inputs, outer_masks = _forward(phi, _observations(q_net, outer.observations, dtype))
     outer_losses, outer_selector, outer_first, _ = _td_terms(outer_head, outer, q_net.dueling, huber)
     at_phi, _ = _backward(phi, outer_inputs, outer_masks, outer_first[..., None] * outer_selector,
-                          per_task=not first_order)  # u_i: per task as the directions of H_i u_i
-    if first_order:
-        meta = at_phi
+                          per_task=not first_order)  # u_i per task: the directions of H_i u_i
+    n_tasks = len(head)
+    if first_order:  # mean_i u_i
+        meta = [(u_weight / n_tasks, u_bias / n_tasks) for u_weight, u_bias in at_phi]
     else:  # mean_i (I - alpha H_i) u_i
         products = _hessian_vector_product(theta, inputs, masks, deltas, selector, second, at_phi)
-        n_tasks = len(head)
-        meta = [((u_weight.sum(0) - alpha * n_tasks * h_weight) / n_tasks,
-                 (u_bias.sum(0) - alpha * n_tasks * h_bias) / n_tasks)
+        meta = [((u_weight.sum(0) - alpha * h_weight) / n_tasks, (u_bias.sum(0) - alpha * h_bias) / n_tasks)
                 for (u_weight, u_bias), (h_weight, h_bias) in zip(at_phi, products)]
     by_name: dict[str, np.ndarray] = {}
     for i, (weight, bias) in zip(range(0, len(q_net.trunk), 2), meta[:-1]):
