@@ -45,10 +45,15 @@ def double_dqn_targets(
     return rewards + discounts * (1.0 - dones) * next_q_target.gather(-1, greedy).squeeze(-1)
 
 
+def _td_errors(q_values: th.Tensor, actions: th.Tensor, targets: th.Tensor, huber: bool) -> th.Tensor:
+    """Per-transition ``||y - Q(s, a)||^2`` (or Huber), of the shape of ``targets``."""
+    chosen = q_values.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+    return F.smooth_l1_loss(chosen, targets, reduction="none") if huber else (chosen - targets).square()
+
+
 def td_loss(q_values: th.Tensor, actions: th.Tensor, targets: th.Tensor, huber: bool = False) -> th.Tensor:
     """The Q-learning loss ``L^Q = E ||y - Q(s, a)||^2`` (squared as in the paper, or Huber)."""
-    chosen = q_values.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
-    return F.smooth_l1_loss(chosen, targets) if huber else F.mse_loss(chosen, targets)
+    return _td_errors(q_values, actions, targets, huber).mean()
 
 
 def _batch_loss(q_net: nn.Module, params: Params, batch: TDBatch, huber: bool) -> th.Tensor:
@@ -107,9 +112,7 @@ def meta_loss_vmap(q_net: nn.Module, params: Params, inner: TDBatch, outer: TDBa
 
 def task_td_losses(q_values: th.Tensor, actions: th.Tensor, targets: th.Tensor, huber: bool = False) -> th.Tensor:
     """:func:`td_loss` of each task at once: ``(K, B, n_actions)`` Q-values, ``(K, B)`` actions and targets -> ``(K,)``."""
-    chosen = q_values.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
-    errors = F.smooth_l1_loss(chosen, targets, reduction="none") if huber else (chosen - targets).square()
-    return errors.mean(dim=-1)
+    return _td_errors(q_values, actions, targets, huber).mean(dim=-1)
 
 
 def meta_loss_batched(q_net: nn.Module, params: Params, inner: TDBatch, outer: TDBatch, alpha: float,

@@ -202,8 +202,7 @@ class PotentialShapingWrapper(gym.Wrapper):
         self._warned = False
 
     def _phi_of(self, observation: Any) -> float:
-        batch = observation[None] if isinstance(observation, np.ndarray) else np.asarray(observation)[None]
-        value = self.potential(batch).item()
+        value = self.potential(np.asarray(observation)[None]).item()
         if not math.isfinite(value):
             raise ValueError(f"the potential returned {value} for the observation {observation!r}")
         return value

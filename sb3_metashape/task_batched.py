@@ -24,7 +24,7 @@ from torch import nn
 from sb3_metashape.extractors import MazeCNN
 from sb3_metashape.policies import MD3QNetwork, dueling_q
 
-__all__ = ["task_batched_q", "task_batched_forward", "task_linear", "supports_task_batching"]
+__all__ = ["task_batched_q", "task_batched_forward", "supports_task_batching"]
 
 Params = dict[str, th.Tensor]
 
@@ -50,20 +50,12 @@ def supports_task_batching(module: nn.Module) -> bool:
     return isinstance(module, (nn.Linear, FlattenExtractor, *_ELEMENTWISE))
 
 
-def task_linear(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None = None) -> th.Tensor:
-    """``x W^T + b`` for inputs ``(K, B, in)`` and a weight shared by the tasks, ``(out, in)``, or one per task,
-    ``(K, out, in)`` (bias ``(out,)`` or ``(K, out)`` likewise)."""
-    if weight.dim() == 2:
-        flat = x.reshape(-1, x.shape[-1])
-        out = th.mm(flat, weight.t()) if bias is None else th.addmm(bias, flat, weight.t())
-        return out.view(*x.shape[:-1], -1)
+def _linear(params: Params, prefix: str, x: th.Tensor) -> th.Tensor:
+    """``x W_k^T + b_k`` for inputs ``(K, B, in)`` and one weight ``(K, out, in)`` (bias ``(K, out)``) per task."""
+    weight, bias = params[prefix + "weight"], params.get(prefix + "bias")
     if bias is None:
         return th.bmm(x, weight.transpose(1, 2))
     return th.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
-
-
-def _linear(params: Params, prefix: str, x: th.Tensor) -> th.Tensor:
-    return task_linear(x, params[prefix + "weight"], params.get(prefix + "bias"))
 
 
 def _conv2d(conv: nn.Conv2d, params: Params, prefix: str, x: th.Tensor) -> th.Tensor:

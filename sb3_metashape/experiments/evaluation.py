@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
@@ -74,6 +73,12 @@ def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder:
     return ctx.domain.shaping_agent(policy, env, gamma=ctx.distribution.gamma, seed=ctx.seed, device="cpu", **kwargs)
 
 
+def checkpoints(config: dict[str, Any]) -> list[int]:
+    """The gradient-step counts at which meta-testing evaluates (``0, eval_interval, ..., total_gradient_steps``)."""
+    test = config["test"]
+    return list(range(0, test["total_gradient_steps"] + 1, test["eval_interval"]))
+
+
 def meta_test(method: Method, ctx: Context, case: str, task_index: int, folder: Path | None) -> dict[str, Any]:
     """Learn task ``task_index`` and return the learning curve on the original return.
 
@@ -82,19 +87,17 @@ def meta_test(method: Method, ctx: Context, case: str, task_index: int, folder: 
     """
     test = ctx.config["test"]
     agent = make_agent(method, ctx, case, task_index, folder)
-    checkpoints = list(range(0, test["total_gradient_steps"] + 1, test["eval_interval"]))
+    steps = checkpoints(ctx.config)
     eval_env = Monitor(ctx.domain.make_test_env(task_index, ctx.config.get("distribution")))
     eval_env.reset(seed=ctx.seed + 10_000)
-    callback = GradientStepEvaluation(eval_env, checkpoints, test["n_eval_episodes"])
+    callback = GradientStepEvaluation(eval_env, steps, test["n_eval_episodes"])
     per_update = agent.train_freq.frequency / max(agent.gradient_steps, 1)
     budget = int(agent.learning_starts + (test["total_gradient_steps"] + 1) * per_update * agent.n_envs + 1)
     agent.learn(budget, callback=callback)
     return {
-        "gradient_steps": checkpoints[: len(callback.returns)],
+        "gradient_steps": steps[: len(callback.returns)],
         "returns": callback.returns,
         "env_steps_at": callback.env_steps,
         "updates": callback.updates,
         "env_steps": int(agent.num_timesteps),
-        "final_return": callback.returns[-1] if callback.returns else float("nan"),
-        "mean_return": float(np.mean(callback.returns)) if callback.returns else float("nan"),
     }

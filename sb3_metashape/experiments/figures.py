@@ -22,6 +22,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from sb3_metashape.experiments.report import method_label  # noqa: E402
 from sb3_metashape.tasks import GridMazes, Task  # noqa: E402
 
 __all__ = ["FIGURE4A_METHODS", "learning_curves", "value_map", "domain_figures"]
@@ -53,13 +54,18 @@ def learning_curves(summary: dict[str, Any], path: Path, title: str, methods: tu
         else:
             centre, low, high = (np.asarray(entry["curve"][k]) for k in ("median", "q25", "q75"))
         style = {"color": _COLORS.get(name), "linestyle": "--" if name == "oracle" else "-"}
-        ax.plot(x, centre, label=name.upper().replace("_", " "), linewidth=2 if name == "ours" else 1.3, **style)
+        ax.plot(x, centre, label=method_label(name), linewidth=2 if name == "ours" else 1.3, **style)
         ax.fill_between(x, low, high, color=style["color"], alpha=0.15, linewidth=0)
     ax.set_xlabel("gradient steps")
     ax.set_ylabel("solve ratio (mean ± std over runs)" if solve_ratio else "return (median, IQR)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
+    return _save(fig, path)
+
+
+def _save(fig: Any, path: Path) -> Path:
+    """Write ``fig`` to ``path`` (a PNG; folders created) and close it."""
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -91,11 +97,7 @@ def value_map(prior: Any, task: Task, correlation: dict[str, Any], path: Path) -
         fig.colorbar(image, ax=ax, fraction=0.046)
     fig.suptitle(f"{task.task_id}: Spearman(V_theta, V*) median {correlation['median']:.2f}, "
                  f"mean {correlation['mean']:.2f} over {correlation['n_maps']} test mazes", fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def domain_figures(summary: dict[str, Any], domain: str, case: str, folder: Path) -> list[Path]:

@@ -6,7 +6,7 @@ from typing import Any
 
 from sb3_metashape.experiments.stats import REFERENCE, describe_interval, ours_beats
 
-__all__ = ["LIMITS", "render_report"]
+__all__ = ["LIMITS", "method_label", "render_report"]
 
 #: methods that are limits, not baselines (OURS is not expected to beat them)
 LIMITS = frozenset({"oracle"})
@@ -16,7 +16,8 @@ def _quartile_text(entry: dict[str, Any]) -> str:
     return f"{entry['median']:.2f} [{entry['q25']:.2f}, {entry['q75']:.2f}]"
 
 
-def _label(name: str) -> str:
+def method_label(name: str) -> str:
+    """How reports and figures name a method: ``naive_averaging`` -> ``NAIVE AVERAGING``, as the paper does."""
     return name.upper().replace("_", " ")
 
 
@@ -30,10 +31,10 @@ def _verdicts(methods: dict[str, Any]) -> list[str]:
         p = describe_interval(improvement)
         limit = " (a limit, not a baseline)" if name in LIMITS else ""
         if improvement["ci_high"] < 0.5:
-            lines.append(f"- **{_label(name)}{limit} beats OURS**: P(OURS > {_label(name)}) = {p}, "
+            lines.append(f"- **{method_label(name)}{limit} beats OURS**: P(OURS > {method_label(name)}) = {p}, "
                          "the whole 95% CI lies below 0.5.")
         else:
-            lines.append(f"- **OURS does not beat {_label(name)}**{limit}: P(OURS > {_label(name)}) = {p}, "
+            lines.append(f"- **OURS does not beat {method_label(name)}**{limit}: P(OURS > {method_label(name)}) = {p}, "
                          "the 95% CI includes 0.5 (no significant difference).")
     return lines
 
@@ -47,7 +48,7 @@ def _counts_text(methods: dict[str, Any]) -> list[str]:
     lines = []
     if meta:
         first = next(iter(meta.values()))
-        lines.append(f"- Meta-training: every meta-trained method ({', '.join(_label(n) for n in meta)}) used "
+        lines.append(f"- Meta-training: every meta-trained method ({', '.join(method_label(n) for n in meta)}) used "
                      f"{_values(first['env_steps'])} env interactions and {_values(first['updates'])} updates "
                      "per seed.")
     first = next(iter(methods.values()))["counts"]["meta_test"]
@@ -97,7 +98,7 @@ def render_report(summary: dict[str, Any]) -> str:
         solve = ""
         if solve_header:
             solve = f" {entry['solve_ratio']['mean'][-1]:.3f} ± {entry['solve_ratio']['std'][-1]:.3f} |"
-        lines.append(f"| {_label(name)} |{solve} {_quartile_text(entry['final_return'])} "
+        lines.append(f"| {method_label(name)} |{solve} {_quartile_text(entry['final_return'])} "
                      f"| {_quartile_text(entry['auc'])} | {describe_interval(entry['iqm_auc'])} "
                      f"| {describe_interval(entry['probability_of_improvement'])} | {verdict} |")
     lines += ["", "## Where OURS does not beat a baseline", ""]

@@ -24,16 +24,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch as th
 from stable_baselines3.common.utils import set_random_seed
 from tqdm import tqdm
 
 from sb3_metashape.experiments.config import merge
 from sb3_metashape.experiments.domains import get_domain
-from sb3_metashape.experiments.evaluation import meta_test
+from sb3_metashape.experiments.evaluation import checkpoints, meta_test
 from sb3_metashape.experiments.methods import Context, get_method
 from sb3_metashape.experiments.results import RESULT_FORMAT, file_digest, read_result, write_result
 from sb3_metashape.tasks import TaskSet
+from sb3_metashape.threads import set_torch_threads
 from sb3_metashape.version import __version__
 
 __all__ = ["META_TRAIN", "META_TEST", "Job", "JobError", "Split", "Backend", "InProcessBackend", "LocalPoolBackend",
@@ -46,12 +46,6 @@ RESULT_FILE = "result.json"  # of a meta-train job, next to its artifacts
 
 class JobError(RuntimeError):
     """A job of the sweep raised; the jobs finished before it keep their results."""
-
-
-def checkpoints(config: dict[str, Any]) -> list[int]:
-    """The gradient-step counts at which meta-testing evaluates (``0, eval_interval, ..., total_gradient_steps``)."""
-    test = config["test"]
-    return list(range(0, test["total_gradient_steps"] + 1, test["eval_interval"]))
 
 
 @dataclass(frozen=True)
@@ -173,9 +167,8 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int],
 
 # --- executing one job (in whichever process the backend chose) ---------------------------------------------
 def init_worker(torch_threads: int) -> None:
-    """Per-worker setup: torch on ``torch_threads`` threads (workers share the machine's cores)."""
-    os.environ["OMP_NUM_THREADS"] = str(torch_threads)
-    th.set_num_threads(torch_threads)
+    """Per-job setup: torch on ``torch_threads`` threads (workers share the machine's cores)."""
+    set_torch_threads(torch_threads)
 
 
 def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int = 0) -> dict[str, Any]:
@@ -263,7 +256,7 @@ class InProcessBackend(Backend):
 
 
 class LocalPoolBackend(Backend):
-    """A pool of ``workers`` processes (spawned, torch at ``torch_threads`` threads each via the initializer).
+    """A pool of ``workers`` processes (spawned; each job sets torch to ``torch_threads`` threads).
 
     :param workers: number of processes
     """
@@ -272,8 +265,7 @@ class LocalPoolBackend(Backend):
         super().__init__(torch_threads, verbose)
         self.slots = workers
         os.environ.setdefault("OMP_NUM_THREADS", str(torch_threads))  # inherited by the spawned workers
-        self.pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=init_worker, initargs=(torch_threads,))
+        self.pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
 
     def submit(self, job: Job, out: Path) -> Future:
         return self.pool.submit(execute_job, job, out, self.torch_threads, self.verbose)

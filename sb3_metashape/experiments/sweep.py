@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch as th
 
 from sb3_metashape.experiments import figures, stats
 from sb3_metashape.experiments.config import load_config
@@ -24,6 +23,7 @@ from sb3_metashape.experiments.results import check_counts
 from sb3_metashape.experiments.runner import META_TRAIN, Job, Split, make_backend, plan, run_jobs
 from sb3_metashape.files import atomic_write_text
 from sb3_metashape.prior import Prior
+from sb3_metashape.threads import set_torch_threads
 from sb3_metashape.version import __version__
 
 __all__ = ["SweepFolderError", "default_methods", "reproduce", "summarize_sweep"]
@@ -100,14 +100,14 @@ def _figure2(out: Path, jobs: list[Job], config: dict[str, Any],
         return None
     distribution = get_domain(jobs[0].domain).make_distribution(config.get("distribution"))
     correlations = []
+    loaded = {split.seed: Prior.load(priors[split.seed]) for split in splits}
     for split in splits:
-        prior = Prior.load(priors[split.seed])
-        correlations += stats.value_correlations(prior, [distribution.task(k) for k in split.test])
+        correlations += stats.value_correlations(loaded[split.seed], [distribution.task(k) for k in split.test])
     if not correlations:
         return None
     record = {"median": round(float(np.median(correlations)), 6), "mean": round(float(np.mean(correlations)), 6),
               "n_maps": len(correlations), "prior_seed": splits[0].seed}
-    path = figures.value_map(Prior.load(priors[splits[0].seed]), distribution.task(splits[0].test[0]), record,
+    path = figures.value_map(loaded[splits[0].seed], distribution.task(splits[0].test[0]), record,
                              out / "figures" / "figure2_mazes_value_map.png")
     return record, path
 
@@ -133,7 +133,7 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     :param config_file: a config file instead of the packaged one of ``domain``
     :return: the summary (as written to ``summary.json``)
     """
-    th.set_num_threads(torch_threads)
+    set_torch_threads(torch_threads)
     config = load_config(domain, scale, config_file)
     if get_domain(domain).shaping_agent.__name__ == "DDPG" and "ddpg_agent" not in config["test"]:
         raise ValueError(f"{domain} meta-tests with DDPG: its config needs test.ddpg_agent")
@@ -142,14 +142,14 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     jobs, splits = plan(domain, case, config, seeds, methods)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _claim(out, {"domain": domain, "case": case, "scale": scale, "seeds": seeds, "methods": methods,
-                 "package_version": __version__, "config": config,
+    run = {"domain": domain, "case": case, "scale": scale, "seeds": seeds, "methods": methods,
+           "package_version": __version__}
+    _claim(out, {**run, "config": config,
                  "splits": {s.seed: {"train": list(s.train), "test": list(s.test)} for s in splits}})
     with make_backend(backend, workers, torch_threads, verbose, ray_address) as runner:
         results = run_jobs(jobs, out, runner, progress, verbose, f"{domain}/{case}")
     summary = summarize_sweep(jobs, results, splits, config)
-    summary["run"] = {"domain": domain, "case": case, "scale": scale, "seeds": seeds, "methods": methods,
-                      "package_version": __version__}
+    summary["run"] = run
     paths = figures.domain_figures(summary, domain, case, out / "figures")
     if get_domain(domain).has_optimal_values:
         figure2 = _figure2(out, jobs, config, splits)
