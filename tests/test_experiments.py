@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
@@ -170,6 +171,70 @@ def test_interrupted_sweep_resumes_to_the_same_summary(cartpoles, tmp_path, monk
     assert len(result_files(tmp_path)) == 5
     monkeypatch.setattr(runner, "execute_job", real)
     assert reproduce(tmp_path)["methods"] == cartpoles[1]["methods"]
+
+
+class _FakeJob:
+    """What the scheduler reads of a job: its id, its dependency and where its result would be."""
+
+    def __init__(self, job_id, dependency=None):
+        self.id, self.dependency = job_id, dependency
+
+    def result_path(self, out):
+        return out / self.id
+
+
+class _InlineBackend:
+    """Runs each job at submission, one slot, and records the order; ``fail`` names jobs that raise."""
+
+    slots = 1
+
+    def __init__(self, fail=()):
+        self.started, self.fail = [], set(fail)
+
+    def submit(self, job, out):
+        self.started.append(job.id)
+        future = Future()
+        if job.id in self.fail:
+            future.set_exception(RuntimeError(f"{job.id} broke"))
+        else:
+            future.set_result({"job": job.id})
+        return future
+
+    def shutdown(self, cancel=False):
+        pass
+
+
+def _two_seeds():
+    train = [_FakeJob("train0"), _FakeJob("train1")]
+    return [*train, *(_FakeJob(f"test{s}-{k}", train[s]) for s in (0, 1) for k in range(2))]
+
+
+def test_scheduler_starts_jobs_in_priority_order_once_their_training_is_done(tmp_path):
+    backend = _InlineBackend()
+    results = runner.run_jobs(_two_seeds(), tmp_path, backend, progress=False)
+    assert backend.started == ["train0", "train1", "test0-0", "test0-1", "test1-0", "test1-1"]
+    assert sorted(results) == sorted(backend.started)
+
+
+def test_scheduler_starts_nothing_after_a_failure_and_no_test_of_a_failed_training(tmp_path):
+    backend = _InlineBackend(fail={"train0"})
+    with pytest.raises(JobError, match="train0 broke"):
+        runner.run_jobs(_two_seeds(), tmp_path, backend, progress=False)
+    assert backend.started == ["train0"]
+
+
+def test_scheduler_refuses_tests_whose_training_is_not_in_the_sweep(tmp_path):
+    with pytest.raises(RuntimeError, match="not part of the sweep: test0"):
+        runner.run_jobs([_FakeJob("test0", _FakeJob("elsewhere"))], tmp_path, _InlineBackend(), progress=False)
+
+
+def test_scheduler_is_linear_in_the_number_of_jobs(tmp_path):
+    """The paper's CoinRun sweep has tens of thousands of meta-test jobs: scheduling them takes no noticeable time."""
+    train = [_FakeJob(f"train{s}") for s in range(5)]
+    jobs = [*train, *(_FakeJob(f"test{s}-{k}", train[s]) for s in range(5) for k in range(8000))]
+    start = time.perf_counter()
+    runner.run_jobs(jobs, tmp_path, _InlineBackend(), progress=False)
+    assert time.perf_counter() - start < 10.0  # a rescan of the pending jobs per start took 45 s here
 
 
 def test_sigkilled_command_resumes_to_the_same_summary(cartpoles, tmp_path):

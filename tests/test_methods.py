@@ -14,7 +14,6 @@ CONFIG = {
                  buffer_size=500, target_update_interval=200),
     "test": dict(agent=dict(learning_starts=50, train_freq=4, gradient_steps=1, batch_size=16, buffer_size=2000,
                             target_update_interval=100),
-                 ddpg_agent=dict(learning_starts=50, train_freq=4, gradient_steps=1, batch_size=16, buffer_size=2000),
                  total_gradient_steps=40, eval_interval=20, n_eval_episodes=1),
 }
 NAMES = ["ours", "no_shaping", "naive_averaging", "rainbow_naive_averaging", "mddqn", "vanilla_maml", "manhattan",

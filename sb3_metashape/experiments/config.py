@@ -8,8 +8,8 @@ resolved config are:
 - ``split``: ``n_train`` and ``n_test``, the meta-train / meta-test split drawn at the start of each seed;
 - ``meta``: :class:`~sb3_metashape.multitask_dqn.MultiTaskDQN` keyword arguments and ``total_timesteps``;
 - ``rainbow``: extra keyword arguments of RAINBOW + NAIVE AVERAGING's agent;
-- ``test``: meta-testing: ``agent`` (DQN-style keyword arguments of every meta-test agent), ``ddpg_agent``,
-  ``total_gradient_steps``, ``eval_interval``, ``n_eval_episodes``;
+- ``test``: meta-testing: ``agent`` (keyword arguments of every meta-test agent: the domain's stock SB3 agent,
+  DQN or DDPG, and the adaptation agents), ``total_gradient_steps``, ``eval_interval``, ``n_eval_episodes``;
 - ``random_noise_scale``: standard deviation of RANDOM NOISE SHAPING;
 - ``stats``: ``bootstrap_reps`` and, for CoinRun, ``solved_return`` (a level counts as solved at this return).
 """

@@ -21,7 +21,10 @@ class Domain:
     :param name: CLI name
     :param distribution: the task distribution of meta-training (and, unless ``test_distribution``, meta-testing)
     :param policy: MD3QN policy alias of meta-training
-    :param shaping_agent: the stock SB3 agent of the shaping-only case
+    :param shaping_agent: the stock SB3 agent of the shaping-only case, built with the arguments of ``test.agent``
+    :param agent_uses_md3qn_network: whether the shaping agent gets the meta-trained network's architecture (the
+        distribution's ``policy_kwargs``: DQN-style agents); ``False`` for agents with networks of their own kind
+        (DDPG's actor and critic keep SB3's defaults)
     :param test_distribution: tasks of meta-testing when they differ (continuous CartPoles: other actions)
     :param has_optimal_values: whether the true V* is known (GridMazes: oracle shaping, Figure 2)
     :param cases: the meta-testing cases this domain supports
@@ -31,6 +34,7 @@ class Domain:
     distribution: type[TaskSampler]
     policy: str
     shaping_agent: type[OffPolicyAlgorithm]
+    agent_uses_md3qn_network: bool = True
     test_distribution: type[TaskSampler] | None = None
     has_optimal_values: bool = False
     cases: tuple[str, ...] = ("shaping", "adaptation")
@@ -48,7 +52,7 @@ class Domain:
 DOMAINS: dict[str, Domain] = {
     "cartpoles": Domain("cartpoles", CartPoles, "MlpPolicy", DQN),
     "cartpoles-continuous": Domain("cartpoles-continuous", CartPoles, "MlpPolicy", DDPG,
-                                   test_distribution=ContinuousCartPoles, cases=("shaping",)),
+                                   agent_uses_md3qn_network=False, test_distribution=ContinuousCartPoles, cases=("shaping",)),
     "mazes": Domain("mazes", GridMazes, "CnnPolicy", DQN, has_optimal_values=True),
 }
 

@@ -65,10 +65,9 @@ def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder:
     if method.potential is not None:
         potential, gamma = method.potential(ctx, folder, ctx.distribution.task(task_index))
         env = PotentialShapingWrapper(env, potential, gamma)
-    test = ctx.config["test"]
-    if ctx.domain.shaping_agent.__name__ == "DDPG":
-        return ctx.domain.shaping_agent("MlpPolicy", env, seed=ctx.seed, device="cpu", **test["ddpg_agent"])
-    kwargs: dict[str, Any] = {**test["agent"], "policy_kwargs": policy_kwargs(ctx)}
+    kwargs: dict[str, Any] = dict(ctx.config["test"]["agent"])
+    if ctx.domain.agent_uses_md3qn_network:
+        kwargs["policy_kwargs"] = policy_kwargs(ctx)
     policy = "CnnPolicy" if ctx.domain.policy == "CnnPolicy" else "MlpPolicy"
     return ctx.domain.shaping_agent(policy, env, gamma=ctx.distribution.gamma, seed=ctx.seed, device="cpu", **kwargs)
 

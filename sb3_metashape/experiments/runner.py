@@ -14,6 +14,7 @@ Layout under the output folder::
 from __future__ import annotations
 
 import hashlib
+import heapq
 import json
 import multiprocessing
 import os
@@ -122,7 +123,7 @@ class Job:
         config = self.config
         if verbose >= 2:
             loud = {"verbose": 1}
-            config = merge(config, {"meta": loud, "test": {"agent": loud, "ddpg_agent": loud}})
+            config = merge(config, {"meta": loud, "test": {"agent": loud}})
         return Context(domain, config, self.seed, domain.make_distribution(config.get("distribution")))
 
 
@@ -356,7 +357,15 @@ def run_jobs(jobs: list[Job], out: Path, backend: Backend, progress: bool = True
     :raises JobError: a job raised
     """
     results = {job.id: job.load(out) for job in jobs if job.result_path(out).exists()}
-    pending = [job for job in jobs if job.id not in results]
+    # jobs that can start, as a heap in priority order, and jobs waiting for their meta-training, by its id
+    ready: list[tuple[int, Job]] = []
+    waiting: dict[str, list[tuple[int, Job]]] = {}
+    for priority, job in enumerate(jobs):
+        if job.id not in results:
+            if job.dependency is None or job.dependency.id in results:
+                ready.append((priority, job))
+            else:
+                waiting.setdefault(job.dependency.id, []).append((priority, job))
     running: dict[Future, Job] = {}
     failed: tuple[Job, BaseException] | None = None
     bar = tqdm(total=len(jobs), initial=len(results), desc=description, unit="job", disable=not progress,
@@ -364,17 +373,16 @@ def run_jobs(jobs: list[Job], out: Path, backend: Backend, progress: bool = True
     if verbose and results:
         bar.write(f"{len(results)} of {len(jobs)} jobs already finished, skipping them")
     try:
-        while pending or running:
-            for job in [j for j in pending if j.dependency is None or j.dependency.id in results]:
-                if failed is not None or len(running) >= backend.slots:
-                    break
+        while ready or waiting or running:
+            while ready and failed is None and len(running) < backend.slots:
+                _, job = heapq.heappop(ready)
                 if verbose >= 2:
                     bar.write(f"start {job.id}")
-                pending.remove(job)
                 running[backend.submit(job, out)] = job
             if not running:
                 if failed is None:
-                    raise RuntimeError(f"jobs whose meta-training is not part of the sweep: {pending[0].id}, ...")
+                    orphan = next(iter(waiting.values()))[0][1]
+                    raise RuntimeError(f"jobs whose meta-training is not part of the sweep: {orphan.id}, ...")
                 break  # what is left waits for the failed job
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
             for future in finished:
@@ -385,6 +393,8 @@ def run_jobs(jobs: list[Job], out: Path, backend: Backend, progress: bool = True
                     bar.write(f"FAILED {job.id}: {type(error).__name__}: {error}")
                     continue
                 results[job.id] = future.result()
+                for waiter in waiting.pop(job.id, []):
+                    heapq.heappush(ready, waiter)
                 bar.update(1)
                 if verbose:
                     bar.write(_describe(results[job.id]))

@@ -67,27 +67,33 @@ def summarize_sweep(jobs: list[Job], results: dict[str, dict[str, Any]], splits:
     tests = [results[job.id] for job in jobs if job.kind != META_TRAIN]
     check_counts(meta, "meta-training", ("seed",))
     check_counts(tests, "meta-testing", ("seed", "task_index"))
-    by_method: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    for result in tests:
-        by_method[result["method"]].append(result)
-    meta_by_method: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    for result in meta:
-        meta_by_method[result["method"]].append(result)
+    by_method, meta_by_method = _by_method(tests), _by_method(meta)
     test_tasks = {split.seed: split.test for split in splits}
     curves, counts = {}, {}
     for name, method_results in by_method.items():
         curves[name] = stats.collect_curves(method_results, test_tasks)
         trained = sorted(meta_by_method.get(METHODS[name].artifact_key or "", []), key=lambda r: r["seed"])
+        per_seed = {key: dict.fromkeys(sorted(test_tasks), 0) for key in ("env_steps", "updates")}
+        for result in method_results:
+            for key, sums in per_seed.items():
+                sums[result["seed"]] += result[key]
         counts[name] = {
             "meta_train": {"env_steps": [r["env_steps"] for r in trained],
                            "updates": [r["updates"] for r in trained]} if trained else None,
-            "meta_test": {key: [sum(r[key] for r in method_results if r["seed"] == s) for s in sorted(test_tasks)]
-                          for key in ("env_steps", "updates")},
+            "meta_test": {key: list(sums.values()) for key, sums in per_seed.items()},
         }
     summary = stats.summarize(curves, counts, config)
     summary["wall_time_s"] = {kind: round(sum(r["wall_time_s"] for r in group), 1)
                               for kind, group in (("meta_train", meta), ("meta_test", tests))}
     return summary
+
+
+def _by_method(results: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Results grouped by their method, in their order."""
+    grouped: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for result in results:
+        grouped[result["method"]].append(result)
+    return grouped
 
 
 def _figure2(out: Path, jobs: list[Job], config: dict[str, Any],
@@ -135,8 +141,6 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     """
     set_torch_threads(torch_threads)
     config = load_config(domain, scale, config_file)
-    if get_domain(domain).shaping_agent.__name__ == "DDPG" and "ddpg_agent" not in config["test"]:
-        raise ValueError(f"{domain} meta-tests with DDPG: its config needs test.ddpg_agent")
     seeds = list(range(5)) if seeds is None else list(seeds)
     methods = default_methods(domain, case) if methods is None else list(methods)
     jobs, splits = plan(domain, case, config, seeds, methods)

@@ -12,8 +12,7 @@ defaults:
     exploration_final_eps: 0.05
   rainbow: {learning_rate: 0.001, v_min: -10.0, v_max: 110.0}
   test:
-    agent: {}                 # DQN-style agents are not used here
-    ddpg_agent:               # the same DDPG for every method
+    agent:                    # the same DDPG for every method
       learning_rate: 0.001
       learning_starts: 200
       train_freq: 4
@@ -28,7 +27,7 @@ smoke:
   meta: {total_timesteps: 600, meta_batch_size: 3, steps_per_task: 20, gradient_steps: 2, batch_size: 16,
          buffer_size: 1000, target_update_interval: 200}
   test:
-    ddpg_agent: {learning_starts: 50, train_freq: 2, batch_size: 32, buffer_size: 2000}
+    agent: {learning_starts: 50, train_freq: 2, batch_size: 32, buffer_size: 2000}
     total_gradient_steps: 60
     eval_interval: 20
     n_eval_episodes: 1
