@@ -21,27 +21,27 @@ from collections.abc import Callable
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.torch_layers import FlattenExtractor, NatureCNN
 
 from sb3_metashape.analytic_maml import analytic_meta_gradient, supports_analytic_meta_gradient
-from sb3_metashape.extractors import MazeCNN
 from sb3_metashape.maml import TDBatch, stack_batches, td_loss
 from sb3_metashape.meta_dqn import META_LOSSES
-from sb3_metashape.policies import MD3QNetwork
-from sb3_metashape.tasks import GridMazes
+from sb3_metashape.policies import CnnPolicy, MD3QNetwork, MlpPolicy
+from sb3_metashape.tasks import CartPoles, GridMazes
 from sb3_metashape.threads import set_torch_threads
 
 
+#: per network: the observations its q_net sees (channel-first frames, as SB3 transposes them), the number of
+#: actions, and the policy with its kwargs, as MetaDQN builds them
+NETWORKS = {
+    "mlp": (spaces.Box(-np.inf, np.inf, (4,), np.float32), 2, MlpPolicy, CartPoles.policy_kwargs),
+    "maze": (spaces.Box(0, 255, (3, 8, 8), np.uint8), 4, CnnPolicy, GridMazes.policy_kwargs),
+    "nature": (spaces.Box(0, 255, (3, 64, 64), np.uint8), 15, CnnPolicy, {}),  # CoinRun's frames and actions
+}
+
+
 def network(name: str) -> MD3QNetwork:
-    if name == "mlp":
-        space = spaces.Box(-np.inf, np.inf, (4,), np.float32)
-        return MD3QNetwork(space, spaces.Discrete(2), FlattenExtractor(space), 4, [32, 32])
-    if name == "maze":
-        space = spaces.Box(0, 255, (3, 8, 8), np.uint8)
-        extractor = MazeCNN(space, **GridMazes.policy_kwargs["features_extractor_kwargs"])
-        return MD3QNetwork(space, spaces.Discrete(4), extractor, extractor.features_dim, [])
-    space = spaces.Box(0, 255, (3, 64, 64), np.uint8)
-    return MD3QNetwork(space, spaces.Discrete(15), NatureCNN(space, 512), 512, [])
+    space, n_actions, policy, kwargs = NETWORKS[name]
+    return policy(space, spaces.Discrete(n_actions), lambda _: 1e-3, **kwargs).q_net
 
 
 def random_batches(net: MD3QNetwork, n: int, size: int, generator: th.Generator) -> list[TDBatch]:
@@ -68,7 +68,7 @@ def median_ms(fn: Callable[[], object], repeats: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--network", choices=["mlp", "maze", "nature", "all"], default="all")
+    parser.add_argument("--network", choices=[*NETWORKS, "all"], default="all")
     parser.add_argument("--tasks", type=int, default=10)
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=20)
@@ -76,7 +76,7 @@ def main() -> None:
     set_torch_threads()
     th.manual_seed(0)
     print(f"{args.tasks} tasks x {args.batch_size} transitions (inner) + as many (outer); median of {args.repeats}")
-    for name in ["mlp", "maze", "nature"] if args.network == "all" else [args.network]:
+    for name in NETWORKS if args.network == "all" else [args.network]:
         net = network(name)
         params = dict(net.named_parameters())
         batches = random_batches(net, 2 * args.tasks, args.batch_size, th.Generator().manual_seed(1))
