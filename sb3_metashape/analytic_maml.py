@@ -34,7 +34,7 @@ from torch import nn
 from sb3_metashape.maml import TDBatch
 from sb3_metashape.policies import MD3QNetwork
 
-__all__ = ["analytic_meta_gradient", "meta_loss_analytic", "supports_analytic_meta_gradient"]
+__all__ = ["analytic_meta_gradient", "analytic_td_gradient", "meta_loss_analytic", "supports_analytic_meta_gradient"]
 
 Params = dict[str, th.Tensor]
 Layers = list[tuple[np.ndarray, np.ndarray]]  # (weight (.., out, in), bias (.., out)) per linear layer
@@ -246,10 +246,34 @@ def analytic_meta_gradient(q_net: MD3QNetwork, params: Params, inner: TDBatch, o
         products = _hessian_vector_product(theta, inputs, masks, deltas, selector, second, at_phi)
         meta = [((u_weight.sum(0) - alpha * h_weight) / n_tasks, (u_bias.sum(0) - alpha * h_bias) / n_tasks)
                 for (u_weight, u_bias), (h_weight, h_bias) in zip(at_phi, products)]
+    return float(outer_losses.mean()), float(inner_losses.mean()), _by_name(q_net, params, meta)
+
+
+def analytic_td_gradient(q_net: MD3QNetwork, params: Params, batch: TDBatch,
+                         huber: bool = False) -> tuple[float, Params]:
+    """The plain TD loss of one batch (naive averaging's Q-learning update) and its gradient, by the same closed
+    form as :func:`analytic_meta_gradient` without the inner step: the same value and gradient as autograd's
+    :func:`~sb3_metashape.maml.td_loss` up to float rounding.
+
+    :param q_net: the network (its structure; the values are ``params``)
+    :param params: theta, every parameter of ``q_net`` by name
+    :param batch: one batch with a leading dimension of 1, as ``_td_batches(samples, 1)`` gives it
+    :param huber: Huber (smooth L1) TD loss instead of the squared error
+    :return: ``(loss, gradient by parameter name)``, the gradients on ``params``' device
+    """
+    theta = _layers(q_net, params)
+    head, inputs, masks = _forward(theta, _observations(q_net, batch.observations, theta[0][0].dtype))
+    losses, selector, first, _ = _td_terms(head, batch, q_net.dueling, huber)
+    grads, _ = _backward(theta, inputs, masks, first[..., None] * selector, per_task=False)
+    return float(losses.mean()), _by_name(q_net, params, grads)
+
+
+def _by_name(q_net: MD3QNetwork, params: Params, layers: Layers) -> Params:
+    """Gradients by layer (trunk, then the heads as one layer) as tensors by parameter name, on ``params``' device."""
     by_name: dict[str, np.ndarray] = {}
-    for i, (weight, bias) in zip(range(0, len(q_net.trunk), 2), meta[:-1]):
+    for i, (weight, bias) in zip(range(0, len(q_net.trunk), 2), layers[:-1]):
         by_name[f"trunk.{i}.weight"], by_name[f"trunk.{i}.bias"] = weight, bias
-    head_weight, head_bias = meta[-1]
+    head_weight, head_bias = layers[-1]
     start = 0
     for name in _head_names(q_net):
         stop = start + params[f"{name}.bias"].shape[0]
@@ -259,7 +283,7 @@ def analytic_meta_gradient(q_net: MD3QNetwork, params: Params, inner: TDBatch, o
     tensors = {name: th.from_numpy(value) for name, value in by_name.items()}  # row slices: contiguous
     if device.type != "cpu":
         tensors = {name: tensor.to(device) for name, tensor in tensors.items()}
-    return float(outer_losses.mean()), float(inner_losses.mean()), tensors
+    return tensors
 
 
 class _MetaLoss(th.autograd.Function):

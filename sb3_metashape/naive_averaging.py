@@ -4,6 +4,7 @@ realises it: one replay buffer for all meta-training tasks and ordinary deep Q-l
 
 from __future__ import annotations
 
+from sb3_metashape.analytic_maml import analytic_td_gradient, supports_analytic_meta_gradient
 from sb3_metashape.maml import td_loss
 from sb3_metashape.multitask_dqn import MultiTaskDQN
 
@@ -15,8 +16,12 @@ class NaiveAveragingDQN(MultiTaskDQN):
 
     Same collection, network, number of updates and transitions per update as :class:`~sb3_metashape.MetaDQN`:
     each update draws ``2 * batch_size`` transitions from each env column of the shared buffer
-    (``2 * meta_batch_size * batch_size`` in all, what one meta-update reads) and takes one Adam step on their mean TD loss, with no inner step. The shared buffer holds
-    ``buffer_size`` rows per env of the meta-batch VecEnv.
+    (``2 * meta_batch_size * batch_size`` in all, what one meta-update reads) and takes one Adam step on their mean
+    TD loss, with no inner step. The shared buffer holds ``buffer_size`` rows per env of the meta-batch VecEnv.
+
+    The gradient comes from the same machinery as MetaDQN's: on the CPU, for the ReLU MLPs that
+    :func:`~sb3_metashape.analytic_maml.supports_analytic_meta_gradient` covers, the numpy closed form
+    (:func:`~sb3_metashape.analytic_maml.analytic_td_gradient`); autograd otherwise.
     """
 
     shared_buffer = True
@@ -25,12 +30,22 @@ class NaiveAveragingDQN(MultiTaskDQN):
         """``gradient_steps`` Q-learning updates on batches of the shared buffer."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
+        # the closed form of MetaDQN's meta-gradient where it covers the network, on the CPU (as MetaDQN picks it):
+        # the two methods then differ in the update only by what MAML adds
+        analytic = self.device.type == "cpu" and supports_analytic_meta_gradient(self.q_net)
+        params = dict(self.q_net.named_parameters())
         losses = []
         for _ in range(gradient_steps):
             batch = self._td_batches(self.replay_buffer.sample(list(self.replay_buffer.slots), 2 * batch_size), 1)
-            loss = td_loss(self.q_net(batch.observations[0]), batch.actions[0], batch.targets[0], self.huber)
-            self._apply_gradient(loss)
-            losses.append(loss.item())
+            if analytic:
+                loss, grads = analytic_td_gradient(self.q_net, params, batch, self.huber)
+                self._apply_gradient(grads=grads)
+            else:
+                loss_tensor = td_loss(self.q_net(batch.observations[0]), batch.actions[0], batch.targets[0],
+                                      self.huber)
+                self._apply_gradient(loss_tensor)
+                loss = loss_tensor.item()
+            losses.append(loss)
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", sum(losses) / len(losses))

@@ -255,6 +255,26 @@ def test_analytic_gives_the_loop_meta_gradient(dueling, net_arch, first_order, h
         assert th.allclose(a, b, atol=1e-6, rtol=1e-5), (name, (a - b).abs().max())
 
 
+@pytest.mark.parametrize("dueling,net_arch", [(True, [32, 32]), (False, [32, 32]), (True, [])])
+@pytest.mark.parametrize("huber", [False, True])
+def test_analytic_td_gradient_is_autograds(dueling, net_arch, huber):
+    """Naive averaging's update by the closed form: the TD loss and gradient of autograd on the same 64 rows."""
+    from sb3_metashape.analytic_maml import analytic_td_gradient
+
+    th.manual_seed(0)
+    space = spaces.Box(-1, 1, (4,), np.float32)
+    net = MD3QNetwork(space, spaces.Discrete(3), FlattenExtractor(space), 4, net_arch, dueling=dueling)
+    batch = stack_batches(batches(1, 64, obs_dim=4, n_actions=3, dtype=th.float32, seed=3))
+    params = dict(net.named_parameters())
+    expected = td_loss(net(batch.observations[0]), batch.actions[0], batch.targets[0], huber)
+    loss, grads = analytic_td_gradient(net, params, batch, huber)
+    assert loss == pytest.approx(expected.item(), rel=1e-6)
+    assert sorted(grads) == sorted(params)
+    for (name, parameter), reference in zip(params.items(), th.autograd.grad(expected, list(params.values()))):
+        assert grads[name].shape == parameter.shape and grads[name].dtype == parameter.dtype
+        assert th.allclose(grads[name], reference, atol=1e-6, rtol=1e-5), (name, (grads[name] - reference).abs().max())
+
+
 def test_analytic_coverage():
     from sb3_metashape.analytic_maml import meta_loss_analytic, supports_analytic_meta_gradient
 

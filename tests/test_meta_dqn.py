@@ -113,6 +113,35 @@ def test_naive_averaging_uses_one_shared_buffer_and_no_inner_step(splits):
     assert meta._n_updates == model._n_updates and meta.num_timesteps == model.num_timesteps
 
 
+def test_naive_averaging_closed_form_update_is_autograds(splits, monkeypatch):
+    """On the CPU naive averaging takes its gradient from the closed form, as MetaDQN does: one update gives the
+    parameters that autograd's gradient gives from the same state and batch."""
+    import copy
+
+    import sb3_metashape.naive_averaging as naive_averaging
+
+    train, _ = splits
+    model = NaiveAveragingDQN("MlpPolicy", train, **SMALL).learn(4 * 20 * 3)
+    state = copy.deepcopy((model.policy.state_dict(), model.policy.optimizer.state_dict()))
+    calls = []
+    real = naive_averaging.analytic_td_gradient
+    monkeypatch.setattr(naive_averaging, "analytic_td_gradient", lambda *a: calls.append(1) or real(*a))
+    after = {}
+    for closed_form in (True, False):
+        model.policy.load_state_dict(state[0])
+        model.policy.optimizer.load_state_dict(copy.deepcopy(state[1]))  # Adam steps its loaded state in place
+        monkeypatch.setattr(naive_averaging, "supports_analytic_meta_gradient", lambda net, ok=closed_form: ok)
+        np.random.seed(7)  # the same batch
+        model.train(1, 16)
+        after[closed_form] = {k: v.clone() for k, v in model.q_net.state_dict().items()}
+    assert len(calls) == 1
+    moved = False
+    for name, value in after[True].items():
+        assert th.allclose(value, after[False][name], atol=1e-6), name
+        moved = moved or not th.equal(value, state[0][f"q_net.{name}"])
+    assert moved
+
+
 def test_save_load_round_trip(splits, tmp_path):
     train, test = splits
     model = MetaDQN("MlpPolicy", train, **SMALL).learn(4 * 20 * 2)
