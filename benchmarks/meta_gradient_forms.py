@@ -8,7 +8,8 @@ The networks are MetaDQN's defaults: the CartPole MLP (two hidden layers of 32),
 ``NatureCNN`` on 64x64x3 frames (CoinRun's size). Batches are random, ``--tasks`` tasks of ``--batch-size``
 transitions for the inner step and as many for the outer loss. Each time is the median over ``--repeats`` calls,
 after two warm-up calls; ``maxdiff`` is the largest difference of the meta-gradient from the loop form's. The
-``analytic`` row times ``analytic_meta_gradient``, the gradient without autograd, as ``MetaDQN`` uses it.
+``analytic`` row times ``analytic_meta_gradient``, the gradient without autograd, as ``MetaDQN`` uses it; for the
+MLP the plain gradient is also timed in closed form (``analytic_td_gradient``), as ``NaiveAveragingDQN`` uses it.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from sb3_metashape.analytic_maml import analytic_meta_gradient, supports_analytic_meta_gradient
+from sb3_metashape.analytic_maml import analytic_meta_gradient, analytic_td_gradient, supports_analytic_meta_gradient
 from sb3_metashape.maml import TDBatch, stack_batches, td_loss
 from sb3_metashape.meta_dqn import META_LOSSES
 from sb3_metashape.policies import CnnPolicy, MD3QNetwork, MlpPolicy
@@ -89,6 +90,10 @@ def main() -> None:
 
         print(f"{name:<7} plain TD gradient on the same {len(plain.actions)} transitions: "
               f"{median_ms(plain_gradient, repeats):8.2f} ms")
+        if supports_analytic_meta_gradient(net):  # what NaiveAveragingDQN calls for this network
+            one_batch = TDBatch(*(x[None] for x in plain))
+            closed_form = median_ms(lambda: analytic_td_gradient(net, params, one_batch), repeats)
+            print(f"{name:<7} the same, closed form (analytic_td_gradient): {closed_form:14.2f} ms")
         for first_order in (False, True):
             reference = None
             forms = ["loop", "vmap", "batched"] + (["analytic"] if supports_analytic_meta_gradient(net) else [])

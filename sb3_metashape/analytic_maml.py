@@ -16,6 +16,8 @@ autograd's double backward through vmap, and costs 1.3-1.5x a plain TD gradient
 (``benchmarks/meta_gradient_forms.py``).
 
 :func:`analytic_meta_gradient` returns the gradient itself, which ``MetaDQN`` hands to its optimizer.
+:func:`analytic_td_gradient` is the plain TD gradient by the same machinery (no inner step), ``NaiveAveragingDQN``'s
+update, so that the two methods differ only by what MAML adds.
 :func:`meta_loss_analytic` returns the outer loss with this gradient attached, like the other forms in
 :mod:`sb3_metashape.maml`; the tests check it against them.
 """
