@@ -127,6 +127,23 @@ def test_report_states_where_ours_does_not_beat_a_baseline(cartpoles):
     assert "OURS does not beat MDDQN" not in text and "| MDDQN |" in text
 
 
+def test_bootstrap_intervals_do_not_depend_on_numpys_global_generator():
+    """rliable draws its resamples from np.random's global state: the summary seeds it (and restores it), so the
+    same results give the same intervals whatever ran before, in this process or another."""
+    rng = np.random.default_rng(0)
+    curves = Curves(np.array([0, 10]), rng.normal(size=(3, 6, 2)), (0, 1, 2), np.arange(18).reshape(3, 6))
+    other = Curves(curves.gradient_steps, curves.returns + rng.normal(size=(3, 6, 2)), (0, 1, 2), curves.task_indices)
+    counts = {"meta_train": None, "meta_test": {"env_steps": [1] * 3, "updates": [1] * 3}}
+    config = {"stats": {"bootstrap_reps": 200}}
+    summaries = []
+    for seed in (1, 2):
+        np.random.seed(seed)
+        summaries.append(summarize({"ours": curves, "other": other}, {"ours": counts, "other": counts}, config))
+        assert np.random.randint(1 << 30) == np.random.RandomState(seed).randint(1 << 30)  # the state is restored
+    assert summaries[0]["methods"] == summaries[1]["methods"]
+    assert summaries[0]["methods"]["ours"]["iqm_auc"]["ci_low"] < summaries[0]["methods"]["ours"]["iqm_auc"]["ci_high"]
+
+
 # --- the pipeline end to end ---------------------------------------------------------------------------------------
 def test_cartpoles_smoke_end_to_end(cartpoles):
     out, summary = cartpoles

@@ -107,12 +107,19 @@ def _bootstrap(estimates: dict[str, Any], func: Any, reps: int) -> dict[str, dic
     from rliable import library as rly
 
     intervals = {}
-    for name, scores in estimates.items():  # a fresh generator each: a method's CI does not depend on the others
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # arch: RandomState is deprecated in favour of Generator
-            point, interval = rly.get_interval_estimates({name: scores}, func, reps=reps,
-                                                         random_state=np.random.RandomState(0))
-        intervals[name] = _interval(point[name], interval[name])
+    outside = np.random.get_state()
+    try:
+        for name, scores in estimates.items():  # a fresh generator each: a method's CI does not depend on the others
+            # rliable's StratifiedBootstrap draws its resamples from numpy's global generator (np.random.choice in
+            # update_indices) and ignores random_state, so that generator is seeded here, and restored after
+            np.random.seed(0)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # arch: RandomState is deprecated in favour of Generator
+                point, interval = rly.get_interval_estimates({name: scores}, func, reps=reps,
+                                                             random_state=np.random.RandomState(0))
+            intervals[name] = _interval(point[name], interval[name])
+    finally:
+        np.random.set_state(outside)
     return intervals
 
 
