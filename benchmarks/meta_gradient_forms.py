@@ -93,7 +93,7 @@ def main() -> None:
         if supports_analytic_meta_gradient(net):  # what NaiveAveragingDQN calls for this network
             one_batch = TDBatch(*(x[None] for x in plain))
             closed_form = median_ms(lambda: analytic_td_gradient(net, params, one_batch), repeats)
-            print(f"{name:<7} the same, closed form (analytic_td_gradient): {closed_form:14.2f} ms")
+            print(f"{name:<7} {'the same in closed form, analytic_td_gradient:':<46} {closed_form:8.2f} ms")
         for first_order in (False, True):
             reference = None
             forms = ["loop", "vmap", "batched"] + (["analytic"] if supports_analytic_meta_gradient(net) else [])
