@@ -34,6 +34,7 @@ def main() -> None:
 
     train, test = CartPoles().split(100, args.n_test_tasks, seed=args.seed)
     meta = MetaDQN("MlpPolicy", train, seed=args.seed).learn(args.meta_timesteps, progress_bar=True)
+    args.out.mkdir(parents=True, exist_ok=True)
     meta.save(args.out / "meta_dqn.zip")
 
     print(f"\n{'unseen task':<18}{'pole length':>12}{'from scratch':>14}{'vanilla MAML':>14}{'Alg. 2':>10}")

@@ -51,6 +51,7 @@ def main() -> None:
     meta = MetaDQN("MlpPolicy", train, seed=args.seed, verbose=0, meta_batch_size=10, steps_per_task=50,
                    gradient_steps=10, learning_rate=1e-3, inner_learning_rate=0.01)
     meta.learn(args.meta_timesteps, progress_bar=True)
+    args.out.mkdir(parents=True, exist_ok=True)
     meta.save(args.out / "meta_dqn.zip")
     prior = meta.save_prior(args.out / "prior.pt")
     print(f"meta-trained on {len(train)} CartPoles tasks: {meta.meta_iterations} meta-iterations, "
