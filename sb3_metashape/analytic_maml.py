@@ -12,8 +12,8 @@ where they are ``phi_i``'s or ``u_i``'s. Within a linear region of the network (
 action of the ``max`` in eq. 7) the TD loss is a quadratic in each layer's output, so the product needs only the
 masks of the inner forward pass. At the sizes of the paper's CartPole net the cost is the number of array
 operations, not arithmetic, and numpy's per-call cost is a fraction of torch's. So this is about 6x faster than
-autograd's double backward through vmap, and costs 1.3-1.5x a plain TD gradient
-(``benchmarks/meta_gradient_forms.py``).
+autograd's double backward through vmap. It costs 1.3-1.5x a plain TD gradient by autograd, and about 2x the
+plain gradient in closed form, :func:`analytic_td_gradient` (``benchmarks/meta_gradient_forms.py``).
 
 :func:`analytic_meta_gradient` returns the gradient itself, which ``MetaDQN`` hands to its optimizer.
 :func:`analytic_td_gradient` is the plain TD gradient by the same machinery (no inner step), ``NaiveAveragingDQN``'s
@@ -263,6 +263,8 @@ def analytic_td_gradient(q_net: MD3QNetwork, params: Params, batch: TDBatch,
     :param huber: Huber (smooth L1) TD loss instead of the squared error
     :return: ``(loss, gradient by parameter name)``, the gradients on ``params``' device
     """
+    if batch.actions.shape[0] != 1:  # the backward pass sums over the leading dim, the loss would average over it
+        raise ValueError(f"give one batch with a leading dimension of 1, got {batch.actions.shape[0]}")
     theta = _layers(q_net, params)
     head, inputs, masks = _forward(theta, _observations(q_net, batch.observations, theta[0][0].dtype))
     losses, selector, first, _ = _td_terms(head, batch, q_net.dueling, huber)

@@ -69,6 +69,27 @@ def test_bad_config_is_refused(tmp_path):
         load_config("cartpoles", "smoke", path)
     with pytest.raises(ConfigError, match="unknown scale"):
         load_config("cartpoles", "huge")
+    old_format = config_path("cartpoles-continuous").read_text().replace("agent:", "ddpg_agent:")
+    path.write_text(old_format.replace("  test:\n", "  test:\n    agent: {}\n", 1))
+    with pytest.raises(ConfigError, match=r"unknown keys \['ddpg_agent'\] in test"):
+        load_config("cartpoles-continuous", "smoke", path)
+
+
+def test_stock_agents_take_test_agent_and_only_dqn_the_md3qn_network():
+    from stable_baselines3 import DDPG, DQN
+
+    from sb3_metashape.experiments.evaluation import make_agent
+    from sb3_metashape.experiments.methods import METHODS, Context
+    from sb3_metashape.experiments.domains import get_domain
+
+    for name, cls in (("cartpoles-continuous", DDPG), ("cartpoles", DQN)):
+        domain, config = get_domain(name), load_config(name, "smoke")
+        ctx = Context(domain, config, 0, domain.make_distribution(config.get("distribution")))
+        agent = make_agent(METHODS["no_shaping"], ctx, "shaping", 0, None)
+        assert type(agent) is cls and agent.gamma == ctx.distribution.gamma
+        assert (agent.learning_starts, agent.batch_size) == (config["test"]["agent"]["learning_starts"],
+                                                            config["test"]["agent"]["batch_size"])
+        assert (agent.policy_kwargs.get("net_arch") == [32, 32]) == (cls is DQN)  # DDPG keeps its own networks
 
 
 def test_plan_shares_the_split_and_schedules_meta_training_first():
@@ -191,13 +212,16 @@ def test_interrupted_sweep_resumes_to_the_same_summary(cartpoles, tmp_path, monk
 
 
 class _FakeJob:
-    """What the scheduler reads of a job: its id, its dependency and where its result would be."""
+    """What the scheduler reads of a job: its id, its dependency, where its result is and how to load it."""
 
     def __init__(self, job_id, dependency=None):
         self.id, self.dependency = job_id, dependency
 
     def result_path(self, out):
         return out / self.id
+
+    def load(self, out):
+        return {"job": self.id, "loaded": True}
 
 
 class _InlineBackend:
@@ -240,9 +264,27 @@ def test_scheduler_starts_nothing_after_a_failure_and_no_test_of_a_failed_traini
     assert backend.started == ["train0"]
 
 
-def test_scheduler_refuses_tests_whose_training_is_not_in_the_sweep(tmp_path):
+def test_scheduler_resumes_with_the_tests_of_a_finished_training(tmp_path):
+    (tmp_path / "train0").write_text("{}")  # train0's result is on disk: its tests can start at once
+    backend = _InlineBackend()
+    results = runner.run_jobs(_two_seeds(), tmp_path, backend, progress=False)
+    assert backend.started == ["train1", "test0-0", "test0-1", "test1-0", "test1-1"]
+    assert results["train0"]["loaded"]
+
+
+def test_scheduler_refuses_tests_whose_training_is_not_in_the_sweep_before_running_anything(tmp_path):
+    backend = _InlineBackend()
     with pytest.raises(RuntimeError, match="not part of the sweep: test0"):
-        runner.run_jobs([_FakeJob("test0", _FakeJob("elsewhere"))], tmp_path, _InlineBackend(), progress=False)
+        runner.run_jobs([_FakeJob("train1"), _FakeJob("test0", _FakeJob("elsewhere"))], tmp_path, backend,
+                        progress=False)
+    assert backend.started == []
+
+
+def test_scheduler_refuses_jobs_that_can_never_start(tmp_path):
+    first, second = _FakeJob("a"), _FakeJob("b")
+    first.dependency, second.dependency = second, first
+    with pytest.raises(RuntimeError, match="can never start"):
+        runner.run_jobs([first, second], tmp_path, _InlineBackend(), progress=False)
 
 
 def test_scheduler_is_linear_in_the_number_of_jobs(tmp_path):

@@ -270,6 +270,8 @@ def test_analytic_td_gradient_is_autograds(dueling, net_arch, huber):
     loss, grads = analytic_td_gradient(net, params, batch, huber)
     assert loss == pytest.approx(expected.item(), rel=1e-6)
     assert sorted(grads) == sorted(params)
+    with pytest.raises(ValueError, match="leading dimension of 1"):
+        analytic_td_gradient(net, params, stack_batches(batches(2, 8, obs_dim=4, n_actions=3, dtype=th.float32)))
     for (name, parameter), reference in zip(params.items(), th.autograd.grad(expected, list(params.values()))):
         assert grads[name].shape == parameter.shape and grads[name].dtype == parameter.dtype
         assert th.allclose(grads[name], reference, atol=1e-6, rtol=1e-5), (name, (grads[name] - reference).abs().max())

@@ -65,7 +65,7 @@ def load_config(domain: str, scale: str, path: str | Path | None = None) -> dict
     :param domain: domain name (selects the packaged file unless ``path`` is given)
     :param scale: ``smoke``, ``small`` or ``paper``
     :param path: a config file to read instead of the packaged one
-    :raises ConfigError: unknown scale, unreadable file, unknown section or missing key
+    :raises ConfigError: unknown scale, unreadable file, unknown section, unknown key of ``test`` or missing key
     """
     if scale not in SCALES:
         raise ConfigError(f"unknown scale {scale!r}; choose from {list(SCALES)}")
@@ -84,4 +84,8 @@ def load_config(domain: str, scale: str, path: str | Path | None = None) -> dict
         missing = [key for key in keys if key not in config.get(section, {})]
         if missing:
             raise ConfigError(f"{path} ({scale}): {section} lacks {missing}")
+    unknown = set(config["test"]) - set(REQUIRED["test"])
+    if unknown:  # e.g. a file from before test.ddpg_agent became test.agent: its settings would be silently dropped
+        raise ConfigError(f"{path} ({scale}): unknown keys {sorted(unknown)} in test; allowed: "
+                          f"{sorted(REQUIRED['test'])} (every meta-test agent's arguments, DDPG's too, go in test.agent)")
     return config

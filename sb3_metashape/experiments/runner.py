@@ -366,6 +366,10 @@ def run_jobs(jobs: list[Job], out: Path, backend: Backend, progress: bool = True
                 ready.append((priority, job))
             else:
                 waiting.setdefault(job.dependency.id, []).append((priority, job))
+    orphans = set(waiting) - {job.id for job in jobs}
+    if orphans:
+        orphan = waiting[min(orphans)][0][1]
+        raise RuntimeError(f"jobs whose meta-training is not part of the sweep: {orphan.id}, ...")
     running: dict[Future, Job] = {}
     failed: tuple[Job, BaseException] | None = None
     bar = tqdm(total=len(jobs), initial=len(results), desc=description, unit="job", disable=not progress,
@@ -380,9 +384,8 @@ def run_jobs(jobs: list[Job], out: Path, backend: Backend, progress: bool = True
                     bar.write(f"start {job.id}")
                 running[backend.submit(job, out)] = job
             if not running:
-                if failed is None:
-                    orphan = next(iter(waiting.values()))[0][1]
-                    raise RuntimeError(f"jobs whose meta-training is not part of the sweep: {orphan.id}, ...")
+                if failed is None:  # a dependency that is itself waiting: plan() makes none
+                    raise RuntimeError(f"jobs that can never start: {next(iter(waiting.values()))[0][1].id}, ...")
                 break  # what is left waits for the failed job
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
             for future in finished:
