@@ -75,8 +75,8 @@ class MetaDQN(MultiTaskDQN):
         # benchmarks/meta_overhead.py): "analytic" is the fastest for ReLU MLPs and "batched" for other MLPs; for
         # CNNs vmap is (25.8 s against 30.1 s batched for a GridMazes run), except NatureCNN on 64x64 frames, where
         # the per-task loop is (oneDNN prefers many small convolutions to one grouped one)
-        if supports_analytic_meta_gradient(self.q_net):  # numpy: on the CPU; elsewhere batched, on the device
-            return "analytic" if self.device.type == "cpu" else "batched"
+        if self._closed_form_gradient():  # numpy, so on the CPU; a ReLU MLP elsewhere is batched (below)
+            return "analytic"
         if isinstance(self.q_net.features_extractor, NatureCNN):
             return "loop"
         has_conv = any(isinstance(module, nn.Conv2d) for module in self.q_net.modules())

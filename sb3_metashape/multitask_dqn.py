@@ -22,6 +22,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.dqn import DQN
 
+from sb3_metashape.analytic_maml import supports_analytic_meta_gradient
 from sb3_metashape.files import atomic_write_bytes
 from sb3_metashape.maml import TDBatch, double_dqn_targets
 from sb3_metashape.policies import CnnPolicy, MD3QNPolicy, MlpPolicy
@@ -248,6 +249,12 @@ class MultiTaskDQN(DQN):
             )
         rows = (samples.observations, samples.actions.flatten().long(), targets)
         return TDBatch(*(x.view(n_batches, -1, *x.shape[1:]) for x in rows))
+
+    def _closed_form_gradient(self) -> bool:
+        """Whether updates take their gradient from the numpy closed form (:mod:`~sb3_metashape.analytic_maml`):
+        for the networks it covers, on the CPU. MetaDQN's ``"auto"`` and naive averaging share this rule, so that
+        their updates differ only by what MAML adds."""
+        return self.device.type == "cpu" and supports_analytic_meta_gradient(self.q_net)
 
     def _apply_gradient(self, loss: th.Tensor | None = None, *, grads: dict[str, th.Tensor] | None = None) -> None:
         """One optimizer step of the online network, with gradient clipping, on the gradient of ``loss`` or on

@@ -4,7 +4,7 @@ realises it: one replay buffer for all meta-training tasks and ordinary deep Q-l
 
 from __future__ import annotations
 
-from sb3_metashape.analytic_maml import analytic_td_gradient, supports_analytic_meta_gradient
+from sb3_metashape.analytic_maml import analytic_td_gradient
 from sb3_metashape.maml import td_loss
 from sb3_metashape.multitask_dqn import MultiTaskDQN
 
@@ -30,9 +30,7 @@ class NaiveAveragingDQN(MultiTaskDQN):
         """``gradient_steps`` Q-learning updates on batches of the shared buffer."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        # the closed form of MetaDQN's meta-gradient where it covers the network, on the CPU (as MetaDQN picks it):
-        # the two methods then differ in the update only by what MAML adds
-        analytic = self.device.type == "cpu" and supports_analytic_meta_gradient(self.q_net)
+        analytic = self._closed_form_gradient()
         params = dict(self.q_net.named_parameters())
         losses = []
         for _ in range(gradient_steps):

@@ -42,7 +42,6 @@ _PAYLOAD_KEYS = ("features_extractor", "value_head", "observation_space", "gamma
                  "transpose_images", "metadata")
 
 
-
 class PriorFileError(ValueError):
     """A file that cannot be loaded as a :class:`Prior` (not a prior, corrupt, truncated, invalid content)."""
 

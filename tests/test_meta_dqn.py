@@ -130,7 +130,7 @@ def test_naive_averaging_closed_form_update_is_autograds(splits, monkeypatch):
     for closed_form in (True, False):
         model.policy.load_state_dict(state[0])
         model.policy.optimizer.load_state_dict(copy.deepcopy(state[1]))  # Adam steps its loaded state in place
-        monkeypatch.setattr(naive_averaging, "supports_analytic_meta_gradient", lambda net, ok=closed_form: ok)
+        monkeypatch.setattr(NaiveAveragingDQN, "_closed_form_gradient", lambda self, ok=closed_form: ok)
         np.random.seed(7)  # the same batch
         model.train(1, 16)
         after[closed_form] = {k: v.clone() for k, v in model.q_net.state_dict().items()}

@@ -52,7 +52,8 @@ class Domain:
 DOMAINS: dict[str, Domain] = {
     "cartpoles": Domain("cartpoles", CartPoles, "MlpPolicy", DQN),
     "cartpoles-continuous": Domain("cartpoles-continuous", CartPoles, "MlpPolicy", DDPG,
-                                   agent_uses_md3qn_network=False, test_distribution=ContinuousCartPoles, cases=("shaping",)),
+                                   agent_uses_md3qn_network=False, test_distribution=ContinuousCartPoles,
+                                   cases=("shaping",)),
     "mazes": Domain("mazes", GridMazes, "CnnPolicy", DQN, has_optimal_values=True),
 }
 

@@ -38,7 +38,7 @@ from sb3_metashape.threads import set_torch_threads
 from sb3_metashape.version import __version__
 
 __all__ = ["META_TRAIN", "META_TEST", "Job", "JobError", "Split", "Backend", "InProcessBackend", "LocalPoolBackend",
-           "RayBackend", "make_backend", "plan", "run_jobs", "execute_job", "init_worker", "checkpoints"]
+           "RayBackend", "make_backend", "plan", "run_jobs", "execute_job", "checkpoints"]
 
 META_TRAIN = "meta_train"
 META_TEST = "meta_test"
@@ -167,11 +167,6 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int],
 
 
 # --- executing one job (in whichever process the backend chose) ---------------------------------------------
-def init_worker(torch_threads: int) -> None:
-    """Per-job setup: torch on ``torch_threads`` threads (workers share the machine's cores)."""
-    set_torch_threads(torch_threads)
-
-
 def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int = 0) -> dict[str, Any]:
     """Run ``job`` and write its result file atomically (artifacts first, the result last).
 
@@ -181,7 +176,7 @@ def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int 
     :param verbose: at 2, the agents print SB3's logs
     :return: the result record
     """
-    init_worker(torch_threads)
+    set_torch_threads(torch_threads)  # workers share the machine's cores
     out = Path(out)
     start = time.perf_counter()
     set_random_seed(job.seed)
