@@ -130,11 +130,11 @@ class Case:
         warm cache; inside DQN the caches are colder."""
         env = self.make_env()
         prior = self.make_prior(env.observation_space)
-        batch = env.reset(seed=0)[0][None]
+        observation = env.reset(seed=0)[0]
         times = []
         for _ in range(calls):
             start = time.perf_counter()
-            prior(batch)
+            prior.value(observation)  # what PotentialShapingWrapper calls
             times.append(time.perf_counter() - start)
         return statistics.median(times[calls // 10:])
 

@@ -2,7 +2,8 @@
 
 A :class:`~sb3_metashape.Prior` with such networks evaluates them this way on the CPU. For one observation per step
 numpy's per-call cost is far below torch's, which is most of what shaping costs: a CartPole MLP prior takes about
-9 µs, a NatureCNN prior on a 64x64 frame 222-258 µs against 431-665 µs in torch (``benchmarks/shaping_overhead.py``).
+5 µs (:meth:`NumpyNetwork.one`, one matrix-vector product per layer; 9 µs as a batch of one), a NatureCNN prior on a
+64x64 frame 222-258 µs against 431-665 µs in torch (``benchmarks/shaping_overhead.py``).
 
 Every product is a stack of one matrix product per observation (numpy's ``matmul`` on an ``(n, rows, features)``
 stack calls BLAS once per observation), so a value never depends on the batch it is evaluated in. That re-reads
@@ -47,12 +48,16 @@ class NumpyNetwork:
     :param image_input: whether the first layer is a convolution (input taken to the channel-last image layout) or
         not (input flattened)
     :param max_batch: the largest batch to evaluate by numpy (``None``: any), see :meth:`takes`
+    :param vector_layers: the same layers on one flat observation as a 1-D vector (``None`` for image input), see
+        :meth:`one`
     """
 
-    def __init__(self, layers: list[NumpyLayer], image_input: bool, max_batch: int | None = None) -> None:
+    def __init__(self, layers: list[NumpyLayer], image_input: bool, max_batch: int | None = None,
+                 vector_layers: list[NumpyLayer] | None = None) -> None:
         self.layers = layers
         self.image_input = image_input
         self.max_batch = max_batch
+        self.vector_layers = vector_layers
 
     def takes(self, batch_size: int) -> bool:
         """Whether numpy should evaluate a batch of ``batch_size`` observations (else the torch modules are faster).
@@ -77,6 +82,24 @@ class NumpyNetwork:
         for layer in self.layers:
             hidden = layer(hidden)
         return hidden.reshape(n, -1)
+
+    def one(self, observation: np.ndarray, scale: float | None = None) -> np.ndarray:
+        """Outputs of one observation of a network without convolutions, as float32 ``(outputs,)``: the row of
+        ``self(observation[None])``, bit for bit, at half its cost (a matrix-vector product per layer is the BLAS
+        call that the stack of one-row products makes, without the stack's per-call overhead).
+
+        :param observation: one observation, any shape (it is flattened)
+        :param scale: as in :meth:`__call__`
+        :raises ValueError: the network has convolutions (:attr:`vector_layers` is ``None``)
+        """
+        if self.vector_layers is None:
+            raise ValueError("one() evaluates networks without convolutions; call the network on a batch")
+        hidden = np.asarray(observation, dtype=np.float32).reshape(-1)
+        if scale is not None:
+            hidden = hidden / np.float32(scale)
+        for layer in self.vector_layers:
+            hidden = layer(hidden)
+        return hidden.reshape(-1)
 
 
 def _leaves(modules: Iterable[nn.Module]) -> list[nn.Module] | None:
@@ -115,6 +138,7 @@ def numpy_network(modules: Iterable[nn.Module], input_rank: int) -> NumpyNetwork
         return None
     image = image_input  # the current layout
     layers: list[NumpyLayer] = []
+    vector_linear: dict[NumpyLayer, NumpyLayer] = {}  # the linear layers on one observation's vector (flat networks)
     for index, module in enumerate(leaves):
         kind, last = type(module), index == len(leaves) - 1
         relu_next = index + 1 < len(leaves) and type(leaves[index + 1]) is nn.ReLU
@@ -132,6 +156,7 @@ def numpy_network(modules: Iterable[nn.Module], input_rank: int) -> NumpyNetwork
             layers.append(conv)
         elif kind is nn.Linear and not image:
             layers.append(_numpy_linear(module, relu_next))
+            vector_linear[layers[-1]] = _numpy_linear(module, relu_next, vector=True)
         elif kind is nn.ReLU:
             if index == 0 or type(leaves[index - 1]) not in (nn.Linear, nn.Conv2d):  # else fused into that layer
                 layers.append(_numpy_relu)
@@ -143,18 +168,23 @@ def numpy_network(modules: Iterable[nn.Module], input_rank: int) -> NumpyNetwork
             return None
     if image:
         return None
-    has_conv = any(type(module) is nn.Conv2d for module in leaves)
-    return NumpyNetwork(layers, image_input, MAX_CONV_BATCH if has_conv else None)
+    if image_input:
+        return NumpyNetwork(layers, image_input, MAX_CONV_BATCH)
+    # element-wise and last-axis layers take one observation's vector as they are
+    return NumpyNetwork(layers, image_input, None, [vector_linear.get(layer, layer) for layer in layers])
 
 
-def _numpy_linear(module: nn.Linear, relu: bool = False) -> NumpyLayer:
-    """``h @ W.T + b`` (then ReLU, in place, if ``relu``); ``W`` and ``b`` are views of the parameters, so in-place
-    updates of the module are seen."""
-    weight_t = module.weight.detach().numpy().T
+def _numpy_linear(module: nn.Linear, relu: bool = False, vector: bool = False) -> NumpyLayer:
+    """``h @ W.T + b`` on a stack ``(n, 1, in)``, or (``vector``) ``W @ h + b`` on one observation's 1-D features, the
+    matrix-vector product numpy's matmul makes for each one-row matrix of the stack (so both give the same values);
+    then ReLU, in place, if ``relu``. ``W`` and ``b`` are views of the parameters, so in-place updates of the module
+    are seen."""
+    weight = module.weight.detach().numpy()
+    product = weight.dot if vector else weight.T.__rmatmul__  # bound methods: no Python frame per call
     bias = None if module.bias is None else module.bias.detach().numpy()
 
     def linear(hidden: np.ndarray) -> np.ndarray:
-        out = np.matmul(hidden, weight_t)
+        out = product(hidden)
         if bias is not None:
             out += bias
         if relu:

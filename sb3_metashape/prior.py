@@ -178,6 +178,22 @@ class Prior:
             return self._numpy_values(np.transpose(obs, (0, 3, 1, 2)) if channel_last else obs)
         return self._torch_values(obs, channel_last)
 
+    def value(self, observation: np.ndarray) -> float:
+        """Potential of one observation: ``prior(observation[None])[0]``, bit for bit, and for networks without
+        convolutions at a fraction of the cost (what :class:`~sb3_metashape.PotentialShapingWrapper` calls each step).
+
+        :param observation: one observation of :attr:`observation_space` (or its channel-first form)
+        :return: the value, a float
+        """
+        obs = np.asarray(observation)
+        network = self._numpy_network
+        if network is None or network.vector_layers is None or obs.shape != self.observation_space.shape:
+            return float(self(obs[None])[0])  # the batch path, and its checks
+        values = network.one(obs, 255.0 if self._scale_images else None)
+        if values.shape != (1,):
+            raise ValueError(f"the value head must give one value per observation, got {values.shape[0]} values")
+        return float(values[0])
+
     @property
     def numpy_fast_path(self) -> bool:
         """Whether the prior is evaluated by the numpy path (networks of the numpy subset on a Box space, on the CPU;

@@ -196,13 +196,17 @@ class PotentialShapingWrapper(gym.Wrapper):
             env = Monitor(env)
         super().__init__(env)
         self.potential, self.gamma = resolve_potential(potential, gamma, env.observation_space)
+        self._value_of = self.potential.value if isinstance(self.potential, Prior) else self._batched_value
         self._phi = 0.0
         self.original_reward: SupportsFloat = 0.0  #: the env's reward of the last step
         self._episode_end: tuple[dict[str, Any], Any] | None = None  # (info, info["episode"]) of the last episode end
         self._warned = False
 
+    def _batched_value(self, observation: Any) -> float:
+        return self.potential(np.asarray(observation)[None]).item()
+
     def _phi_of(self, observation: Any) -> float:
-        value = self.potential(np.asarray(observation)[None]).item()
+        value = self._value_of(observation)
         if not math.isfinite(value):
             raise ValueError(f"the potential returned {value} for the observation {observation!r}")
         return value

@@ -89,6 +89,34 @@ def test_numpy_path_values_do_not_depend_on_the_batch():
     np.testing.assert_array_equal(prior(padded), single)
 
 
+@pytest.mark.parametrize("net_arch", [(32, 32), (64, 64), (256, 128), (7,)])
+@pytest.mark.parametrize("activation", [nn.ReLU, nn.Tanh])
+@pytest.mark.parametrize("dueling", [True, False])
+def test_value_of_one_observation_equals_the_batch_bit_for_bit(net_arch, activation, dueling):
+    """Prior.value (the shaping wrapper's per-step call, a matrix-vector product per layer) gives each row of the
+    batched evaluation exactly."""
+    prior, _ = mlp_prior(net_arch=net_arch, activation=activation, dueling=dueling)
+    obs = batch(BOX, 300, seed=1)
+    values = prior(obs)
+    single = [prior.value(o) for o in obs]
+    assert all(type(v) is float for v in single)
+    np.testing.assert_array_equal(single, values)
+    assert len(set(single)) > 1
+
+
+def test_value_of_one_observation_takes_the_batch_path_where_the_vector_path_does_not_apply():
+    image_prior = RandomNetworkPotential(IMAGE, seed=0, n_actions=4)  # NatureCNN: no vector path
+    frame = batch(IMAGE, 1)[0]
+    assert image_prior.value(frame) == image_prior(frame[None])[0]
+    assert image_prior.value(frame.transpose(2, 0, 1)) == image_prior(frame[None])[0]  # channel-first, as SB3 feeds
+    prior, _ = mlp_prior()
+    with pytest.raises(ValueError, match="do not match the prior's observation space"):
+        prior.value(np.zeros(4, np.float32))
+    with th.no_grad():
+        prior.value_head[1].bias += 1.0  # the vector path reads the parameters too
+    assert prior.value(batch(BOX, 1)[0]) == prior(batch(BOX, 1))[0]
+
+
 def test_numpy_path_sees_in_place_updates_and_survives_copies():
     prior, _ = mlp_prior()
     obs = batch(BOX, 4)
