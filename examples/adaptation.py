@@ -37,7 +37,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     meta.save(args.out / "meta_dqn.zip")
 
-    print(f"\n{'unseen task':<18}{'pole length':>12}{'from scratch':>14}{'vanilla MAML':>14}{'Alg. 2':>10}")
+    print(f"\n{'unseen task':<22}{'pole length':>12}{'from scratch':>14}{'vanilla MAML':>14}{'Alg. 2':>10}")
     for task in test:
         returns = []
         for make in (
@@ -52,7 +52,7 @@ def main() -> None:
             eval_env.reset(seed=args.seed + 1000)  # the same evaluation episodes for every method and run
             mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True)
             returns.append(mean)
-        print(f"{task.task_id:<18}{task.params['pole_length']:>12.2f}" + "".join(f"{r:>14.1f}" for r in returns[:2])
+        print(f"{task.task_id:<22}{task.params['pole_length']:>12.2f}" + "".join(f"{r:>14.1f}" for r in returns[:2])
               + f"{returns[2]:>10.1f}")
 
 

@@ -58,15 +58,15 @@ def main() -> None:
           f"prior saved to {args.out / 'prior.pt'}")
 
     rows = []
-    print(f"\n{'unseen task':<18}{'pole length':>12}{'DQN':>10}{'DQN + prior':>14}")
+    print(f"\n{'unseen task':<22}{'pole length':>12}{'DQN':>10}{'DQN + prior':>14}")
     for task in test:
         plain = train_dqn(task, None, args.test_timesteps, args.seed)
         shaped = train_dqn(task, prior, args.test_timesteps, args.seed)
         rows.append({"task": task.task_id, "pole_length": task.params["pole_length"], "no_shaping": plain,
                      "ours": shaped})
-        print(f"{task.task_id:<18}{task.params['pole_length']:>12.2f}{plain:>10.1f}{shaped:>14.1f}")
+        print(f"{task.task_id:<22}{task.params['pole_length']:>12.2f}{plain:>10.1f}{shaped:>14.1f}")
     means = {key: float(np.mean([row[key] for row in rows])) for key in ("no_shaping", "ours")}
-    print(f"{'mean':<30}{means['no_shaping']:>10.1f}{means['ours']:>14.1f}")
+    print(f"{'mean':<34}{means['no_shaping']:>10.1f}{means['ours']:>14.1f}")
     (args.out / "results.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
                                                        "tasks": rows, "mean": means}, indent=2))
 

@@ -79,7 +79,7 @@ def main() -> None:
                            draw(np.where(task.params["walls"], np.nan, GridMazes.optimal_values(task)), task)):
         print(left, "   |   ", right)
 
-    print(f"\n{'unseen maze':<18}{'DQN':>8}{'DQN + prior':>14}")
+    print(f"\n{'unseen maze':<22}{'DQN':>8}{'DQN + prior':>14}")
     for task in test[:2]:
         returns = []
         for shaped in (False, True):
@@ -91,7 +91,7 @@ def main() -> None:
             eval_env.reset(seed=args.seed + 1000)  # the same evaluation episodes with and without the prior
             mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=5, deterministic=True)
             returns.append(mean)
-        print(f"{task.task_id:<18}{returns[0]:>8.2f}{returns[1]:>14.2f}")
+        print(f"{task.task_id:<22}{returns[0]:>8.2f}{returns[1]:>14.2f}")
 
 
 if __name__ == "__main__":

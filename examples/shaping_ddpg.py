@@ -44,7 +44,7 @@ def main() -> None:
         prior = Prior.load(args.prior)
 
     continuous = ContinuousCartPoles()
-    print(f"\n{'unseen task':<26}{'pole length':>12}{'DDPG':>10}{'DDPG + prior':>15}")
+    print(f"\n{'unseen task':<33}{'pole length':>12}{'DDPG':>10}{'DDPG + prior':>15}")
     for task in test:
         ctask = continuous.task(task.index)  # the same pole length, Box(-1, 1) actions
         returns = []
@@ -55,7 +55,7 @@ def main() -> None:
             eval_env.reset(seed=args.seed + 1000)  # the same evaluation episodes with and without the prior
             mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True)
             returns.append(mean)
-        print(f"{ctask.task_id:<26}{ctask.params['pole_length']:>12.2f}{returns[0]:>10.1f}{returns[1]:>15.1f}")
+        print(f"{ctask.task_id:<33}{ctask.params['pole_length']:>12.2f}{returns[0]:>10.1f}{returns[1]:>15.1f}")
 
 
 if __name__ == "__main__":
