@@ -89,14 +89,16 @@ def test_numpy_path_values_do_not_depend_on_the_batch():
     np.testing.assert_array_equal(prior(padded), single)
 
 
-@pytest.mark.parametrize("net_arch", [(32, 32), (64, 64), (256, 128), (7,)])
+@pytest.mark.parametrize("net_arch, n_inputs", [((32, 32), 5), ((64, 64), 5), ((256, 128), 5), ((7,), 5),
+                                                ((32, 32), 1), ((32, 32), 300)])
 @pytest.mark.parametrize("activation", [nn.ReLU, nn.Tanh])
 @pytest.mark.parametrize("dueling", [True, False])
-def test_value_of_one_observation_equals_the_batch_bit_for_bit(net_arch, activation, dueling):
+def test_value_of_one_observation_equals_the_batch_bit_for_bit(net_arch, n_inputs, activation, dueling):
     """Prior.value (the shaping wrapper's per-step call, a matrix-vector product per layer) gives each row of the
     batched evaluation exactly."""
-    prior, _ = mlp_prior(net_arch=net_arch, activation=activation, dueling=dueling)
-    obs = batch(BOX, 300, seed=1)
+    space = spaces.Box(-2.0, 3.0, (n_inputs,), np.float32)
+    prior, _ = mlp_prior(space=space, net_arch=net_arch, activation=activation, dueling=dueling)
+    obs = batch(space, 300, seed=1)
     values = prior(obs)
     single = [prior.value(o) for o in obs]
     assert all(type(v) is float for v in single)
