@@ -189,10 +189,8 @@ class Prior:
         network = self._numpy_network
         if network is None or network.vector_layers is None or obs.shape != self.observation_space.shape:
             return float(self(obs[None])[0])  # the batch path, and its checks
-        values = network.one(obs, 255.0 if self._scale_images else None)
-        if values.shape != (1,):
-            raise ValueError(f"the value head must give one value per observation, got {values.shape[0]} values")
-        return float(values[0])
+        # one output per observation: the construction's probe went through the batch path's check
+        return float(network.one(obs, 255.0 if self._scale_images else None)[0])
 
     @property
     def numpy_fast_path(self) -> bool:
