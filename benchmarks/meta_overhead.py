@@ -1,25 +1,37 @@
 """Wall time of MetaDQN against the naive-averaging baseline with the same env interactions, updates and batch
 sizes, on CartPoles and GridMazes, in one run.
 
-    python benchmarks/meta_overhead.py                 # both domains, default settings
+    python benchmarks/meta_overhead.py                 # both domains, MetaDQN's default settings
     python benchmarks/meta_overhead.py --domain cartpoles --timesteps 50000 --repeats 3
     python benchmarks/meta_overhead.py --first-order      # first-order MAML (the default is second order)
     python benchmarks/meta_overhead.py --meta-gradient batched   # another form of the meta-gradient than "auto"
+    python benchmarks/meta_overhead.py --settings 50:10 50:1 200:1 --updates 50 --csv sweep.csv --plot sweep.png
 
-Prints, per domain, each method's median wall time, env steps/s, updates/s and time per update, and the ratio
-MetaDQN / naive averaging two ways: the median of the ratios of interleaved pairs (so that background load hits both
-alike) and the ratio of each method's fastest run (the least disturbed: other processes only add time to these
+Prints, per domain and setting, each method's median wall time, env steps/s, updates/s and time per update, and the
+ratio MetaDQN / naive averaging two ways: the median of the ratios of interleaved pairs (so that background load hits
+both alike) and the ratio of each method's fastest run (the least disturbed: other processes only add time to these
 deterministic runs). Last, the share of naive averaging's time spent in updates, how much more a MetaDQN update
-costs, and the most a MetaDQN update may cost for a wall ratio of 1.05x or 1.2x at these settings (the wall ratio is
+costs, and the most a MetaDQN update may cost for a wall ratio of 1.05x or 1.2x at this setting (the wall ratio is
 ``1 + share * (update cost ratio - 1)``, the rest of the run being the same for both).
+
+A setting ``STEPS:UPDATES`` is ``steps_per_task`` env steps in each task of an iteration and ``gradient_steps``
+updates per iteration, so ``meta_batch_size * STEPS / UPDATES`` env steps per update. MetaDQN's default is ``50:10``
+(50 env steps per update); Algorithm 1 as the paper writes it takes one meta-update per iteration (``UPDATES = 1``).
+Several settings show how the ratio falls as the updates' share of the run does: ``--csv`` appends a row per domain
+and setting as each finishes (a rerun skips the rows already there, so an interrupted sweep resumes), and ``--plot``
+draws the ratio against env steps per update with each domain's target.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
+import inspect
+import math
 import statistics
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 from sb3_metashape import MetaDQN, NaiveAveragingDQN
 from sb3_metashape.meta_dqn import META_LOSSES
@@ -29,6 +41,11 @@ from sb3_metashape.threads import set_torch_threads
 
 DOMAINS: dict[str, tuple[type[TaskSampler], str]] = {"cartpoles": (CartPoles, "MlpPolicy"),
                                                      "mazes": (GridMazes, "CnnPolicy")}
+#: the targets for the wall ratio MetaDQN / naive averaging
+TARGETS = {"cartpoles": 1.05, "mazes": 1.2}
+_DEFAULTS = {name: p.default for name, p in inspect.signature(MultiTaskDQN.__init__).parameters.items()}
+#: MetaDQN's default ``(steps_per_task, gradient_steps)``
+DEFAULT_SETTING = (_DEFAULTS["steps_per_task"], _DEFAULTS["gradient_steps"])
 
 
 @dataclass
@@ -39,6 +56,33 @@ class Run:
     updates_wall: float
     steps: int
     updates: int
+
+
+@dataclass
+class Result:
+    """One domain at one setting: a row of the ``--csv`` file."""
+
+    domain: str
+    steps_per_task: int
+    gradient_steps: int
+    env_steps_per_update: float
+    first_order: bool
+    meta_gradient: str
+    repeats: int
+    env_steps: int
+    updates: int
+    meta_seconds: float  # medians
+    naive_seconds: float
+    meta_update_ms: float
+    naive_update_ms: float
+    ratio_median_of_pairs: float
+    ratio_fastest_runs: float
+    naive_update_share: float
+    update_cost_ratio: float
+
+    def key(self) -> tuple:
+        """What identifies the measurement (a ``--csv`` row with the same key is not measured again)."""
+        return self.domain, self.steps_per_task, self.gradient_steps, self.first_order, self.meta_gradient, self.repeats
 
 
 def timed_run(cls: type[MultiTaskDQN], policy: str, train: TaskSampler, timesteps: int,
@@ -59,51 +103,155 @@ def timed_run(cls: type[MultiTaskDQN], policy: str, train: TaskSampler, timestep
     return Run(time.perf_counter() - start, update_seconds, model.num_timesteps, model._n_updates)
 
 
+def measure(name: str, steps_per_task: int, gradient_steps: int, args: argparse.Namespace) -> Result:
+    """Interleaved timed runs of both methods on one domain at one setting; prints them and returns the summary."""
+    distribution, policy = DOMAINS[name]
+    train, _ = distribution().split(100, 1, seed=0)
+    settings = dict(meta_batch_size=args.meta_batch_size, steps_per_task=steps_per_task,
+                    gradient_steps=gradient_steps, batch_size=32)
+    meta_settings = dict(first_order=args.first_order, meta_gradient=args.meta_gradient)
+    per_iteration = args.meta_batch_size * steps_per_task
+    timesteps = args.timesteps if args.updates is None else math.ceil(args.updates / gradient_steps) * per_iteration
+    print(f"{name}: {settings}, MetaDQN {meta_settings}, {timesteps} env steps, {args.repeats} interleaved repeats")
+    runs: dict[str, list[Run]] = {"MetaDQN": [], "NaiveAveragingDQN": []}
+    for cls in (MetaDQN, NaiveAveragingDQN):  # untimed warm-up: first calls, allocator, oneDNN primitives
+        timed_run(cls, policy, train, per_iteration, settings, meta_settings)
+    for _ in range(args.repeats):
+        for cls in (MetaDQN, NaiveAveragingDQN):
+            runs[cls.__name__].append(timed_run(cls, policy, train, timesteps, settings, meta_settings))
+    counts = {method: {(run.steps, run.updates) for run in method_runs} for method, method_runs in runs.items()}
+    assert counts["MetaDQN"] == counts["NaiveAveragingDQN"] and len(counts["MetaDQN"]) == 1, counts
+    steps, updates = runs["MetaDQN"][0].steps, runs["MetaDQN"][0].updates
+    walls, update_ms = {}, {}
+    for method, method_runs in runs.items():
+        walls[method] = statistics.median(run.wall for run in method_runs)
+        update_ms[method] = statistics.median(run.updates_wall for run in method_runs) / updates * 1e3
+        print(f"{name:<10} {method:<18} {walls[method]:7.2f} s  {steps / walls[method]:9.0f} env steps/s  "
+              f"{updates / walls[method]:7.1f} updates/s  {update_ms[method]:6.2f} ms per update")
+    meta, naive = runs["MetaDQN"], runs["NaiveAveragingDQN"]
+    ratio = statistics.median(m.wall / n.wall for m, n in zip(meta, naive))
+    fastest = min(run.wall for run in meta) / min(run.wall for run in naive)
+    target = TARGETS[name]
+    print(f"{name:<10} ratio MetaDQN / naive averaging: {ratio:.2f}x median of pairs, {fastest:.2f}x fastest runs "
+          f"({steps} env steps, {updates} updates each; target <= {target}x: "
+          f"{'ok' if fastest <= target else 'MISSED'})")
+    # wall ratio = 1 + share * (update ratio - 1), with share = the baseline's time in updates: what a target
+    # ratio asks of MetaDQN's updates at these settings
+    share = statistics.median(run.updates_wall / run.wall for run in naive)
+    update_ratio = statistics.median(m.updates_wall / n.updates_wall for m, n in zip(meta, naive))
+    print(f"{name:<10} updates: {share:.0%} of naive averaging's time; a MetaDQN update costs {update_ratio:.2f}x "
+          f"a naive one (median of pairs); a wall ratio of 1.05x would need <= {1 + 0.05 / share:.2f}x, "
+          f"1.2x <= {1 + 0.2 / share:.2f}x")
+    return Result(name, steps_per_task, gradient_steps, per_iteration / gradient_steps, args.first_order,
+                  args.meta_gradient, args.repeats, steps, updates, walls["MetaDQN"], walls["NaiveAveragingDQN"],
+                  update_ms["MetaDQN"], update_ms["NaiveAveragingDQN"], ratio, fastest, share, update_ratio)
+
+
+def read_results(path: Path) -> list[Result]:
+    """The rows of a ``--csv`` file (none if it does not exist yet)."""
+    if not path.exists():
+        return []
+    with open(path, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    types = {name: field.type for name, field in Result.__dataclass_fields__.items()}
+    parse = {"int": int, "float": float, "bool": lambda text: text == "True", "str": str}
+    try:
+        return [Result(**{name: parse[types[name]](row[name]) for name in types}) for row in rows]
+    except (KeyError, ValueError) as exc:
+        raise ValueError(f"{path} is not a results file of this benchmark (a row lacks or garbles {exc})") from exc
+
+
+def append_result(path: Path, result: Result) -> None:
+    """Append one row (with the header if the file is new), flushed at once."""
+    new = not path.exists()
+    with open(path, "a", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(Result.__dataclass_fields__))
+        if new:
+            writer.writeheader()
+        writer.writerow({name: round(value, 6) if isinstance(value, float) else value
+                         for name, value in asdict(result).items()})
+
+
+def plot(results: list[Result], path: Path, meta_batch_size: int) -> None:
+    """The ratio (median of pairs, and fastest runs) against env steps per update, a line per domain and mode of
+    the meta-gradient, with each domain's target and MetaDQN's default setting."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    colors = {"cartpoles": "tab:blue", "mazes": "tab:red"}
+    lines: dict[tuple[str, bool], list[Result]] = {}
+    for result in sorted(results, key=lambda r: r.env_steps_per_update):
+        lines.setdefault((result.domain, result.first_order), []).append(result)
+    for (domain, first_order), rows in lines.items():
+        x = [row.env_steps_per_update for row in rows]
+        style = {"color": colors.get(domain), "linestyle": ":" if first_order else "-"}
+        label = f"{domain}{', first order' if first_order else ''}"
+        ax.plot(x, [row.ratio_median_of_pairs for row in rows], marker="o", label=f"{label}: median of pairs",
+                **style)
+        ax.plot(x, [row.ratio_fastest_runs for row in rows], marker="x", linewidth=0, color=style["color"],
+                label=f"{label}: fastest runs")
+    for domain in sorted({result.domain for result in results}):
+        ax.axhline(TARGETS[domain], color=colors.get(domain), linestyle="--", linewidth=0.8,
+                   label=f"{domain} target {TARGETS[domain]}x")
+    steps, updates = DEFAULT_SETTING
+    ax.axvline(meta_batch_size * steps / updates, color="gray", linestyle=":", linewidth=1,
+               label=f"MetaDQN's defaults ({steps}:{updates})")
+    ax.set_xscale("log")
+    ax.set_xlabel("env steps per update (meta_batch_size x steps_per_task / gradient_steps)")
+    ax.set_ylabel("wall time, MetaDQN / naive averaging")
+    ax.set_title("Meta-training overhead against the updates' share of a run")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"wrote {path}")
+
+
+def _setting(text: str) -> tuple[int, int]:
+    try:
+        steps, updates = (int(part) for part in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a setting is STEPS_PER_TASK:GRADIENT_STEPS, e.g. 50:10; got {text!r}")
+    if steps < 1 or updates < 1:
+        raise argparse.ArgumentTypeError(f"both parts of a setting must be >= 1, got {text!r}")
+    return steps, updates
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--domain", choices=[*DOMAINS, "all"], default="all")
-    parser.add_argument("--timesteps", type=int, default=20_000)
+    parser.add_argument("--settings", type=_setting, nargs="+", default=[DEFAULT_SETTING], metavar="STEPS:UPDATES",
+                        help="steps_per_task:gradient_steps pairs (default: MetaDQN's, "
+                        f"{DEFAULT_SETTING[0]}:{DEFAULT_SETTING[1]})")
+    parser.add_argument("--timesteps", type=int, default=20_000, help="env steps of each run")
+    parser.add_argument("--updates", type=int, help="instead of --timesteps: enough iterations for this many updates")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--meta-batch-size", type=int, default=10)
-    parser.add_argument("--steps-per-task", type=int, default=50)
-    parser.add_argument("--gradient-steps", type=int, default=10)
+    parser.add_argument("--meta-batch-size", type=int, default=_DEFAULTS["meta_batch_size"])
     parser.add_argument("--first-order", action="store_true", help="first-order MAML for MetaDQN")
     parser.add_argument("--meta-gradient", choices=["auto", *META_LOSSES], default="auto",
                         help="MetaDQN's form of the meta-gradient")
+    parser.add_argument("--csv", type=Path, help="append a row per domain and setting; rows already there are kept")
+    parser.add_argument("--plot", type=Path, help="draw every row of --csv (or of this run) into this PNG")
     args = parser.parse_args()
     set_torch_threads()
-    settings = dict(meta_batch_size=args.meta_batch_size, steps_per_task=args.steps_per_task,
-                    gradient_steps=args.gradient_steps, batch_size=32)
-    meta_settings = dict(first_order=args.first_order, meta_gradient=args.meta_gradient)
-    print(f"settings: {settings}, MetaDQN {meta_settings}, {args.timesteps} env steps, {args.repeats} interleaved "
-          "repeats")
+    done = read_results(args.csv) if args.csv else []
+    measured = {result.key() for result in done}
+    results = list(done)
     for name in DOMAINS if args.domain == "all" else [args.domain]:
-        distribution, policy = DOMAINS[name]
-        train, _ = distribution().split(100, 1, seed=0)
-        runs: dict[str, list[Run]] = {"MetaDQN": [], "NaiveAveragingDQN": []}
-        for _ in range(args.repeats):
-            for cls in (MetaDQN, NaiveAveragingDQN):
-                runs[cls.__name__].append(timed_run(cls, policy, train, args.timesteps, settings, meta_settings))
-        counts = {method: {(run.steps, run.updates) for run in method_runs} for method, method_runs in runs.items()}
-        assert counts["MetaDQN"] == counts["NaiveAveragingDQN"] and len(counts["MetaDQN"]) == 1, counts
-        steps, updates = runs["MetaDQN"][0].steps, runs["MetaDQN"][0].updates
-        for method, method_runs in runs.items():
-            wall = statistics.median(run.wall for run in method_runs)
-            update_ms = statistics.median(run.updates_wall for run in method_runs) / updates * 1e3
-            print(f"{name:<10} {method:<18} {wall:7.2f} s  {steps / wall:9.0f} env steps/s  {updates / wall:7.1f} "
-                  f"updates/s  {update_ms:6.2f} ms per update")
-        meta, naive = runs["MetaDQN"], runs["NaiveAveragingDQN"]
-        ratio = statistics.median(m.wall / n.wall for m, n in zip(meta, naive))
-        fastest = min(run.wall for run in meta) / min(run.wall for run in naive)
-        print(f"{name:<10} ratio MetaDQN / naive averaging: {ratio:.2f}x median of pairs, {fastest:.2f}x fastest runs "
-              f"({steps} env steps, {updates} updates each)")
-        # wall ratio = 1 + share * (update ratio - 1), with share = the baseline's time in updates: what a target
-        # ratio asks of MetaDQN's updates at these settings
-        share = statistics.median(run.updates_wall / run.wall for run in naive)
-        update_ratio = statistics.median(m.updates_wall / n.updates_wall for m, n in zip(meta, naive))
-        print(f"{name:<10} updates: {share:.0%} of naive averaging's time; a MetaDQN update costs {update_ratio:.2f}x "
-              f"a naive one (median of pairs); a wall ratio of 1.05x would need <= {1 + 0.05 / share:.2f}x, "
-              f"1.2x <= {1 + 0.2 / share:.2f}x")
+        for steps_per_task, gradient_steps in args.settings:
+            if (name, steps_per_task, gradient_steps, args.first_order, args.meta_gradient, args.repeats) in measured:
+                print(f"{name}: {steps_per_task}:{gradient_steps} is in {args.csv} already")
+                continue
+            result = measure(name, steps_per_task, gradient_steps, args)
+            results.append(result)
+            if args.csv:
+                append_result(args.csv, result)
+    if args.plot:
+        plot(results, args.plot, args.meta_batch_size)
 
 
 if __name__ == "__main__":
