@@ -173,8 +173,8 @@ def append_result(path: Path, result: Result) -> None:
 
 
 def plot(results: list[Result], path: Path, meta_batch_size: int) -> None:
-    """The ratio (median of pairs, and fastest runs) against env steps per update, a line per domain and mode of
-    the meta-gradient, with each domain's target and MetaDQN's default setting."""
+    """The ratio (median of pairs, and fastest runs) against env steps per update, a line per domain, order and
+    form of the meta-gradient, with each domain's target and MetaDQN's default setting."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -182,13 +182,13 @@ def plot(results: list[Result], path: Path, meta_batch_size: int) -> None:
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     colors = {"cartpoles": "tab:blue", "mazes": "tab:red"}
-    lines: dict[tuple[str, bool], list[Result]] = {}
+    lines: dict[tuple[str, bool, str], list[Result]] = {}
     for result in sorted(results, key=lambda r: r.env_steps_per_update):
-        lines.setdefault((result.domain, result.first_order), []).append(result)
-    for (domain, first_order), rows in lines.items():
+        lines.setdefault((result.domain, result.first_order, result.meta_gradient), []).append(result)
+    for (domain, first_order, form), rows in lines.items():
         x = [row.env_steps_per_update for row in rows]
         style = {"color": colors.get(domain), "linestyle": ":" if first_order else "-"}
-        label = f"{domain}{', first order' if first_order else ''}"
+        label = f"{domain}{', first order' if first_order else ''}{'' if form == 'auto' else ', ' + form}"
         ax.plot(x, [row.ratio_median_of_pairs for row in rows], marker="o", label=f"{label}: median of pairs",
                 **style)
         ax.plot(x, [row.ratio_fastest_runs for row in rows], marker="x", linewidth=0, color=style["color"],
