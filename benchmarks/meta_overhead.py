@@ -18,8 +18,9 @@ A setting ``STEPS:UPDATES`` is ``steps_per_task`` env steps in each task of an i
 updates per iteration, so ``meta_batch_size * STEPS / UPDATES`` env steps per update. MetaDQN's default is ``50:10``
 (50 env steps per update); Algorithm 1 as the paper writes it takes one meta-update per iteration (``UPDATES = 1``).
 Several settings show how the ratio falls as the updates' share of the run does: ``--csv`` appends a row per domain
-and setting as each finishes (a rerun skips the rows already there, so an interrupted sweep resumes), and ``--plot``
-draws the ratio against env steps per update with each domain's target.
+and setting as each finishes (a rerun skips the jobs already there: same domain, setting, meta-batch size, run
+length, order and form of the meta-gradient and repeats; so an interrupted sweep resumes), and ``--plot`` draws the
+ratio against env steps per update with each domain's target.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ import inspect
 import math
 import statistics
 import time
-from dataclasses import asdict, dataclass
+import typing
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from sb3_metashape import MetaDQN, NaiveAveragingDQN
@@ -43,6 +45,7 @@ DOMAINS: dict[str, tuple[type[TaskSampler], str]] = {"cartpoles": (CartPoles, "M
                                                      "mazes": (GridMazes, "CnnPolicy")}
 #: the targets for the wall ratio MetaDQN / naive averaging
 TARGETS = {"cartpoles": 1.05, "mazes": 1.2}
+# MetaDQN's defaults are those of MultiTaskDQN, which it passes its keyword arguments on to
 _DEFAULTS = {name: p.default for name, p in inspect.signature(MultiTaskDQN.__init__).parameters.items()}
 #: MetaDQN's default ``(steps_per_task, gradient_steps)``
 DEFAULT_SETTING = (_DEFAULTS["steps_per_task"], _DEFAULTS["gradient_steps"])
@@ -58,20 +61,42 @@ class Run:
     updates: int
 
 
-@dataclass
-class Result:
-    """One domain at one setting: a row of the ``--csv`` file."""
+@dataclass(frozen=True)
+class Job:
+    """What one measurement is of: a ``--csv`` row with the same job is not measured again.
+
+    :param domain: a key of :data:`DOMAINS`
+    :param steps_per_task: env steps in each task of an iteration
+    :param gradient_steps: updates per iteration
+    :param meta_batch_size: tasks per iteration
+    :param env_steps: env steps of each run (whole iterations)
+    :param first_order: first-order MAML for MetaDQN
+    :param meta_gradient: MetaDQN's form of the meta-gradient
+    :param repeats: interleaved runs of each method
+    """
 
     domain: str
     steps_per_task: int
     gradient_steps: int
-    env_steps_per_update: float
+    meta_batch_size: int
+    env_steps: int
     first_order: bool
     meta_gradient: str
     repeats: int
-    env_steps: int
+
+    def job(self) -> Job:
+        """The job alone (of a :class:`Result`, without its measurements)."""
+        return Job(**{field.name: getattr(self, field.name) for field in fields(Job)})
+
+
+@dataclass(frozen=True)
+class Result(Job):
+    """A measured job: a row of the ``--csv`` file. Times are medians over the repeats; the ratios and the update
+    cost are medians of the interleaved pairs' ratios, except ``ratio_fastest_runs``."""
+
     updates: int
-    meta_seconds: float  # medians
+    env_steps_per_update: float
+    meta_seconds: float
     naive_seconds: float
     meta_update_ms: float
     naive_update_ms: float
@@ -79,10 +104,6 @@ class Result:
     ratio_fastest_runs: float
     naive_update_share: float
     update_cost_ratio: float
-
-    def key(self) -> tuple:
-        """What identifies the measurement (a ``--csv`` row with the same key is not measured again)."""
-        return self.domain, self.steps_per_task, self.gradient_steps, self.first_order, self.meta_gradient, self.repeats
 
 
 def timed_run(cls: type[MultiTaskDQN], policy: str, train: TaskSampler, timesteps: int,
@@ -103,25 +124,46 @@ def timed_run(cls: type[MultiTaskDQN], policy: str, train: TaskSampler, timestep
     return Run(time.perf_counter() - start, update_seconds, model.num_timesteps, model._n_updates)
 
 
-def measure(name: str, steps_per_task: int, gradient_steps: int, args: argparse.Namespace) -> Result:
-    """Interleaved timed runs of both methods on one domain at one setting; prints them and returns the summary."""
-    distribution, policy = DOMAINS[name]
-    train, _ = distribution().split(100, 1, seed=0)
-    settings = dict(meta_batch_size=args.meta_batch_size, steps_per_task=steps_per_task,
-                    gradient_steps=gradient_steps, batch_size=32)
-    meta_settings = dict(first_order=args.first_order, meta_gradient=args.meta_gradient)
+def plan(domain: str, steps_per_task: int, gradient_steps: int, args: argparse.Namespace) -> Job:
+    """The job of one domain at one setting, sized by ``--updates`` or ``--timesteps`` (rounded up to whole
+    iterations, as ``learn`` runs them).
+
+    :param domain: a key of :data:`DOMAINS`
+    :param steps_per_task: env steps in each task of an iteration
+    :param gradient_steps: updates per iteration
+    :param args: the command line
+    """
     per_iteration = args.meta_batch_size * steps_per_task
-    timesteps = args.timesteps if args.updates is None else math.ceil(args.updates / gradient_steps) * per_iteration
-    print(f"{name}: {settings}, MetaDQN {meta_settings}, {timesteps} env steps, {args.repeats} interleaved repeats")
+    if args.updates is not None:
+        iterations = math.ceil(args.updates / gradient_steps)
+    else:
+        iterations = math.ceil(args.timesteps / per_iteration)
+    return Job(domain, steps_per_task, gradient_steps, args.meta_batch_size, iterations * per_iteration,
+               args.first_order, args.meta_gradient, args.repeats)
+
+
+def measure(job: Job) -> Result:
+    """Interleaved timed runs of both methods, after one untimed warm-up run of each; prints them and returns the
+    summary.
+
+    :param job: what to measure
+    """
+    distribution, policy = DOMAINS[job.domain]
+    train, _ = distribution().split(100, 1, seed=0)
+    settings = {"meta_batch_size": job.meta_batch_size, "steps_per_task": job.steps_per_task,
+                "gradient_steps": job.gradient_steps, "batch_size": 32}
+    meta_settings = {"first_order": job.first_order, "meta_gradient": job.meta_gradient}
+    name = job.domain
+    print(f"{name}: {settings}, MetaDQN {meta_settings}, {job.env_steps} env steps, {job.repeats} interleaved repeats")
     runs: dict[str, list[Run]] = {"MetaDQN": [], "NaiveAveragingDQN": []}
-    for cls in (MetaDQN, NaiveAveragingDQN):  # untimed warm-up: first calls, allocator, oneDNN primitives
-        timed_run(cls, policy, train, per_iteration, settings, meta_settings)
-    for _ in range(args.repeats):
+    for cls in (MetaDQN, NaiveAveragingDQN):  # warm-up: first calls, allocator, oneDNN primitives
+        timed_run(cls, policy, train, job.meta_batch_size * job.steps_per_task, settings, meta_settings)
+    for _ in range(job.repeats):
         for cls in (MetaDQN, NaiveAveragingDQN):
-            runs[cls.__name__].append(timed_run(cls, policy, train, timesteps, settings, meta_settings))
+            runs[cls.__name__].append(timed_run(cls, policy, train, job.env_steps, settings, meta_settings))
     counts = {method: {(run.steps, run.updates) for run in method_runs} for method, method_runs in runs.items()}
-    assert counts["MetaDQN"] == counts["NaiveAveragingDQN"] and len(counts["MetaDQN"]) == 1, counts
     steps, updates = runs["MetaDQN"][0].steps, runs["MetaDQN"][0].updates
+    assert counts["MetaDQN"] == counts["NaiveAveragingDQN"] == {(job.env_steps, updates)} and updates, counts
     walls, update_ms = {}, {}
     for method, method_runs in runs.items():
         walls[method] = statistics.median(run.wall for run in method_runs)
@@ -142,39 +184,61 @@ def measure(name: str, steps_per_task: int, gradient_steps: int, args: argparse.
     print(f"{name:<10} updates: {share:.0%} of naive averaging's time; a MetaDQN update costs {update_ratio:.2f}x "
           f"a naive one (median of pairs); a wall ratio of 1.05x would need <= {1 + 0.05 / share:.2f}x, "
           f"1.2x <= {1 + 0.2 / share:.2f}x")
-    return Result(name, steps_per_task, gradient_steps, per_iteration / gradient_steps, args.first_order,
-                  args.meta_gradient, args.repeats, steps, updates, walls["MetaDQN"], walls["NaiveAveragingDQN"],
-                  update_ms["MetaDQN"], update_ms["NaiveAveragingDQN"], ratio, fastest, share, update_ratio)
+    return Result(**asdict(job), updates=updates, env_steps_per_update=steps / updates,
+                  meta_seconds=walls["MetaDQN"], naive_seconds=walls["NaiveAveragingDQN"],
+                  meta_update_ms=update_ms["MetaDQN"], naive_update_ms=update_ms["NaiveAveragingDQN"],
+                  ratio_median_of_pairs=ratio, ratio_fastest_runs=fastest, naive_update_share=share,
+                  update_cost_ratio=update_ratio)
+
+
+def _bool(text: str) -> bool:
+    if text not in ("True", "False"):
+        raise ValueError(f"{text!r} is not True or False")
+    return text == "True"
 
 
 def read_results(path: Path) -> list[Result]:
-    """The rows of a ``--csv`` file (none if it does not exist yet)."""
+    """The rows of a ``--csv`` file (none if it does not exist yet or is empty).
+
+    :param path: the file
+    :raises ValueError: a row that lacks a column or holds a value of the wrong type
+    """
     if not path.exists():
         return []
     with open(path, newline="") as handle:
         rows = list(csv.DictReader(handle))
-    types = {name: field.type for name, field in Result.__dataclass_fields__.items()}
-    parse = {"int": int, "float": float, "bool": lambda text: text == "True", "str": str}
+    parsers = {int: int, float: float, bool: _bool, str: str}
+    types = typing.get_type_hints(Result)
     try:
-        return [Result(**{name: parse[types[name]](row[name]) for name in types}) for row in rows]
-    except (KeyError, ValueError) as exc:
+        return [Result(**{field.name: parsers[types[field.name]](row[field.name]) for field in fields(Result)})
+                for row in rows]
+    except (KeyError, TypeError, ValueError) as exc:  # a missing column; a short row (None); a garbled value
         raise ValueError(f"{path} is not a results file of this benchmark (a row lacks or garbles {exc})") from exc
 
 
 def append_result(path: Path, result: Result) -> None:
-    """Append one row (with the header if the file is new), flushed at once."""
-    new = not path.exists()
+    """Append one row, with the header if the file is new (or empty).
+
+    :param path: the file
+    :param result: the row
+    """
+    new = not path.exists() or path.stat().st_size == 0
     with open(path, "a", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(Result.__dataclass_fields__))
+        writer = csv.DictWriter(handle, fieldnames=[field.name for field in fields(Result)])
         if new:
             writer.writeheader()
         writer.writerow({name: round(value, 6) if isinstance(value, float) else value
                          for name, value in asdict(result).items()})
 
 
-def plot(results: list[Result], path: Path, meta_batch_size: int) -> None:
-    """The ratio (median of pairs, and fastest runs) against env steps per update, a line per domain, order and
-    form of the meta-gradient, with each domain's target and MetaDQN's default setting."""
+def plot(results: list[Result], path: Path) -> None:
+    """The ratio (median of pairs, and fastest runs) against env steps per update, with each domain's target and
+    MetaDQN's default setting.
+
+    :param results: the rows; one line for each domain, order and form of the meta-gradient and meta-batch size
+    :param path: the PNG to write
+    :raises ValueError: no rows
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -182,13 +246,19 @@ def plot(results: list[Result], path: Path, meta_batch_size: int) -> None:
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     colors = {"cartpoles": "tab:blue", "mazes": "tab:red"}
-    lines: dict[tuple[str, bool, str], list[Result]] = {}
+    if not results:
+        raise ValueError("no results to plot")
+    lines: dict[tuple[str, bool, str, int], list[Result]] = {}
     for result in sorted(results, key=lambda r: r.env_steps_per_update):
-        lines.setdefault((result.domain, result.first_order, result.meta_gradient), []).append(result)
-    for (domain, first_order, form), rows in lines.items():
+        lines.setdefault((result.domain, result.first_order, result.meta_gradient, result.meta_batch_size),
+                         []).append(result)
+    meta_batch_sizes = {result.meta_batch_size for result in results}
+    for (domain, first_order, form, meta_batch_size), rows in lines.items():
         x = [row.env_steps_per_update for row in rows]
         style = {"color": colors.get(domain), "linestyle": ":" if first_order else "-"}
         label = f"{domain}{', first order' if first_order else ''}{'' if form == 'auto' else ', ' + form}"
+        if len(meta_batch_sizes) > 1:
+            label += f", {meta_batch_size} tasks per iteration"
         ax.plot(x, [row.ratio_median_of_pairs for row in rows], marker="o", label=f"{label}: median of pairs",
                 **style)
         ax.plot(x, [row.ratio_fastest_runs for row in rows], marker="x", linewidth=0, color=style["color"],
@@ -197,7 +267,7 @@ def plot(results: list[Result], path: Path, meta_batch_size: int) -> None:
         ax.axhline(TARGETS[domain], color=colors.get(domain), linestyle="--", linewidth=0.8,
                    label=f"{domain} target {TARGETS[domain]}x")
     steps, updates = DEFAULT_SETTING
-    ax.axvline(meta_batch_size * steps / updates, color="gray", linestyle=":", linewidth=1,
+    ax.axvline(_DEFAULTS["meta_batch_size"] * steps / updates, color="gray", linestyle=":", linewidth=1,
                label=f"MetaDQN's defaults ({steps}:{updates})")
     ax.set_xscale("log")
     ax.set_xlabel("env steps per update (meta_batch_size x steps_per_task / gradient_steps)")
@@ -212,13 +282,26 @@ def plot(results: list[Result], path: Path, meta_batch_size: int) -> None:
 
 
 def _setting(text: str) -> tuple[int, int]:
+    """``"STEPS:UPDATES"`` as ``(steps_per_task, gradient_steps)``, both at least 1."""
     try:
         steps, updates = (int(part) for part in text.split(":"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"a setting is STEPS_PER_TASK:GRADIENT_STEPS, e.g. 50:10; got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"a setting is STEPS_PER_TASK:GRADIENT_STEPS, e.g. 50:10; got {text!r}") from None
     if steps < 1 or updates < 1:
         raise argparse.ArgumentTypeError(f"both parts of a setting must be >= 1, got {text!r}")
     return steps, updates
+
+
+def _positive(text: str) -> int:
+    """A whole number of at least 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return value
 
 
 def main() -> None:
@@ -227,10 +310,12 @@ def main() -> None:
     parser.add_argument("--settings", type=_setting, nargs="+", default=[DEFAULT_SETTING], metavar="STEPS:UPDATES",
                         help="steps_per_task:gradient_steps pairs (default: MetaDQN's, "
                         f"{DEFAULT_SETTING[0]}:{DEFAULT_SETTING[1]})")
-    parser.add_argument("--timesteps", type=int, default=20_000, help="env steps of each run")
-    parser.add_argument("--updates", type=int, help="instead of --timesteps: enough iterations for this many updates")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--meta-batch-size", type=int, default=_DEFAULTS["meta_batch_size"])
+    size = parser.add_mutually_exclusive_group()
+    size.add_argument("--timesteps", type=_positive, default=20_000, help="env steps of each run")
+    size.add_argument("--updates", type=_positive, help="instead of --timesteps: enough iterations for this many "
+                      "updates")
+    parser.add_argument("--repeats", type=_positive, default=3)
+    parser.add_argument("--meta-batch-size", type=_positive, default=_DEFAULTS["meta_batch_size"])
     parser.add_argument("--first-order", action="store_true", help="first-order MAML for MetaDQN")
     parser.add_argument("--meta-gradient", choices=["auto", *META_LOSSES], default="auto",
                         help="MetaDQN's form of the meta-gradient")
@@ -238,20 +323,20 @@ def main() -> None:
     parser.add_argument("--plot", type=Path, help="draw every row of --csv (or of this run) into this PNG")
     args = parser.parse_args()
     set_torch_threads()
-    done = read_results(args.csv) if args.csv else []
-    measured = {result.key() for result in done}
-    results = list(done)
+    results = read_results(args.csv) if args.csv else []
+    measured = {result.job() for result in results}
     for name in DOMAINS if args.domain == "all" else [args.domain]:
         for steps_per_task, gradient_steps in args.settings:
-            if (name, steps_per_task, gradient_steps, args.first_order, args.meta_gradient, args.repeats) in measured:
+            job = plan(name, steps_per_task, gradient_steps, args)
+            if job in measured:
                 print(f"{name}: {steps_per_task}:{gradient_steps} is in {args.csv} already")
                 continue
-            result = measure(name, steps_per_task, gradient_steps, args)
+            result = measure(job)
             results.append(result)
             if args.csv:
                 append_result(args.csv, result)
     if args.plot:
-        plot(results, args.plot, args.meta_batch_size)
+        plot(results, args.plot)
 
 
 if __name__ == "__main__":
