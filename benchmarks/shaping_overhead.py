@@ -6,7 +6,7 @@ default DQN hyper-parameters) on
 * ``mlp``: CartPole-v1 with ``MlpPolicy``, shaped by an MLP MD3QN prior (``RandomNetworkPotential``: the
   architecture ``MetaDQN("MlpPolicy", ...)`` exports, evaluated by the prior's numpy path);
 * ``cnn``: a synthetic 64x64x3 uint8 image env with ``CnnPolicy``, shaped by a NatureCNN MD3QN prior (the CoinRun
-  architecture, evaluated by torch).
+  architecture, also evaluated by the numpy path).
 
 Runs are interleaved (plain, shaped, plain, shaped, ...) after one untimed warm-up of each, so that load from other
 processes hits both alike. Two ratios are printed: the median of the per-pair ratios ``shaped / plain`` and the

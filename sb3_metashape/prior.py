@@ -179,18 +179,19 @@ class Prior:
         return self._torch_values(obs, channel_last)
 
     def value(self, observation: np.ndarray) -> float:
-        """Potential of one observation: ``prior(observation[None])[0]``, bit for bit, and for networks without
-        convolutions at a fraction of the cost (what :class:`~sb3_metashape.PotentialShapingWrapper` calls each step).
+        """Potential of one observation: ``prior(observation[None])[0]``, bit for bit, without the batch path's checks
+        and copies on the numpy path (what :class:`~sb3_metashape.PotentialShapingWrapper` calls each step).
 
         :param observation: one observation of :attr:`observation_space` (or its channel-first form)
         :return: the value, a float
         """
         obs = np.asarray(observation)
         network = self._numpy_network
-        if network is None or network.vector_layers is None or obs.shape != self.observation_space.shape:
+        if network is None or obs.shape != self.observation_space.shape:
             return float(self(obs[None])[0])  # the batch path, and its checks
         # one output per observation: the construction's probe went through the batch path's check
-        return float(network.one(obs, 255.0 if self._scale_images else None)[0])
+        return network.one(obs.transpose(2, 0, 1) if self.transpose_images else obs,
+                           255.0 if self._scale_images else None)[0]
 
     @property
     def numpy_fast_path(self) -> bool:

@@ -8,6 +8,8 @@ import hashlib
 import io
 import os
 import pickle
+import sys
+import threading
 
 import numpy as np
 import pytest
@@ -22,7 +24,7 @@ from torch import nn
 
 import sb3_metashape.files
 from sb3_metashape.extractors import MazeCNN
-from sb3_metashape.numpy_network import MAX_CONV_BATCH
+from sb3_metashape.numpy_network import MAX_CONV_BATCH, MAX_PLANNED_BATCH, PLANS_PER_THREAD
 from sb3_metashape.policies import MD3QNetwork
 from sb3_metashape.potentials import RandomNetworkPotential
 from sb3_metashape.prior import Prior, PriorFileError, check_gamma
@@ -106,17 +108,76 @@ def test_value_of_one_observation_equals_the_batch_bit_for_bit(net_arch, n_input
     assert len(set(single)) > 1
 
 
-def test_value_of_one_observation_takes_the_batch_path_where_the_vector_path_does_not_apply():
-    image_prior = RandomNetworkPotential(IMAGE, seed=0, n_actions=4)  # NatureCNN: no vector path
-    frame = batch(IMAGE, 1)[0]
-    assert image_prior.value(frame) == image_prior(frame[None])[0]
-    assert image_prior.value(frame.transpose(2, 0, 1)) == image_prior(frame[None])[0]  # channel-first, as SB3 feeds
+def test_value_of_one_image_observation_equals_the_batch_and_sees_updates():
+    image_prior = RandomNetworkPotential(IMAGE, seed=0, n_actions=4)  # NatureCNN
+    frames = batch(IMAGE, 3)
+    for frame in frames:
+        assert image_prior.value(frame) == image_prior(frame[None])[0]
+        assert image_prior.value(frame.transpose(2, 0, 1)) == image_prior(frame[None])[0]  # channel-first, as SB3
+    before = image_prior.value(frames[0])
+    with th.no_grad():
+        image_prior.features_extractor.cnn[0].weight.mul_(0.5)  # after the one-frame plan exists
+    assert image_prior.value(frames[0]) != before
+    assert image_prior.value(frames[0]) == image_prior(frames[:1])[0]
     prior, _ = mlp_prior()
     with pytest.raises(ValueError, match="do not match the prior's observation space"):
         prior.value(np.zeros(4, np.float32))
     with th.no_grad():
-        prior.value_head[1].bias += 1.0  # the vector path reads the parameters too
+        prior.value_head[1].bias += 1.0  # the one-observation plan reads the parameters too
     assert prior.value(batch(BOX, 1)[0]) == prior(batch(BOX, 1))[0]
+
+
+def test_numpy_path_results_do_not_alias_its_buffers():
+    prior = Prior(*maze_cnn_network().prior_modules(), spaces.Box(0, 255, (8, 8, 3), np.uint8), 0.9)
+    network = prior._numpy_network
+    frames = batch(prior.network_observation_space, 2, seed=4)
+    first = network(frames[:1], 255.0)
+    kept = first.copy()
+    network(frames[1:], 255.0)  # the same plan, other values
+    np.testing.assert_array_equal(first, kept)
+    assert not np.array_equal(network(frames[1:], 255.0), kept)
+
+
+@pytest.mark.parametrize("kind", ["mlp", "maze"])
+def test_numpy_path_threads_do_not_share_buffers(kind):
+    """Threads evaluating one prior at once get the values of a serial evaluation: each thread has its own plans."""
+    if kind == "mlp":
+        prior, space = mlp_prior(net_arch=(256, 256))[0], BOX
+    else:
+        space = spaces.Box(0, 255, (8, 8, 3), np.uint8)
+        prior = Prior(*maze_cnn_network().prior_modules(), space, 0.9)
+    observations = [batch(space, 20, seed=seed) for seed in range(4)]
+    expected = [[prior.value(o) for o in obs] for obs in observations]
+    results: list[list[float]] = [[] for _ in observations]
+
+    def evaluate(index: int) -> None:
+        for _ in range(20):
+            results[index] += [prior.value(o) for o in observations[index]]
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads between (almost) any two numpy calls
+    try:
+        threads = [threading.Thread(target=evaluate, args=(i,)) for i in range(len(observations))]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+    finally:
+        sys.setswitchinterval(interval)
+    for got, want in zip(results, expected):
+        assert got == want * 20
+
+
+def test_numpy_path_keeps_plans_of_few_small_batch_shapes():
+    prior, _ = mlp_prior()
+    network = prior._numpy_network
+    obs = batch(BOX, MAX_PLANNED_BATCH + 1)
+    for n in range(1, PLANS_PER_THREAD + 4):
+        prior(obs[:n])
+    plans = network._plans.__dict__
+    assert sorted(shape[0] for shape in plans) == list(range(4, PLANS_PER_THREAD + 4))  # the newest shapes
+    np.testing.assert_array_equal(prior(obs)[:3], prior(obs[:3]))  # a large batch: evaluated, not kept
+    assert len(plans) == PLANS_PER_THREAD and (MAX_PLANNED_BATCH + 1, 5) not in plans
 
 
 def test_numpy_path_sees_in_place_updates_and_survives_copies():
