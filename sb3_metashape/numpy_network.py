@@ -7,9 +7,9 @@ numpy's per-call cost is far below torch's, which is most of what shaping costs:
 Each batch shape gets a *plan* the first time it is seen: a buffer for every layer's output, every view made once (a
 convolution's strided patch view included), and a flat list of numpy calls that write into those buffers
 (``out=``). A call converts the batch into the plan's input buffer and runs the list: no allocation and no view
-construction per call, which is a good part of the cost on one observation. Plans are kept per thread (threads never
-share buffers), for the last :data:`PLANS_PER_THREAD` shapes of batches of up to :data:`MAX_PLANNED_BATCH`
-observations; a larger batch gets a plan for that call only.
+construction per call, which is a good part of the cost on one observation. A batch of more than
+:data:`PLAN_BATCH` observations is evaluated in chunks of that size, so a plan's buffers stay small. Plans are kept
+per thread (threads never share buffers), for the :data:`PLANS_PER_THREAD` batch shapes used last.
 
 Every product is a stack of one matrix product per observation (numpy's ``matmul`` on an ``(n, rows, features)``
 stack calls BLAS once per observation, and for one observation a linear layer makes the same matrix-vector product),
@@ -40,7 +40,7 @@ from torch import nn
 from sb3_metashape.extractors import MazeCNN
 from sb3_metashape.policies import MaxOverActions, SqueezeLast
 
-__all__ = ["NumpyNetwork", "numpy_network", "MAX_CONV_BATCH", "MAX_PLANNED_BATCH", "PLANS_PER_THREAD"]
+__all__ = ["NumpyNetwork", "numpy_network", "MAX_CONV_BATCH", "PLAN_BATCH", "PLANS_PER_THREAD"]
 
 #: one numpy call of a plan, its arguments bound (it reads and writes the plan's buffers)
 Call = Callable[[], object]
@@ -49,10 +49,10 @@ Call = Callable[[], object]
 #: 662 against 709 µs for 4 NatureCNN frames, 938 against 798 µs for 6, on one CPU thread)
 MAX_CONV_BATCH = 4
 
-#: plans of batches up to this size are kept for the next call of the same shape
-MAX_PLANNED_BATCH = 64
+#: the most observations one plan evaluates (larger batches go in chunks of this size)
+PLAN_BATCH = 64
 
-#: how many batch shapes each thread keeps a plan for (the oldest is dropped first)
+#: how many batch shapes each thread keeps a plan for (the one used least recently is dropped first)
 PLANS_PER_THREAD = 8
 
 #: containers whose ``forward`` applies their children in order (types matched exactly: a subclass may override it)
@@ -97,7 +97,15 @@ class NumpyNetwork:
         :param observations: the batch, shape ``(n, *input_shape)``
         :param scale: divide the float32 input by this first (SB3's image normalisation), if given
         """
-        return self._plan(observations.shape).run(observations, scale).copy()
+        n = len(observations)
+        values = None
+        for start in range(0, max(n, 1), PLAN_BATCH):  # an empty batch too, through its empty plan
+            chunk = observations[start:start + PLAN_BATCH]
+            out = self._plan(chunk.shape).run(chunk, scale)
+            if values is None:
+                values = np.empty((n, out.shape[1]), np.float32)
+            values[start:start + len(chunk)] = out  # copied out before the plan's next run
+        return values
 
     def one(self, observation: np.ndarray, scale: float | None = None) -> list[float]:
         """Outputs of one observation, as Python floats: the row of ``self(observation[None])``, bit for bit.
@@ -108,15 +116,15 @@ class NumpyNetwork:
         return self._plan((1, *observation.shape)).run(observation[None], scale)[0].tolist()
 
     def _plan(self, shape: tuple[int, ...]) -> _Plan:
-        """This thread's plan for batches of ``shape`` (made now if there is none)."""
+        """This thread's plan for batches of ``shape`` (up to :data:`PLAN_BATCH` observations), made now if there
+        is none; the plans are kept in the order of their last use."""
         plans: dict[tuple[int, ...], _Plan] = self._plans.__dict__
-        plan = plans.get(shape)
+        plan = plans.pop(shape, None)
         if plan is None:
             plan = _Plan(self.layers, shape, self.image_input)
-            if shape[0] <= MAX_PLANNED_BATCH:
-                if len(plans) >= PLANS_PER_THREAD:
-                    del plans[next(iter(plans))]
-                plans[shape] = plan
+            if len(plans) >= PLANS_PER_THREAD:
+                del plans[next(iter(plans))]  # the least recently used
+        plans[shape] = plan
         return plan
 
 
@@ -230,9 +238,10 @@ def numpy_network(modules: Iterable[nn.Module], input_rank: int) -> NumpyNetwork
 
 
 def _bias_and_relu(out: np.ndarray, bias: np.ndarray | None, relu: bool) -> list[Call]:
-    """The calls adding ``bias`` to ``out`` and then applying ReLU, in place (those that apply)."""
+    """The calls adding ``bias`` to ``out`` and then applying ReLU, in place (those that apply; ``maximum`` takes
+    ``out`` by keyword, as its positional form is deprecated)."""
     calls: list[Call] = [] if bias is None else [partial(np.add, out, bias, out)]
-    return calls + [partial(np.maximum, out, _ZERO, out=out)] if relu else calls  # (a positional out is deprecated)
+    return calls + [partial(np.maximum, out, _ZERO, out=out)] if relu else calls
 
 
 class _Linear:

@@ -24,7 +24,7 @@ from torch import nn
 
 import sb3_metashape.files
 from sb3_metashape.extractors import MazeCNN
-from sb3_metashape.numpy_network import MAX_CONV_BATCH, MAX_PLANNED_BATCH, PLANS_PER_THREAD
+from sb3_metashape.numpy_network import MAX_CONV_BATCH, PLAN_BATCH, PLANS_PER_THREAD
 from sb3_metashape.policies import MD3QNetwork
 from sb3_metashape.potentials import RandomNetworkPotential
 from sb3_metashape.prior import Prior, PriorFileError, check_gamma
@@ -168,16 +168,20 @@ def test_numpy_path_threads_do_not_share_buffers(kind):
         assert got == want * 20
 
 
-def test_numpy_path_keeps_plans_of_few_small_batch_shapes():
+def test_numpy_path_keeps_the_plans_used_last_and_evaluates_large_batches_in_chunks():
     prior, _ = mlp_prior()
     network = prior._numpy_network
-    obs = batch(BOX, MAX_PLANNED_BATCH + 1)
+    plans = network._plans.__dict__
+    obs = batch(BOX, 2 * PLAN_BATCH + 3)
     for n in range(1, PLANS_PER_THREAD + 4):
         prior(obs[:n])
-    plans = network._plans.__dict__
     assert sorted(shape[0] for shape in plans) == list(range(4, PLANS_PER_THREAD + 4))  # the newest shapes
-    np.testing.assert_array_equal(prior(obs)[:3], prior(obs[:3]))  # a large batch: evaluated, not kept
-    assert len(plans) == PLANS_PER_THREAD and (MAX_PLANNED_BATCH + 1, 5) not in plans
+    prior(obs[:4])  # used again: now the most recent
+    prior(obs[:PLANS_PER_THREAD + 4])  # a new shape drops the least recently used, 5
+    assert sorted(shape[0] for shape in plans) == [4, *range(6, PLANS_PER_THREAD + 5)]
+    single = np.array([prior.value(o) for o in obs])
+    np.testing.assert_array_equal(prior(obs), single)  # chunks of PLAN_BATCH, PLAN_BATCH and 3
+    assert max(shape[0] for shape in plans) == PLAN_BATCH and (3, 5) in plans
 
 
 def test_numpy_path_sees_in_place_updates_and_survives_copies():
@@ -312,6 +316,8 @@ def test_image_mlp_prior_scales_and_transposes_like_sb3():
         unscaled = head(extractor(th.as_tensor(channel_first).float())).numpy()
     np.testing.assert_allclose(raw(obs), unscaled, rtol=1e-5, atol=1e-5)
     assert not np.allclose(raw(obs), prior(obs))
+    for each in (prior, raw):  # one channel-last frame is flattened in the network's channel-first order too
+        assert [each.value(o) for o in obs] == list(each(obs))
 
 
 def test_discrete_prior_one_hot_as_sb3():
@@ -336,7 +342,7 @@ def test_an_empty_batch_gives_no_values(kind):
 
 
 def test_networks_numpy_would_evaluate_differently_from_torch_are_rejected():
-    double = mlp_network().double()  # numpy would compute in float64; torch cannot take the float32 input
+    double = mlp_network().double()  # numpy leaves it to torch, which cannot take the float32 input
     with pytest.raises(ValueError, match="cannot evaluate an observation.*dtype"):
         Prior(*double.prior_modules(), BOX, 0.9)
 
