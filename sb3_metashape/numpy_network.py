@@ -2,7 +2,8 @@
 
 A :class:`~sb3_metashape.Prior` with such networks evaluates them this way on the CPU. For one observation per step
 numpy's per-call cost is far below torch's, which is most of what shaping costs: a CartPole MLP prior takes about
-5 µs, a NatureCNN prior on a 64x64 frame about 200 µs against 431-665 µs in torch (``benchmarks/shaping_overhead.py``).
+5 µs, a NatureCNN prior on a 64x64 frame about 200 µs against 431-665 µs in torch
+(``benchmarks/shaping_overhead.py``).
 
 Each batch shape gets a *plan* the first time it is seen: a buffer for every layer's output, every view made once (a
 convolution's strided patch view included), and a flat list of numpy calls that write into those buffers
@@ -98,14 +99,10 @@ class NumpyNetwork:
         :param scale: divide the float32 input by this first (SB3's image normalisation), if given
         """
         n = len(observations)
-        values = None
-        for start in range(0, max(n, 1), PLAN_BATCH):  # an empty batch too, through its empty plan
-            chunk = observations[start:start + PLAN_BATCH]
-            out = self._plan(chunk.shape).run(chunk, scale)
-            if values is None:
-                values = np.empty((n, out.shape[1]), np.float32)
-            values[start:start + len(chunk)] = out  # copied out before the plan's next run
-        return values
+        if n <= PLAN_BATCH:  # one plan (an empty batch too, through its empty plan)
+            return self._plan(observations.shape).run(observations, scale).copy()
+        chunks = [self(observations[start:start + PLAN_BATCH], scale) for start in range(0, n, PLAN_BATCH)]
+        return np.concatenate(chunks)
 
     def one(self, observation: np.ndarray, scale: float | None = None) -> list[float]:
         """Outputs of one observation, as Python floats: the row of ``self(observation[None])``, bit for bit.
@@ -189,11 +186,12 @@ def _leaves(modules: Iterable[nn.Module]) -> list[nn.Module] | None:
 def numpy_network(modules: Iterable[nn.Module], input_rank: int) -> NumpyNetwork | None:
     """``modules`` as a :class:`NumpyNetwork`, or ``None`` if they are not in the supported subset.
 
-    Supported: float32 ``Conv2d`` (zero padding, no dilation or groups) on channel-first image input, ``Flatten()`` (first,
-    after the convolutions, or anywhere on flat features), ``Linear``, ``ReLU``, ``Tanh``, in ``Sequential``, SB3's
-    ``FlattenExtractor`` and ``NatureCNN`` and :class:`~sb3_metashape.extractors.MazeCNN`, and last the value tails
-    of :meth:`~sb3_metashape.policies.MD3QNetwork.prior_modules`. Types are matched exactly, so a subclass with its
-    own ``forward`` goes to torch.
+    Supported, with float32 parameters: ``Conv2d`` (zero padding, no dilation or groups) on channel-first image
+    input, ``Flatten()`` (first, after the convolutions, or anywhere on flat features), ``Linear``, ``ReLU``,
+    ``Tanh``, in ``Sequential``, SB3's ``FlattenExtractor`` and ``NatureCNN`` and
+    :class:`~sb3_metashape.extractors.MazeCNN`, and last the value tails of
+    :meth:`~sb3_metashape.policies.MD3QNetwork.prior_modules`. Types are matched exactly, so a subclass with its own
+    ``forward`` goes to torch.
 
     :param modules: the modules, applied in order
     :param input_rank: rank of the network's input batch (2 for flat observations, 4 for images)
@@ -225,7 +223,7 @@ def numpy_network(modules: Iterable[nn.Module], input_rank: int) -> NumpyNetwork
             layers.append(_Linear(module, relu_next))
         elif kind is nn.ReLU:
             if index == 0 or type(leaves[index - 1]) not in (nn.Linear, nn.Conv2d):  # else fused into that layer
-                layers.append(_InPlace(np.maximum, _ZERO))
+                layers.append(_RELU)
         elif kind is nn.Tanh:
             layers.append(_InPlace(np.tanh))
         elif kind is MaxOverActions and last and not image:
@@ -238,10 +236,9 @@ def numpy_network(modules: Iterable[nn.Module], input_rank: int) -> NumpyNetwork
 
 
 def _bias_and_relu(out: np.ndarray, bias: np.ndarray | None, relu: bool) -> list[Call]:
-    """The calls adding ``bias`` to ``out`` and then applying ReLU, in place (those that apply; ``maximum`` takes
-    ``out`` by keyword, as its positional form is deprecated)."""
+    """The calls adding ``bias`` to ``out`` and then applying ReLU, in place (those that apply)."""
     calls: list[Call] = [] if bias is None else [partial(np.add, out, bias, out)]
-    return calls + [partial(np.maximum, out, _ZERO, out=out)] if relu else calls
+    return calls + _RELU.bind(out)[0] if relu else calls
 
 
 class _Linear:
@@ -345,7 +342,10 @@ class _InPlace:
         self.ufunc, self.args = ufunc, args
 
     def bind(self, hidden: np.ndarray) -> tuple[list[Call], np.ndarray]:
-        return [partial(self.ufunc, hidden, *self.args, out=hidden)], hidden
+        return [partial(self.ufunc, hidden, *self.args, out=hidden)], hidden  # (maximum's positional out is deprecated)
+
+
+_RELU = _InPlace(np.maximum, _ZERO)
 
 
 class _MaxLast:
