@@ -23,12 +23,12 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from sb3_metashape.analytic_maml import analytic_meta_gradient, analytic_td_gradient, supports_analytic_meta_gradient
-from sb3_metashape.maml import TDBatch, stack_batches, td_loss
-from sb3_metashape.meta_dqn import META_LOSSES
-from sb3_metashape.policies import CnnPolicy, MD3QNetwork, MlpPolicy
+from sb3_metashape.meta_dqn.analytic_maml import analytic_meta_gradient, analytic_td_gradient, supports_analytic_meta_gradient
+from sb3_metashape.meta_dqn.maml import TDBatch, stack_batches, td_loss
+from sb3_metashape.meta_dqn.meta_dqn import META_LOSSES
+from sb3_metashape.meta_dqn.policies import CnnPolicy, MD3QNetwork, MlpPolicy
 from sb3_metashape.tasks import CartPoles, GridMazes
-from sb3_metashape.threads import set_torch_threads
+from sb3_metashape.common.threads import set_torch_threads
 
 
 #: per network: the observations its q_net sees (channel-first frames, as SB3 transposes them), the number of

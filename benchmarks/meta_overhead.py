@@ -36,10 +36,10 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from sb3_metashape import MetaDQN, NaiveAveragingDQN
-from sb3_metashape.meta_dqn import META_LOSSES
-from sb3_metashape.multitask_dqn import MultiTaskDQN
+from sb3_metashape.meta_dqn.meta_dqn import META_LOSSES
+from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
 from sb3_metashape.tasks import CartPoles, GridMazes, TaskSampler
-from sb3_metashape.threads import set_torch_threads
+from sb3_metashape.common.threads import set_torch_threads
 
 DOMAINS: dict[str, tuple[type[TaskSampler], str]] = {"cartpoles": (CartPoles, "MlpPolicy"),
                                                      "mazes": (GridMazes, "CnnPolicy")}

@@ -44,9 +44,9 @@ from gymnasium import spaces
 from stable_baselines3 import DQN
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_metashape.potentials import RandomNetworkPotential
-from sb3_metashape.prior import Prior
-from sb3_metashape.shaping import PotentialShapingWrapper
+from sb3_metashape.shaping.potentials import RandomNetworkPotential
+from sb3_metashape.shaping.prior import Prior
+from sb3_metashape.shaping.wrappers import PotentialShapingWrapper
 
 TARGETS = {"mlp": 1.05, "cnn": 1.10}
 

@@ -16,7 +16,7 @@ from stable_baselines3.common.monitor import Monitor
 
 from sb3_metashape import AdaptiveShapingDQN, MetaDQN, VanillaMAMLDQN
 from sb3_metashape.tasks import CartPoles
-from sb3_metashape.threads import set_torch_threads
+from sb3_metashape.common.threads import set_torch_threads
 
 AGENT = dict(learning_rate=1e-3, buffer_size=20_000, learning_starts=500, batch_size=64, train_freq=4,
              target_update_interval=500)

@@ -20,7 +20,7 @@ from stable_baselines3.common.monitor import Monitor
 
 from sb3_metashape import MetaDQN, PotentialShapingWrapper, Prior
 from sb3_metashape.tasks import CartPoles, Task
-from sb3_metashape.threads import set_torch_threads
+from sb3_metashape.common.threads import set_torch_threads
 
 DQN_KWARGS = dict(learning_rate=1e-3, buffer_size=20_000, learning_starts=1_000, batch_size=64, train_freq=4,
                   target_update_interval=500, exploration_fraction=0.2, exploration_final_eps=0.02,

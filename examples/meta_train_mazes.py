@@ -20,9 +20,9 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_metashape import MetaDQN, PotentialShapingWrapper, Prior
-from sb3_metashape.potentials import RandomNetworkPotential
+from sb3_metashape.shaping.potentials import RandomNetworkPotential
 from sb3_metashape.tasks import GridMazes, Task
-from sb3_metashape.threads import set_torch_threads
+from sb3_metashape.common.threads import set_torch_threads
 
 
 def value_map(prior: Prior, task: Task) -> np.ndarray:

@@ -19,7 +19,7 @@ from stable_baselines3.common.monitor import Monitor
 
 from sb3_metashape import MetaDQN, PotentialShapingWrapper, Prior
 from sb3_metashape.tasks import CartPoles, ContinuousCartPoles
-from sb3_metashape.threads import set_torch_threads
+from sb3_metashape.common.threads import set_torch_threads
 
 DDPG_KWARGS = dict(learning_rate=1e-3, buffer_size=20_000, learning_starts=500, batch_size=64, train_freq=4,
                    gradient_steps=1, policy_kwargs={"net_arch": [64, 64]})

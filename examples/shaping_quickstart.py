@@ -21,7 +21,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_metashape import PotentialShapingWrapper
-from sb3_metashape.potentials import RandomNetworkPotential
+from sb3_metashape.shaping.potentials import RandomNetworkPotential
 
 
 #: rl-baselines3-zoo's DQN hyper-parameters for CartPole-v1, with a [64, 64] network instead of [256, 256]

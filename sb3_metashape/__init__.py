@@ -3,12 +3,16 @@
 ``import sb3_metashape`` changes no global torch setting.
 """
 
-from sb3_metashape.adaptive_dqn import AdaptiveShapingDQN, VanillaMAMLDQN
-from sb3_metashape.meta_dqn import MetaDQN
-from sb3_metashape.naive_averaging import NaiveAveragingDQN
-from sb3_metashape.prior import Prior, PriorFileError
+from sb3_metashape.meta_dqn import MetaDQN, NaiveAveragingDQN
+from sb3_metashape.meta_test import AdaptiveShapingDQN, VanillaMAMLDQN
 from sb3_metashape.rainbow import Rainbow
-from sb3_metashape.shaping import OuterEpisodeStatisticsWarning, PotentialShapingWrapper, VecPotentialShaping
+from sb3_metashape.shaping import (
+    OuterEpisodeStatisticsWarning,
+    PotentialShapingWrapper,
+    Prior,
+    PriorFileError,
+    VecPotentialShaping,
+)
 from sb3_metashape.version import __version__
 
 __all__ = [

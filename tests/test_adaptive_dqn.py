@@ -8,8 +8,8 @@ import pytest
 import torch as th
 
 from sb3_metashape import AdaptiveShapingDQN, MetaDQN, VanillaMAMLDQN
-from sb3_metashape.adaptive_dqn import shaped_n_step_reward
-from sb3_metashape.shaping import shaped_reward
+from sb3_metashape.meta_test.adaptive_dqn import shaped_n_step_reward
+from sb3_metashape.shaping.wrappers import shaped_reward
 from sb3_metashape.tasks import CartPoles
 
 GAMMA = 0.9

@@ -6,8 +6,8 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import FlattenExtractor
 
-from sb3_metashape.maml import TDBatch, inner_step, meta_loss_loop, meta_loss_vmap, stack_batches, td_loss
-from sb3_metashape.policies import MD3QNetwork
+from sb3_metashape.meta_dqn.maml import TDBatch, inner_step, meta_loss_loop, meta_loss_vmap, stack_batches, td_loss
+from sb3_metashape.meta_dqn.policies import MD3QNetwork
 
 ALPHA = 0.3
 
@@ -135,7 +135,7 @@ def md3q_net(kind, seed=0):
     """Float32 MD3QN networks of each kind the task-batched form covers, with their observations' shape."""
     from stable_baselines3.common.torch_layers import NatureCNN
 
-    from sb3_metashape.extractors import MazeCNN
+    from sb3_metashape.common.extractors import MazeCNN
 
     th.manual_seed(seed)
     if kind in ("mlp", "mddqn"):
@@ -156,7 +156,7 @@ def image_batches(k, b, shape, n_actions=3, seed=1):
 @pytest.mark.parametrize("kind", ["mlp", "mddqn", "maze", "nature"])
 @pytest.mark.parametrize("first_order,huber", [(False, False), (True, False), (False, True)])
 def test_batched_gives_the_loop_meta_gradient(kind, first_order, huber):
-    from sb3_metashape.maml import meta_loss_batched
+    from sb3_metashape.meta_dqn.maml import meta_loss_batched
 
     net = md3q_net(kind)
     shape = net.observation_space.shape
@@ -179,8 +179,8 @@ def test_batched_cnn_meta_gradient_matches_finite_differences():
     convolutions, batched matmuls) == the per-task loop == central differences, along a random direction."""
     from torch.func import functional_call
 
-    from sb3_metashape.extractors import MazeCNN
-    from sb3_metashape.task_batched import task_batched_forward
+    from sb3_metashape.common.extractors import MazeCNN
+    from sb3_metashape.meta_dqn.task_batched import task_batched_forward
 
     th.manual_seed(0)
     net = MazeCNN(spaces.Box(0, 255, (2, 4, 4), np.uint8), features_dim=5, channels=(3, 3)).double()
@@ -223,7 +223,7 @@ def test_batched_cnn_meta_gradient_matches_finite_differences():
 
 
 def test_task_batching_coverage():
-    from sb3_metashape.task_batched import supports_task_batching, task_batched_forward
+    from sb3_metashape.meta_dqn.task_batched import supports_task_batching, task_batched_forward
 
     for kind in ("mlp", "mddqn", "maze", "nature"):
         assert supports_task_batching(md3q_net(kind))
@@ -237,7 +237,7 @@ def test_task_batching_coverage():
 @pytest.mark.parametrize("dueling,net_arch", [(True, [32, 32]), (False, [32, 32]), (True, [])])
 @pytest.mark.parametrize("first_order,huber", [(False, False), (True, False), (False, True), (True, True)])
 def test_analytic_gives_the_loop_meta_gradient(dueling, net_arch, first_order, huber):
-    from sb3_metashape.analytic_maml import meta_loss_analytic
+    from sb3_metashape.meta_dqn.analytic_maml import meta_loss_analytic
 
     th.manual_seed(0)
     space = spaces.Box(-1, 1, (4,), np.float32)
@@ -259,7 +259,7 @@ def test_analytic_gives_the_loop_meta_gradient(dueling, net_arch, first_order, h
 @pytest.mark.parametrize("huber", [False, True])
 def test_analytic_td_gradient_is_autograds(dueling, net_arch, huber):
     """Naive averaging's update by the closed form: the TD loss and gradient of autograd on the same 64 rows."""
-    from sb3_metashape.analytic_maml import analytic_td_gradient
+    from sb3_metashape.meta_dqn.analytic_maml import analytic_td_gradient
 
     th.manual_seed(0)
     space = spaces.Box(-1, 1, (4,), np.float32)
@@ -278,7 +278,7 @@ def test_analytic_td_gradient_is_autograds(dueling, net_arch, huber):
 
 
 def test_analytic_coverage():
-    from sb3_metashape.analytic_maml import meta_loss_analytic, supports_analytic_meta_gradient
+    from sb3_metashape.meta_dqn.analytic_maml import meta_loss_analytic, supports_analytic_meta_gradient
 
     assert supports_analytic_meta_gradient(md3q_net("mlp")) and supports_analytic_meta_gradient(md3q_net("mddqn"))
     assert not supports_analytic_meta_gradient(md3q_net("maze"))

@@ -7,8 +7,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 
 from sb3_metashape import MetaDQN, NaiveAveragingDQN, Prior
-from sb3_metashape.maml import meta_loss_loop, stack_batches, unstack_batches
-from sb3_metashape.meta_dqn import META_LOSSES
+from sb3_metashape.meta_dqn.maml import meta_loss_loop, stack_batches, unstack_batches
+from sb3_metashape.meta_dqn.meta_dqn import META_LOSSES
 from sb3_metashape.tasks import CartPoles, GridMazes
 
 SMALL = dict(meta_batch_size=4, steps_per_task=20, gradient_steps=3, batch_size=16, buffer_size=2_000,
@@ -118,7 +118,7 @@ def test_naive_averaging_closed_form_update_is_autograds(splits, monkeypatch):
     parameters that autograd's gradient gives from the same state and batch."""
     import copy
 
-    import sb3_metashape.naive_averaging as naive_averaging
+    import sb3_metashape.meta_dqn.naive_averaging as naive_averaging
 
     train, _ = splits
     model = NaiveAveragingDQN("MlpPolicy", train, **SMALL).learn(4 * 20 * 3)

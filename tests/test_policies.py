@@ -3,9 +3,9 @@ import pytest
 import torch as th
 from gymnasium import spaces
 
-from sb3_metashape.maml import double_dqn_targets
-from sb3_metashape.policies import CnnPolicy, MD3QNPolicy, MlpPolicy, dueling_q
-from sb3_metashape.prior import Prior
+from sb3_metashape.meta_dqn.maml import double_dqn_targets
+from sb3_metashape.meta_dqn.policies import CnnPolicy, MD3QNPolicy, MlpPolicy, dueling_q
+from sb3_metashape.shaping.prior import Prior
 
 OBS = spaces.Box(-5, 5, (4,), np.float32)
 ACT = spaces.Discrete(3)

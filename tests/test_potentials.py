@@ -10,9 +10,9 @@ from gymnasium import spaces
 from stable_baselines3.common.env_checker import check_env
 from torch import nn
 
-from sb3_metashape.potentials import RandomNetworkPotential, RandomNoisePotential
-from sb3_metashape.prior import Prior
-from sb3_metashape.shaping import PotentialShapingWrapper
+from sb3_metashape.shaping.potentials import RandomNetworkPotential, RandomNoisePotential
+from sb3_metashape.shaping.prior import Prior
+from sb3_metashape.shaping.wrappers import PotentialShapingWrapper
 
 CARTPOLE = gym.make("CartPole-v1").observation_space
 OBS = np.random.default_rng(0).normal(size=(64, 4)).astype(np.float32)

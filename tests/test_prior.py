@@ -22,12 +22,12 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecTransposeImage
 from torch import nn
 
-import sb3_metashape.files
-from sb3_metashape.extractors import MazeCNN
-from sb3_metashape.numpy_network import MAX_CONV_BATCH, PLAN_BATCH, PLANS_PER_THREAD
-from sb3_metashape.policies import MD3QNetwork
-from sb3_metashape.potentials import RandomNetworkPotential
-from sb3_metashape.prior import Prior, PriorFileError, check_gamma
+import sb3_metashape.common.files
+from sb3_metashape.common.extractors import MazeCNN
+from sb3_metashape.shaping.numpy_network import MAX_CONV_BATCH, PLAN_BATCH, PLANS_PER_THREAD
+from sb3_metashape.meta_dqn.policies import MD3QNetwork
+from sb3_metashape.shaping.potentials import RandomNetworkPotential
+from sb3_metashape.shaping.prior import Prior, PriorFileError, check_gamma
 from sb3_metashape.version import __version__
 
 BOX = spaces.Box(-2.0, 3.0, (5,), np.float32)
@@ -456,7 +456,7 @@ def test_save_is_atomic_when_the_write_fails_midway(tmp_path, monkeypatch):
         real_write(fd, bytes(data[: len(data) // 2]))
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(sb3_metashape.files.os, "write", write_half_then_fail)
+    monkeypatch.setattr(sb3_metashape.common.files.os, "write", write_half_then_fail)
     with pytest.raises(OSError, match="No space left"):
         new.save(path)
     monkeypatch.undo()
@@ -471,7 +471,7 @@ def test_save_is_atomic_when_the_rename_fails(tmp_path, monkeypatch):
     def fail(src, dst):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(sb3_metashape.files.os, "replace", fail)
+    monkeypatch.setattr(sb3_metashape.common.files.os, "replace", fail)
     with pytest.raises(KeyboardInterrupt):
         prior.save(tmp_path / "prior.pt")
     assert list(tmp_path.iterdir()) == []

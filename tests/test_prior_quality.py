@@ -10,7 +10,7 @@ import pytest
 from scipy.stats import spearmanr
 
 from sb3_metashape import MetaDQN, Prior
-from sb3_metashape.potentials import RandomNetworkPotential
+from sb3_metashape.shaping.potentials import RandomNetworkPotential
 from sb3_metashape.tasks import GridMazes, Task
 
 

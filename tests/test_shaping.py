@@ -19,10 +19,10 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, is_vecenv_wrapped
 
-from sb3_metashape.numpy_network import MAX_CONV_BATCH
-from sb3_metashape.potentials import RandomNetworkPotential
-from sb3_metashape.prior import PriorFileError
-from sb3_metashape.shaping import (
+from sb3_metashape.shaping.numpy_network import MAX_CONV_BATCH
+from sb3_metashape.shaping.potentials import RandomNetworkPotential
+from sb3_metashape.shaping.prior import PriorFileError
+from sb3_metashape.shaping.wrappers import (
     OuterEpisodeStatisticsWarning,
     PotentialShapingWrapper,
     VecPotentialShaping,

@@ -5,7 +5,7 @@ import pytest
 from gymnasium import spaces
 from stable_baselines3.common.buffers import NStepReplayBuffer
 
-from sb3_metashape.task_buffers import TaskReplayBuffers
+from sb3_metashape.meta_dqn.buffers import TaskReplayBuffers
 
 OBS = spaces.Box(-10, 10, (2,), np.float32)
 ACT = spaces.Discrete(3)

@@ -10,7 +10,7 @@ from stable_baselines3 import DQN
 from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sb3_metashape.extractors import MazeCNN
+from sb3_metashape.common.extractors import MazeCNN
 from sb3_metashape.tasks import GridMazes, Task, TaskSampler, euclidean_potential, manhattan_potential
 from sb3_metashape.tasks.mazes import GridMazeEnv, GridMazesVecEnv
 

@@ -6,7 +6,7 @@ resolved config are:
 
 - ``distribution``: keyword arguments of the domain's task sampler;
 - ``split``: ``n_train`` and ``n_test``, the meta-train / meta-test split drawn at the start of each seed;
-- ``meta``: :class:`~sb3_metashape.multitask_dqn.MultiTaskDQN` keyword arguments and ``total_timesteps``;
+- ``meta``: :class:`~sb3_metashape.meta_dqn.multitask_dqn.MultiTaskDQN` keyword arguments and ``total_timesteps``;
 - ``rainbow``: extra keyword arguments of RAINBOW + NAIVE AVERAGING's agent;
 - ``test``: meta-testing: ``agent`` (keyword arguments of every meta-test agent: the domain's stock SB3 agent,
   DQN or DDPG, and the adaptation agents), ``total_gradient_steps``, ``eval_interval``, ``n_eval_episodes``;

@@ -16,16 +16,21 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from sb3_metashape.adaptive_dqn import AdaptiveShapingDQN, VanillaMAMLDQN
+from sb3_metashape.meta_test import AdaptiveShapingDQN, VanillaMAMLDQN
 from sb3_metashape.experiments.domains import Domain
-from sb3_metashape.meta_dqn import MetaDQN
-from sb3_metashape.multitask_dqn import MultiTaskDQN
-from sb3_metashape.naive_averaging import NaiveAveragingDQN
-from sb3_metashape.potentials import RandomNetworkPotential, RandomNoisePotential
-from sb3_metashape.prior import Prior
+from sb3_metashape.meta_dqn.meta_dqn import MetaDQN
+from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
+from sb3_metashape.meta_dqn.naive_averaging import NaiveAveragingDQN
+from sb3_metashape.shaping.potentials import (
+    RandomNetworkPotential,
+    RandomNoisePotential,
+    euclidean_potential,
+    manhattan_potential,
+)
+from sb3_metashape.shaping.prior import Prior
 from sb3_metashape.rainbow import Rainbow
-from sb3_metashape.shaping import Potential
-from sb3_metashape.tasks import GridMazes, Task, TaskSampler, TaskSet, euclidean_potential, manhattan_potential
+from sb3_metashape.shaping.wrappers import Potential
+from sb3_metashape.tasks import GridMazes, Task, TaskSampler, TaskSet
 from sb3_metashape.tasks.meta_batch import MetaBatchVecEnv
 
 __all__ = ["Method", "MetaTrained", "METHODS", "get_method", "OraclePotential"]

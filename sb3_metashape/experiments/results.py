@@ -16,7 +16,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from sb3_metashape.files import atomic_write_text
+from sb3_metashape.common.files import atomic_write_text
 
 __all__ = ["RESULT_FORMAT", "CountsMismatchError", "ResultFileError", "check_counts", "file_digest", "read_result",
            "write_result"]

@@ -34,7 +34,7 @@ from sb3_metashape.experiments.evaluation import checkpoints, meta_test
 from sb3_metashape.experiments.methods import Context, get_method
 from sb3_metashape.experiments.results import RESULT_FORMAT, file_digest, read_result, write_result
 from sb3_metashape.tasks import TaskSet
-from sb3_metashape.threads import set_torch_threads
+from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
 
 __all__ = ["META_TRAIN", "META_TEST", "Job", "JobError", "Split", "Backend", "InProcessBackend", "LocalPoolBackend",

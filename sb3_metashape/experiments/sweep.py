@@ -21,9 +21,9 @@ from sb3_metashape.experiments.methods import METHODS, PRIOR_FILE
 from sb3_metashape.experiments.report import render_report
 from sb3_metashape.experiments.results import check_counts
 from sb3_metashape.experiments.runner import META_TRAIN, Job, Split, make_backend, plan, run_jobs
-from sb3_metashape.files import atomic_write_text
-from sb3_metashape.prior import Prior
-from sb3_metashape.threads import set_torch_threads
+from sb3_metashape.common.files import atomic_write_text
+from sb3_metashape.shaping.prior import Prior
+from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
 
 __all__ = ["SweepFolderError", "default_methods", "reproduce", "summarize_sweep"]

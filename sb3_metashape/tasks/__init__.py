@@ -1,13 +1,14 @@
 """Task distributions: seeded, splittable samplers over tasks that share an observation space.
 
-``CoinRunLevels`` is imported lazily so that ``import sb3_metashape`` does not need procgen.
+``CoinRunLevels`` is imported lazily so that ``import sb3_metashape`` does not need procgen; the maze distance
+potentials live in :mod:`sb3_metashape.shaping.potentials` and are re-exported here lazily too.
 """
 
 from typing import Any
 
 from sb3_metashape.tasks.base import Task, TaskSampler, TaskSet
 from sb3_metashape.tasks.cartpoles import CartPoles, ContinuousCartPoles
-from sb3_metashape.tasks.mazes import GridMazes, euclidean_potential, manhattan_potential
+from sb3_metashape.tasks.mazes import GridMazes
 
 __all__ = [
     "Task",
@@ -27,4 +28,8 @@ def __getattr__(name: str) -> Any:
         from sb3_metashape.tasks.coinrun import CoinRunLevels
 
         return CoinRunLevels
+    if name in ("manhattan_potential", "euclidean_potential"):
+        from sb3_metashape.shaping import potentials
+
+        return getattr(potentials, name)
     raise AttributeError(f"module 'sb3_metashape.tasks' has no attribute {name!r}")

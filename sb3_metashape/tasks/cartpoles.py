@@ -19,7 +19,8 @@ import numpy as np
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.wrappers import TimeLimit
 
-from sb3_metashape.tasks.base import ArrayVecEnv, Task, TaskSampler
+from sb3_metashape.tasks.base import Task, TaskSampler
+from sb3_metashape.tasks.vec_env import ArrayVecEnv
 
 __all__ = ["CartPoles", "ContinuousCartPoles", "PoleLengthCartPoleEnv", "ContinuousCartPoleEnv", "CartPolesVecEnv"]
 

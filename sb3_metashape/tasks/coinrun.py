@@ -30,7 +30,8 @@ from gymnasium import spaces
 from procgen import ProcgenGym3Env
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-from sb3_metashape.tasks.base import ArrayVecEnv, Task, TaskSampler
+from sb3_metashape.tasks.base import Task, TaskSampler
+from sb3_metashape.tasks.vec_env import ArrayVecEnv
 
 __all__ = ["CoinRunLevels", "CoinRunVecEnv", "CoinRunEnv", "DISTRIBUTION_MODES", "PROCGEN_OPTIONS"]
 
@@ -103,7 +104,7 @@ class CoinRunVecEnv(ArrayVecEnv):
 
     All levels run in one ``ProcgenGym3Env`` whose sub-env ``i`` is pinned to ``levels[i]`` by ``set_state`` with
     that level's start (a procgen state carries the level range its resets draw from). It follows the conventions of
-    :class:`~sb3_metashape.tasks.base.ArrayVecEnv`, with ``infos[i]["terminal_observation"]`` as described in
+    :class:`~sb3_metashape.tasks.vec_env.ArrayVecEnv`, with ``infos[i]["terminal_observation"]`` as described in
     :mod:`sb3_metashape.tasks.coinrun`, and adds ``infos[i]["is_success"]`` (the coin was reached) at episode ends.
     Levels are deterministic, so seeds have no effect.
 

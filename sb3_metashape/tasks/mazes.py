@@ -7,8 +7,8 @@ episode is truncated after ``max_episode_steps`` steps.
 
 The observation is a channel-last ``uint8`` image of shape ``(size, size, 3)``: channel 0 is 255 on walls,
 channel 1 is 255 on the goal, channel 2 is 255 on the agent. Because the agent and goal are visible in every
-observation, the hand-designed potentials :func:`manhattan_potential` and :func:`euclidean_potential` are plain
-functions of an observation batch.
+observation, the hand-designed potentials :func:`~sb3_metashape.shaping.potentials.manhattan_potential` and
+:func:`~sb3_metashape.shaping.potentials.euclidean_potential` are plain functions of an observation batch.
 """
 
 from __future__ import annotations
@@ -20,10 +20,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from sb3_metashape.extractors import MazeCNN
-from sb3_metashape.tasks.base import ArrayVecEnv, Task, TaskSampler
+from sb3_metashape.common.extractors import MazeCNN
+from sb3_metashape.tasks.base import Task, TaskSampler
+from sb3_metashape.tasks.vec_env import ArrayVecEnv
 
-__all__ = ["GridMazes", "GridMazeEnv", "GridMazesVecEnv", "manhattan_potential", "euclidean_potential"]
+__all__ = ["GridMazes", "GridMazeEnv", "GridMazesVecEnv"]
 
 Cell = tuple[int, int]
 
@@ -377,36 +378,3 @@ class GridMazes(TaskSampler):
         obs = np.repeat(base_image(walls, task.params["goal"])[None], len(cells), axis=0)
         obs[np.arange(len(cells)), cells[:, 0], cells[:, 1], AGENT] = 255
         return cells, obs
-
-
-# --- hand-designed potentials (section 5.4) -------------------------------------------------------------
-def _agent_goal_offsets(obs: np.ndarray) -> tuple[np.ndarray, int]:
-    """``(row, col)`` offsets from goal to agent read from an observation batch ``(n, size, size, 3)``, and ``size``."""
-    obs = np.asarray(obs)
-    if obs.ndim != 4 or obs.shape[1] != obs.shape[2] or obs.shape[3] != 3:
-        raise ValueError(f"expected a channel-last maze observation batch (n, size, size, 3), got shape {obs.shape}")
-    n, size = obs.shape[0], obs.shape[1]
-    flat = obs.reshape(n, size * size, 3)
-    agent = np.stack(np.divmod(flat[:, :, AGENT].argmax(axis=1), size), axis=-1)
-    goal = np.stack(np.divmod(flat[:, :, GOAL].argmax(axis=1), size), axis=-1)
-    return agent - goal, size
-
-
-def manhattan_potential(obs: np.ndarray) -> np.ndarray:
-    """``-L1(agent, goal) / (2 (size - 1))`` for each maze observation of a batch: in ``[-1, 0]``, 0 at the goal.
-
-    :param obs: channel-last observations, shape ``(n, size, size, 3)`` (uint8 or normalised floats)
-    :return: ``n`` potentials (float32)
-    """
-    offsets, size = _agent_goal_offsets(obs)
-    return (-np.abs(offsets).sum(axis=1) / (2.0 * (size - 1))).astype(np.float32)
-
-
-def euclidean_potential(obs: np.ndarray) -> np.ndarray:
-    """``-L2(agent, goal) / (sqrt(2) (size - 1))`` for each maze observation of a batch: in ``[-1, 0]``.
-
-    :param obs: channel-last observations, shape ``(n, size, size, 3)`` (uint8 or normalised floats)
-    :return: ``n`` potentials (float32)
-    """
-    offsets, size = _agent_goal_offsets(obs)
-    return (-np.sqrt((offsets**2).sum(axis=1)) / (np.sqrt(2.0) * (size - 1))).astype(np.float32)

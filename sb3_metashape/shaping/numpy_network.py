@@ -38,8 +38,8 @@ from numpy.lib.stride_tricks import as_strided
 from stable_baselines3.common.torch_layers import FlattenExtractor, NatureCNN
 from torch import nn
 
-from sb3_metashape.extractors import MazeCNN
-from sb3_metashape.policies import MaxOverActions, SqueezeLast
+from sb3_metashape.common.extractors import MazeCNN
+from sb3_metashape.meta_dqn.policies import MaxOverActions, SqueezeLast
 
 __all__ = ["NumpyNetwork", "numpy_network", "MAX_CONV_BATCH", "PLAN_BATCH", "PLANS_PER_THREAD"]
 
@@ -189,8 +189,8 @@ def numpy_network(modules: Iterable[nn.Module], input_rank: int) -> NumpyNetwork
     Supported, with float32 parameters: ``Conv2d`` (zero padding, no dilation or groups) on channel-first image
     input, ``Flatten()`` (first, after the convolutions, or anywhere on flat features), ``Linear``, ``ReLU``,
     ``Tanh``, in ``Sequential``, SB3's ``FlattenExtractor`` and ``NatureCNN`` and
-    :class:`~sb3_metashape.extractors.MazeCNN`, and last the value tails of
-    :meth:`~sb3_metashape.policies.MD3QNetwork.prior_modules`. Types are matched exactly, so a subclass with its own
+    :class:`~sb3_metashape.common.extractors.MazeCNN`, and last the value tails of
+    :meth:`~sb3_metashape.meta_dqn.policies.MD3QNetwork.prior_modules`. Types are matched exactly, so a subclass with its own
     ``forward`` goes to torch.
 
     :param modules: the modules, applied in order

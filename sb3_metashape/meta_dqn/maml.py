@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.func import functional_call, grad_and_value, vmap
 
-from sb3_metashape.task_batched import task_batched_q
+from sb3_metashape.meta_dqn.task_batched import task_batched_q
 
 __all__ = ["TDBatch", "double_dqn_targets", "td_loss", "inner_step", "meta_loss_loop", "meta_loss_vmap",
            "meta_loss_batched", "task_td_losses", "stack_batches", "unstack_batches"]
@@ -117,7 +117,7 @@ def task_td_losses(q_values: th.Tensor, actions: th.Tensor, targets: th.Tensor, 
 
 def meta_loss_batched(q_net: nn.Module, params: Params, inner: TDBatch, outer: TDBatch, alpha: float,
                       first_order: bool = False, huber: bool = False) -> tuple[th.Tensor, th.Tensor]:
-    """Eq. 9 batched over tasks by :func:`~sb3_metashape.task_batched.task_batched_q` (batched matmuls and grouped
+    """Eq. 9 batched over tasks by :func:`~sb3_metashape.meta_dqn.task_batched.task_batched_q` (batched matmuls and grouped
     convolutions in one autograd graph); same value and gradient as :func:`meta_loss_loop`, and the fastest form on
     CPU for the networks it covers.
 

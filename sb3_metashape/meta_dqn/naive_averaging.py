@@ -4,9 +4,9 @@ realises it: one replay buffer for all meta-training tasks and ordinary deep Q-l
 
 from __future__ import annotations
 
-from sb3_metashape.analytic_maml import analytic_td_gradient
-from sb3_metashape.maml import td_loss
-from sb3_metashape.multitask_dqn import MultiTaskDQN
+from sb3_metashape.meta_dqn.analytic_maml import analytic_td_gradient
+from sb3_metashape.meta_dqn.maml import td_loss
+from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
 
 __all__ = ["NaiveAveragingDQN"]
 
@@ -20,8 +20,8 @@ class NaiveAveragingDQN(MultiTaskDQN):
     TD loss, with no inner step. The shared buffer holds ``buffer_size`` rows per env of the meta-batch VecEnv.
 
     The gradient comes from the same machinery as MetaDQN's: on the CPU, for the ReLU MLPs that
-    :func:`~sb3_metashape.analytic_maml.supports_analytic_meta_gradient` covers, the numpy closed form
-    (:func:`~sb3_metashape.analytic_maml.analytic_td_gradient`); autograd otherwise.
+    :func:`~sb3_metashape.meta_dqn.analytic_maml.supports_analytic_meta_gradient` covers, the numpy closed form
+    (:func:`~sb3_metashape.meta_dqn.analytic_maml.analytic_td_gradient`); autograd otherwise.
     """
 
     shared_buffer = True

@@ -29,8 +29,8 @@ from stable_baselines3.common.vec_env import VecTransposeImage
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_metashape.files import atomic_write_bytes
-from sb3_metashape.numpy_network import NumpyNetwork, numpy_network
+from sb3_metashape.common.files import atomic_write_bytes
+from sb3_metashape.shaping.numpy_network import NumpyNetwork, numpy_network
 from sb3_metashape.version import __version__
 
 __all__ = ["Prior", "PriorFileError", "check_gamma", "describe_space_mismatch"]
@@ -102,10 +102,10 @@ class Prior:
 
     Networks that are plain stacks of ``Conv2d``/``Flatten``/``Linear``/``ReLU``/``Tanh`` on a Box space (the MLP,
     NatureCNN and MazeCNN MD3QN priors) are evaluated on the CPU by a numpy path (:attr:`numpy_fast_path`,
-    :mod:`sb3_metashape.numpy_network`), about 2x (CNN) to several times (MLP) faster than torch on one observation,
+    :mod:`sb3_metashape.shaping.numpy_network`), about 2x (CNN) to several times (MLP) faster than torch on one observation,
     that multiplies each observation on its own: a value never depends on the batch it is evaluated in. It agrees with
     the torch modules to float32 rounding. CNNs on batches of more than
-    :data:`~sb3_metashape.numpy_network.MAX_CONV_BATCH` observations, and other networks, are evaluated batched by
+    :data:`~sb3_metashape.shaping.numpy_network.MAX_CONV_BATCH` observations, and other networks, are evaluated batched by
     torch (channels_last memory for images), whose kernels depend on the batch size: there the value of one
     observation may differ from its value alone in the last float32 bits (about 1e-7 relative).
 
@@ -196,7 +196,7 @@ class Prior:
     @property
     def numpy_fast_path(self) -> bool:
         """Whether the prior is evaluated by the numpy path (networks of the numpy subset on a Box space, on the CPU;
-        CNNs only on batches of up to :data:`~sb3_metashape.numpy_network.MAX_CONV_BATCH` observations)."""
+        CNNs only on batches of up to :data:`~sb3_metashape.shaping.numpy_network.MAX_CONV_BATCH` observations)."""
         return self._numpy_network is not None
 
     def _check_batch(self, obs: np.ndarray) -> bool:

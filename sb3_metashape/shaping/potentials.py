@@ -1,4 +1,5 @@
-"""Baseline potentials of the paper's section 5.2 ablation: random noise and a random network."""
+"""Baseline potentials: random noise and a random network (the section 5.2 ablation), and the hand-designed maze
+distances (section 5.4)."""
 
 from __future__ import annotations
 
@@ -11,10 +12,10 @@ from stable_baselines3.common.preprocessing import is_image_space, is_image_spac
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, NatureCNN
 from stable_baselines3.common.vec_env import VecTransposeImage
 
-from sb3_metashape.policies import MD3QNetwork
-from sb3_metashape.prior import Prior
+from sb3_metashape.shaping.prior import Prior
+from sb3_metashape.tasks.mazes import AGENT, GOAL
 
-__all__ = ["RandomNoisePotential", "RandomNetworkPotential"]
+__all__ = ["RandomNoisePotential", "RandomNetworkPotential", "manhattan_potential", "euclidean_potential"]
 
 
 class RandomNoisePotential:
@@ -66,6 +67,8 @@ def RandomNetworkPotential(  # noqa: N802 - a factory that reads as the baseline
     :param features_extractor_kwargs: keyword arguments of the features extractor (as in SB3's ``policy_kwargs``)
     :return: the prior
     """
+    from sb3_metashape.meta_dqn.policies import MD3QNetwork  # the network MD3QN builds; meta_dqn imports shaping
+
     image = is_image_space(observation_space)
     extractor_class = features_extractor_class or (NatureCNN if image else FlattenExtractor)
     network_space = observation_space
@@ -82,3 +85,36 @@ def RandomNetworkPotential(  # noqa: N802 - a factory that reads as the baseline
     return Prior(features_extractor, value_head, observation_space, gamma,
                  transpose_images=network_space is not observation_space,
                  metadata={"algorithm": "RandomNetworkPotential", "seed": seed})
+
+
+# --- hand-designed potentials (section 5.4) -------------------------------------------------------------
+def _agent_goal_offsets(obs: np.ndarray) -> tuple[np.ndarray, int]:
+    """``(row, col)`` offsets from goal to agent read from an observation batch ``(n, size, size, 3)``, and ``size``."""
+    obs = np.asarray(obs)
+    if obs.ndim != 4 or obs.shape[1] != obs.shape[2] or obs.shape[3] != 3:
+        raise ValueError(f"expected a channel-last maze observation batch (n, size, size, 3), got shape {obs.shape}")
+    n, size = obs.shape[0], obs.shape[1]
+    flat = obs.reshape(n, size * size, 3)
+    agent = np.stack(np.divmod(flat[:, :, AGENT].argmax(axis=1), size), axis=-1)
+    goal = np.stack(np.divmod(flat[:, :, GOAL].argmax(axis=1), size), axis=-1)
+    return agent - goal, size
+
+
+def manhattan_potential(obs: np.ndarray) -> np.ndarray:
+    """``-L1(agent, goal) / (2 (size - 1))`` for each maze observation of a batch: in ``[-1, 0]``, 0 at the goal.
+
+    :param obs: channel-last observations, shape ``(n, size, size, 3)`` (uint8 or normalised floats)
+    :return: ``n`` potentials (float32)
+    """
+    offsets, size = _agent_goal_offsets(obs)
+    return (-np.abs(offsets).sum(axis=1) / (2.0 * (size - 1))).astype(np.float32)
+
+
+def euclidean_potential(obs: np.ndarray) -> np.ndarray:
+    """``-L2(agent, goal) / (sqrt(2) (size - 1))`` for each maze observation of a batch: in ``[-1, 0]``.
+
+    :param obs: channel-last observations, shape ``(n, size, size, 3)`` (uint8 or normalised floats)
+    :return: ``n`` potentials (float32)
+    """
+    offsets, size = _agent_goal_offsets(obs)
+    return (-np.sqrt((offsets**2).sum(axis=1)) / (np.sqrt(2.0) * (size - 1))).astype(np.float32)

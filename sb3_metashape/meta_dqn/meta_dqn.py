@@ -7,10 +7,10 @@ from typing import Any
 from stable_baselines3.common.torch_layers import NatureCNN
 from torch import nn
 
-from sb3_metashape.analytic_maml import analytic_meta_gradient, meta_loss_analytic, supports_analytic_meta_gradient
-from sb3_metashape.maml import TDBatch, meta_loss_batched, meta_loss_loop, meta_loss_vmap, unstack_batches
-from sb3_metashape.multitask_dqn import MultiTaskDQN
-from sb3_metashape.task_batched import supports_task_batching
+from sb3_metashape.meta_dqn.analytic_maml import analytic_meta_gradient, meta_loss_analytic, supports_analytic_meta_gradient
+from sb3_metashape.meta_dqn.maml import TDBatch, meta_loss_batched, meta_loss_loop, meta_loss_vmap, unstack_batches
+from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
+from sb3_metashape.meta_dqn.task_batched import supports_task_batching
 
 __all__ = ["MetaDQN"]
 
@@ -42,11 +42,11 @@ class MetaDQN(MultiTaskDQN):
     :param inner_learning_rate: step size alpha of the inner step (eq. 8)
     :param first_order: first-order MAML (no gradient through the inner step)
     :param meta_gradient: ``"analytic"`` (closed form, for ReLU MLPs), ``"batched"`` (batched matmuls and grouped
-        convolutions over tasks, for the layers :func:`~sb3_metashape.task_batched.supports_task_batching` covers),
+        convolutions over tasks, for the layers :func:`~sb3_metashape.meta_dqn.task_batched.supports_task_batching` covers),
         ``"vmap"`` (``torch.func.vmap`` over tasks), ``"loop"`` (one task at a time) or ``"auto"`` (the fastest on
         CPU: analytic for ReLU MLPs, batched for other covered MLPs and for ReLU MLPs on other devices, loop for
         NatureCNN, vmap otherwise); all give the same meta-gradient
-    :param kwargs: the arguments of :class:`~sb3_metashape.multitask_dqn.MultiTaskDQN`
+    :param kwargs: the arguments of :class:`~sb3_metashape.meta_dqn.multitask_dqn.MultiTaskDQN`
     """
 
     def __init__(self, policy: Any, task_sampler: Any = None, inner_learning_rate: float = 0.01,

@@ -19,7 +19,7 @@ plain gradient in closed form, :func:`analytic_td_gradient` (``benchmarks/meta_g
 :func:`analytic_td_gradient` is the plain TD gradient by the same machinery (no inner step), ``NaiveAveragingDQN``'s
 update, so that the two methods differ only by what MAML adds.
 :func:`meta_loss_analytic` returns the outer loss with this gradient attached, like the other forms in
-:mod:`sb3_metashape.maml`; the tests check it against them.
+:mod:`sb3_metashape.meta_dqn.maml`; the tests check it against them.
 """
 
 from __future__ import annotations
@@ -33,8 +33,8 @@ from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from torch import nn
 
-from sb3_metashape.maml import TDBatch
-from sb3_metashape.policies import MD3QNetwork
+from sb3_metashape.meta_dqn.maml import TDBatch
+from sb3_metashape.meta_dqn.policies import MD3QNetwork
 
 __all__ = ["analytic_meta_gradient", "analytic_td_gradient", "meta_loss_analytic", "supports_analytic_meta_gradient"]
 
@@ -255,7 +255,7 @@ def analytic_td_gradient(q_net: MD3QNetwork, params: Params, batch: TDBatch,
                          huber: bool = False) -> tuple[float, Params]:
     """The plain TD loss of one batch (naive averaging's Q-learning update) and its gradient, by the same closed
     form as :func:`analytic_meta_gradient` without the inner step: the same value and gradient as autograd's
-    :func:`~sb3_metashape.maml.td_loss` up to float rounding.
+    :func:`~sb3_metashape.meta_dqn.maml.td_loss` up to float rounding.
 
     :param q_net: the network (its structure; the values are ``params``)
     :param params: theta, every parameter of ``q_net`` by name
@@ -311,7 +311,7 @@ class _MetaLoss(th.autograd.Function):
 def meta_loss_analytic(q_net: MD3QNetwork, params: Params, inner: TDBatch, outer: TDBatch, alpha: float,
                        first_order: bool = False, huber: bool = False) -> tuple[th.Tensor, th.Tensor]:
     """Eq. 9 for a network :func:`supports_analytic_meta_gradient` covers, with the meta-gradient in closed form;
-    same value and gradient as :func:`~sb3_metashape.maml.meta_loss_loop` (up to float rounding).
+    same value and gradient as :func:`~sb3_metashape.meta_dqn.maml.meta_loss_loop` (up to float rounding).
 
     :param inner: the inner batches stacked over tasks (leading dim K)
     :param outer: the outer batches stacked the same way

@@ -6,7 +6,7 @@ and observations ``obs`` of shape ``(K, B, *obs_shape)``, the Q-values ``(K, B, 
 convolutions one grouped convolution, so that the eq. 8/9 meta-gradient is a single small autograd graph. On one
 CPU thread that is about 2x faster than ``torch.func.vmap`` for the CartPole MLP, where vmap's per-operator
 dispatch dominates (``benchmarks/meta_gradient_forms.py``). For CNNs it is no faster than vmap, so ``MetaDQN`` uses
-it for the MLPs that :mod:`~sb3_metashape.analytic_maml` does not cover.
+it for the MLPs that :mod:`~sb3_metashape.meta_dqn.analytic_maml` does not cover.
 
 It covers the layers SB3's and this package's networks are built of (``Linear``, ``Conv2d``, ``Flatten``,
 ``Sequential``, parameter-free activations, ``FlattenExtractor``, ``NatureCNN``, ``MazeCNN``);
@@ -21,8 +21,8 @@ from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.torch_layers import FlattenExtractor, NatureCNN
 from torch import nn
 
-from sb3_metashape.extractors import MazeCNN
-from sb3_metashape.policies import MD3QNetwork, dueling_q
+from sb3_metashape.common.extractors import MazeCNN
+from sb3_metashape.meta_dqn.policies import MD3QNetwork, dueling_q
 
 __all__ = ["task_batched_q", "task_batched_forward", "supports_task_batching"]
 

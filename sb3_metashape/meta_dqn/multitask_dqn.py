@@ -22,12 +22,12 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.dqn import DQN
 
-from sb3_metashape.analytic_maml import supports_analytic_meta_gradient
-from sb3_metashape.files import atomic_write_bytes
-from sb3_metashape.maml import TDBatch, double_dqn_targets
-from sb3_metashape.policies import CnnPolicy, MD3QNPolicy, MlpPolicy
-from sb3_metashape.prior import Prior
-from sb3_metashape.task_buffers import TaskReplayBuffers
+from sb3_metashape.meta_dqn.analytic_maml import supports_analytic_meta_gradient
+from sb3_metashape.common.files import atomic_write_bytes
+from sb3_metashape.meta_dqn.maml import TDBatch, double_dqn_targets
+from sb3_metashape.meta_dqn.policies import CnnPolicy, MD3QNPolicy, MlpPolicy
+from sb3_metashape.shaping.prior import Prior
+from sb3_metashape.meta_dqn.buffers import TaskReplayBuffers
 from sb3_metashape.tasks.base import Task, TaskSampler, TaskSet
 
 __all__ = ["MultiTaskDQN", "CheckpointError"]
@@ -43,7 +43,7 @@ class CheckpointError(ValueError):
 class MultiTaskDQN(DQN):
     """DQN-style training over a task distribution (base class; subclasses define :meth:`train`).
 
-    :param policy: ``"MlpPolicy"``, ``"CnnPolicy"`` or an :class:`~sb3_metashape.policies.MD3QNPolicy` subclass
+    :param policy: ``"MlpPolicy"``, ``"CnnPolicy"`` or an :class:`~sb3_metashape.meta_dqn.policies.MD3QNPolicy` subclass
     :param task_sampler: the meta-training tasks (a distribution or a split of one)
     :param learning_rate: Adam step size of the update of theta (the paper's beta for MetaDQN)
     :param buffer_size: replay capacity of each task's buffer (transitions)
@@ -251,7 +251,7 @@ class MultiTaskDQN(DQN):
         return TDBatch(*(x.view(n_batches, -1, *x.shape[1:]) for x in rows))
 
     def _closed_form_gradient(self) -> bool:
-        """Whether updates take their gradient from the numpy closed form (:mod:`~sb3_metashape.analytic_maml`):
+        """Whether updates take their gradient from the numpy closed form (:mod:`~sb3_metashape.meta_dqn.analytic_maml`):
         for the networks it covers, on the CPU. MetaDQN's ``"auto"`` and naive averaging share this rule, so that
         their updates differ only by what MAML adds."""
         return self.device.type == "cpu" and supports_analytic_meta_gradient(self.q_net)

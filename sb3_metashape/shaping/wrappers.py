@@ -25,7 +25,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, is_vecenv_wrapped
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-from sb3_metashape.prior import Prior, check_gamma
+from sb3_metashape.shaping.prior import Prior, check_gamma
 
 __all__ = ["PotentialShapingWrapper", "VecPotentialShaping", "OuterEpisodeStatisticsWarning", "OriginalRewards",
            "OriginalReturns", "Potential", "shaped_reward", "resolve_potential"]

@@ -1,0 +1,1 @@
+"""What every part of the package uses: atomic file writes, torch thread settings, features extractors."""

@@ -1,0 +1,7 @@
+"""Meta-testing from a meta-learned theta: Algorithm 2 (``AdaptiveShapingDQN``) and VANILLA MAML."""
+
+from sb3_metashape.meta_test.adaptive_dqn import AdaptiveShapingDQN, shaped_n_step_reward
+from sb3_metashape.meta_test.base import MetaTestDQN
+from sb3_metashape.meta_test.vanilla_maml import VanillaMAMLDQN
+
+__all__ = ["AdaptiveShapingDQN", "MetaTestDQN", "VanillaMAMLDQN", "shaped_n_step_reward"]

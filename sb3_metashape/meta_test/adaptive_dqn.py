@@ -1,0 +1,91 @@
+"""``AdaptiveShapingDQN``: meta-testing by adaptation with the advantage head (the paper's Algorithm 2, eq. 10/11)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples
+
+from sb3_metashape.meta_dqn.maml import double_dqn_targets, td_loss
+from sb3_metashape.meta_dqn.policies import MD3QNPolicy
+from sb3_metashape.meta_test.base import MetaTestDQN
+
+__all__ = ["AdaptiveShapingDQN", "shaped_n_step_reward"]
+
+
+def shaped_n_step_reward(n_step_reward: th.Tensor, value: th.Tensor, next_value: th.Tensor, dones: th.Tensor,
+                         discounts: th.Tensor) -> th.Tensor:
+    """The n-step shaped return ``R'_n = R_n + gamma^m (1 - done) V(s_m) - V(s_0)``.
+
+    Shaping telescopes over the window: ``sum_k gamma^k (r_k + gamma V(s_{k+1}) - V(s_k))`` leaves only the two
+    ends, with ``V(s_m) = 0`` at a true termination (``m`` = the window's length, ``discounts = gamma^m``).
+    """
+    return n_step_reward + discounts * (1.0 - dones) * next_value - value
+
+
+class AdaptiveShapingDQN(MetaTestDQN):
+    """Algorithm 2, adaptation with the advantage head: each gradient step alternates
+
+    * eq. 10: the A head learns the *shaped* task, ``|| R' + gamma^m max_a' A(s_m, a') - A(s, a) ||^2`` with
+      ``R' = R + gamma V(s') - V(s)`` from the *current* V head (:func:`shaped_n_step_reward`; the replay buffer
+      stores raw rewards and shapes at sampling time);
+    * eq. 11: the V head moves toward ``y = max_a A(s, a) + V(s)``, ``y`` held fixed.
+
+    ``V(s_m) = 0`` and ``A(s_m, .) = 0`` where the window ends in a termination. ``max A(s_m, .)`` is read from the
+    target network at the online network's argmax (double DQN). ``R'`` and ``y`` carry no gradient. Data are
+    collected epsilon-greedy on ``A`` (``argmax A = argmax Q``).
+
+    .. code-block:: python
+
+        model = AdaptiveShapingDQN.from_meta("meta_dqn.zip", task.make_env(), seed=0)
+        model.learn(10_000)
+
+    :param potential_noise: if set, replace ``V`` in ``R'`` by Gaussian noise of this scale (the RANDOM NOISE
+        SHAPING ablation of section 5.2); ``None`` (default) is Algorithm 2
+    :param kwargs: the arguments of SB3's ``DQN``
+    """
+
+    def __init__(self, policy: str | type[MD3QNPolicy], env: GymEnv | str | None,
+                 potential_noise: float | None = None, **kwargs: Any) -> None:
+        self.potential_noise = potential_noise
+        super().__init__(policy, env, **kwargs)
+
+    def advantage_loss(self, samples: ReplayBufferSamples) -> th.Tensor:
+        """Eq. 10 on a batch: TD loss of the A head on the shaped reward of the current V head."""
+        with th.no_grad():
+            value, _ = self.q_net.value_and_advantage(samples.observations)
+            next_value, next_adv_online = self.q_net.value_and_advantage(samples.next_observations)
+            _, next_adv_target = self.q_net_target.value_and_advantage(samples.next_observations)
+            if self.potential_noise is not None:
+                value = th.randn_like(value) * self.potential_noise
+                next_value = th.randn_like(next_value) * self.potential_noise
+            shaped = shaped_n_step_reward(samples.rewards, value, next_value, samples.dones, samples.discounts)
+            target = double_dqn_targets(next_adv_online, next_adv_target, shaped, samples.dones, samples.discounts)
+        _, advantage = self.q_net.value_and_advantage(samples.observations)
+        return td_loss(advantage, samples.actions, target, huber=False)
+
+    def value_loss(self, samples: ReplayBufferSamples) -> th.Tensor:
+        """Eq. 11 on a batch: ``|| V(s) - y ||^2`` with ``y = max_a A(s, a) + V(s)`` held fixed."""
+        value, advantage = self.q_net.value_and_advantage(samples.observations)
+        y = (advantage.max(dim=-1).values + value).detach()
+        return F.mse_loss(value, y)
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        a_losses, v_losses = [], []
+        for _ in range(gradient_steps):
+            samples = self._sample_batch(batch_size)
+            a_loss = self.advantage_loss(samples)
+            self._gradient_step(a_loss)
+            v_loss = self.value_loss(samples)
+            self._gradient_step(v_loss)
+            a_losses.append(a_loss.item())
+            v_losses.append(v_loss.item())
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/advantage_loss", float(np.mean(a_losses)))
+        self.logger.record("train/value_loss", float(np.mean(v_losses)))

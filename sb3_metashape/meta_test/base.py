@@ -1,0 +1,94 @@
+"""``MetaTestDQN``: the single-task DQN that meta-testing methods start from a meta-trained theta."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Any, ClassVar, TypeVar
+
+import gymnasium as gym
+import torch as th
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples
+from stable_baselines3.common.vec_env import VecTransposeImage
+from stable_baselines3.dqn import DQN
+
+from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
+from sb3_metashape.meta_dqn.policies import CnnPolicy, MD3QNPolicy, MlpPolicy
+from sb3_metashape.shaping.prior import describe_space_mismatch
+
+__all__ = ["MetaTestDQN"]
+
+SelfMetaTestDQN = TypeVar("SelfMetaTestDQN", bound="MetaTestDQN")
+
+
+class MetaTestDQN(DQN):
+    """Single-task DQN that starts from a meta-trained MD3QN (``phi_j <- theta``) with a fresh replay buffer.
+
+    Build it with :meth:`from_meta`; then the usual SB3 surface (``learn``, ``predict``, ``save``/``load``).
+    Subclasses define the update. Targets use a target network (``target_update_interval``, as SB3's DQN).
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "CnnPolicy": CnnPolicy}
+    policy: MD3QNPolicy
+
+    def __init__(self, policy: str | type[MD3QNPolicy], env: GymEnv | str | None, learning_rate: float = 1e-3,
+                 n_steps: int = 3, exploration_initial_eps: float = 0.1, **kwargs: Any) -> None:
+        super().__init__(policy, env, learning_rate=learning_rate, n_steps=n_steps,
+                         exploration_initial_eps=exploration_initial_eps, **kwargs)
+
+    @classmethod
+    def from_meta(cls: type[SelfMetaTestDQN], meta: MultiTaskDQN | str | Path, env: GymEnv | str,
+                  **kwargs: Any) -> SelfMetaTestDQN:
+        """Start from the parameters theta of a meta-trained model (or the path of its saved zip).
+
+        :param meta: a :class:`~sb3_metashape.MetaDQN` (or another ``MultiTaskDQN``) or the path of its ``.zip``
+        :param env: the new task's env; its spaces must be the meta-training ones (for another action space use
+            shaping-only: ``PotentialShapingWrapper(env, meta.prior())``)
+        :param kwargs: arguments of this class; ``gamma`` and ``n_steps`` default to the meta model's
+        :raises ValueError: the env's spaces differ from the meta model's
+        """
+        if isinstance(meta, (str, Path)):
+            from sb3_metashape.meta_dqn.meta_dqn import MetaDQN
+
+            meta = MetaDQN.load(meta, device="cpu")
+        if isinstance(env, str):
+            env = gym.make(env)
+        _check_spaces(meta, env.observation_space, env.action_space)
+        kwargs.setdefault("gamma", meta.gamma)
+        kwargs.setdefault("n_steps", meta.multi_step)
+        model = cls(meta.policy_class, env, policy_kwargs=dict(meta.policy_kwargs), **kwargs)
+        model.policy.load_state_dict(meta.policy.state_dict())
+        return model
+
+    def _setup_model(self) -> None:
+        with warnings.catch_warnings():  # SB3 warns on reload that its own saved NStepReplayBuffer is "custom"
+            warnings.filterwarnings("ignore", message="`n_steps=.*is ignored")
+            super()._setup_model()
+
+    def _sample_batch(self, batch_size: int) -> ReplayBufferSamples:
+        samples = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+        discounts = samples.discounts if samples.discounts is not None else th.full_like(samples.rewards, self.gamma)
+        return samples._replace(rewards=samples.rewards.flatten(), dones=samples.dones.flatten(),
+                                discounts=discounts.flatten(), actions=samples.actions.flatten().long())
+
+    def _gradient_step(self, loss: th.Tensor) -> None:
+        self.policy.optimizer.zero_grad()
+        loss.backward()
+        th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+        self.policy.optimizer.step()
+
+
+def _check_spaces(meta: MultiTaskDQN, observation_space: gym.spaces.Space, action_space: gym.spaces.Space) -> None:
+    """Raise ``ValueError`` naming the difference if the env's spaces are not the meta-training ones."""
+    candidates = [observation_space]
+    if is_image_space(observation_space, check_channels=False):
+        candidates.append(VecTransposeImage.transpose_space(observation_space))  # SB3 feeds CNNs channel-first
+    problems = [describe_space_mismatch(meta.observation_space, space) for space in candidates]
+    if all(problem is not None for problem in problems):
+        raise ValueError(f"the env's observation space differs from the meta-training one: {problems[0]}")
+    problem = describe_space_mismatch(meta.action_space, action_space)
+    if problem is not None:
+        raise ValueError(f"the env's action space differs from the meta-training one ({problem}); adaptation needs "
+                         "the A head's actions: use shaping only, PotentialShapingWrapper(env, meta.prior())")

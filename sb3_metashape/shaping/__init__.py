@@ -1,0 +1,31 @@
+"""Potential-based reward shaping (the paper's Definition 1): the wrappers, the saved prior ``V_theta`` and the
+baseline potentials."""
+
+from sb3_metashape.shaping.potentials import (
+    RandomNetworkPotential,
+    RandomNoisePotential,
+    euclidean_potential,
+    manhattan_potential,
+)
+from sb3_metashape.shaping.prior import Prior, PriorFileError
+from sb3_metashape.shaping.wrappers import (
+    OuterEpisodeStatisticsWarning,
+    Potential,
+    PotentialShapingWrapper,
+    VecPotentialShaping,
+    shaped_reward,
+)
+
+__all__ = [
+    "OuterEpisodeStatisticsWarning",
+    "Potential",
+    "PotentialShapingWrapper",
+    "Prior",
+    "PriorFileError",
+    "RandomNetworkPotential",
+    "RandomNoisePotential",
+    "VecPotentialShaping",
+    "euclidean_potential",
+    "manhattan_potential",
+    "shaped_reward",
+]
