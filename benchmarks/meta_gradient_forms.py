@@ -1,15 +1,13 @@
-"""Time of one meta-gradient (eq. 8 inside eq. 9, forward and backward) in each form MetaDQN offers, per network,
-against a plain TD-loss gradient on the same transitions.
+"""Time of one meta-gradient (eq. 8 inside eq. 9, forward and backward) in both forms MetaDQN offers, ``loop`` (the
+reference) and ``vmap`` (the default), per network, against a plain TD-loss gradient on the same transitions.
 
     python benchmarks/meta_gradient_forms.py                    # the three networks, second and first order
-    python benchmarks/meta_gradient_forms.py --network mlp --repeats 50
+    python benchmarks/meta_gradient_forms.py --network maze --repeats 50
 
 The networks are MetaDQN's defaults: the CartPole MLP (two hidden layers of 32), the GridMazes ``MazeCNN`` and
 ``NatureCNN`` on 64x64x3 frames (CoinRun's size). Batches are random, ``--tasks`` tasks of ``--batch-size``
 transitions for the inner step and as many for the outer loss. Each time is the median over ``--repeats`` calls,
-after two warm-up calls; ``maxdiff`` is the largest difference of the meta-gradient from the loop form's. The
-``analytic`` row times ``analytic_meta_gradient``, the gradient without autograd, as ``MetaDQN`` uses it; for the
-MLP the plain gradient is also timed in closed form (``analytic_td_gradient``), as ``NaiveAveragingDQN`` uses it.
+after two warm-up calls; ``maxdiff`` is the largest difference of the meta-gradient from the loop form's.
 """
 
 from __future__ import annotations
@@ -23,12 +21,11 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from sb3_metashape.meta_dqn.analytic_maml import analytic_meta_gradient, analytic_td_gradient, supports_analytic_meta_gradient
+from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.meta_dqn.maml import TDBatch, stack_batches, td_loss
 from sb3_metashape.meta_dqn.meta_dqn import META_LOSSES
 from sb3_metashape.meta_dqn.policies import CnnPolicy, MD3QNetwork, MlpPolicy
 from sb3_metashape.tasks import CartPoles, GridMazes
-from sb3_metashape.common.threads import set_torch_threads
 
 
 #: per network: the observations its q_net sees (channel-first frames, as SB3 transposes them), the number of
@@ -90,21 +87,12 @@ def main() -> None:
 
         print(f"{name:<7} plain TD gradient on the same {len(plain.actions)} transitions: "
               f"{median_ms(plain_gradient, repeats):8.2f} ms")
-        if supports_analytic_meta_gradient(net):  # what NaiveAveragingDQN calls for this network
-            one_batch = TDBatch(*(x[None] for x in plain))
-            closed_form = median_ms(lambda: analytic_td_gradient(net, params, one_batch), repeats)
-            print(f"{name:<7} {'the same in closed form, analytic_td_gradient:':<46} {closed_form:8.2f} ms")
         for first_order in (False, True):
             reference = None
-            forms = ["loop", "vmap", "batched"] + (["analytic"] if supports_analytic_meta_gradient(net) else [])
-            for form in forms:
-                stacked = form != "loop"
-                arguments = (stack_batches(inner), stack_batches(outer)) if stacked else (inner, outer)
+            for form in ("loop", "vmap"):
+                arguments = (inner, outer) if form == "loop" else (stack_batches(inner), stack_batches(outer))
 
                 def meta_gradient() -> tuple[th.Tensor, ...]:
-                    if form == "analytic":  # what MetaDQN calls: the gradient itself, no autograd
-                        grads = analytic_meta_gradient(net, params, *arguments, 0.01, first_order)[2]
-                        return tuple(grads[name] for name in params)
                     loss, _ = META_LOSSES[form](net, params, *arguments, 0.01, first_order)
                     return th.autograd.grad(loss, list(params.values()))
 

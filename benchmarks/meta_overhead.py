@@ -1,26 +1,28 @@
 """Wall time of MetaDQN against the naive-averaging baseline with the same env interactions, updates and batch
-sizes, on CartPoles and GridMazes, in one run.
+sizes, on CartPoles and GridMazes, at Algorithm 1's own setting and at the package default, side by side.
 
-    python benchmarks/meta_overhead.py                 # both domains, MetaDQN's default settings
-    python benchmarks/meta_overhead.py --domain cartpoles --timesteps 50000 --repeats 3
+    python benchmarks/meta_overhead.py                 # both domains, both settings
+    python benchmarks/meta_overhead.py --domain cartpoles --timesteps 50000 --repeats 5
     python benchmarks/meta_overhead.py --first-order      # first-order MAML (the default is second order)
-    python benchmarks/meta_overhead.py --meta-gradient batched   # another form of the meta-gradient than "auto"
+    python benchmarks/meta_overhead.py --meta-gradient loop   # the reference form of the meta-gradient
     python benchmarks/meta_overhead.py --settings 50:10 50:1 200:1 --updates 50 --csv sweep.csv --plot sweep.png
+
+A setting ``STEPS:UPDATES`` is ``steps_per_task`` env steps in each task of an iteration and ``gradient_steps``
+updates per iteration, so ``meta_batch_size * STEPS / UPDATES`` env steps per update. Algorithm 1 as the paper writes
+it takes one meta-update per meta-iteration, ``50:1`` (500 env steps per update with 10 tasks); the package default
+is ``50:10`` (50 env steps per update). The targets for the wall ratio (1.05x on CartPoles, 1.2x on GridMazes) are
+judged at Algorithm 1's setting only.
 
 Prints, per domain and setting, each method's median wall time, env steps/s, updates/s and time per update, and the
 ratio MetaDQN / naive averaging two ways: the median of the ratios of interleaved pairs (so that background load hits
 both alike) and the ratio of each method's fastest run (the least disturbed: other processes only add time to these
-deterministic runs). Last, the share of naive averaging's time spent in updates, how much more a MetaDQN update
-costs, and the most a MetaDQN update may cost for a wall ratio of 1.05x or 1.2x at this setting (the wall ratio is
-``1 + share * (update cost ratio - 1)``, the rest of the run being the same for both).
+deterministic runs). Then the share of naive averaging's time spent in updates and how much more a MetaDQN update
+costs (the wall ratio is ``1 + share * (update cost ratio - 1)``, the rest of the run being the same for both).
+Last, one table of the ratios with the settings side by side.
 
-A setting ``STEPS:UPDATES`` is ``steps_per_task`` env steps in each task of an iteration and ``gradient_steps``
-updates per iteration, so ``meta_batch_size * STEPS / UPDATES`` env steps per update. MetaDQN's default is ``50:10``
-(50 env steps per update); Algorithm 1 as the paper writes it takes one meta-update per iteration (``UPDATES = 1``).
-Several settings show how the ratio falls as the updates' share of the run does: ``--csv`` appends a row per domain
-and setting as each finishes (a rerun skips the jobs already there: same domain, setting, meta-batch size, run
-length, order and form of the meta-gradient and repeats; so an interrupted sweep resumes), and ``--plot`` draws the
-ratio against env steps per update with each domain's target.
+``--csv`` appends a row per domain and setting as each finishes (a rerun skips the jobs already there: same domain,
+setting, meta-batch size, run length, order and form of the meta-gradient and repeats; so an interrupted sweep
+resumes), and ``--plot`` draws the ratio against env steps per update.
 """
 
 from __future__ import annotations
@@ -36,19 +38,21 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from sb3_metashape import MetaDQN, NaiveAveragingDQN
+from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.meta_dqn.meta_dqn import META_LOSSES
 from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
 from sb3_metashape.tasks import CartPoles, GridMazes, TaskSampler
-from sb3_metashape.common.threads import set_torch_threads
 
 DOMAINS: dict[str, tuple[type[TaskSampler], str]] = {"cartpoles": (CartPoles, "MlpPolicy"),
                                                      "mazes": (GridMazes, "CnnPolicy")}
-#: the targets for the wall ratio MetaDQN / naive averaging
+#: the targets for the wall ratio MetaDQN / naive averaging, at :data:`ALGORITHM_1_SETTING`
 TARGETS = {"cartpoles": 1.05, "mazes": 1.2}
 # MetaDQN's defaults are those of MultiTaskDQN, which it passes its keyword arguments on to
 _DEFAULTS = {name: p.default for name, p in inspect.signature(MultiTaskDQN.__init__).parameters.items()}
 #: MetaDQN's default ``(steps_per_task, gradient_steps)``
 DEFAULT_SETTING = (_DEFAULTS["steps_per_task"], _DEFAULTS["gradient_steps"])
+#: Algorithm 1's own ``(steps_per_task, gradient_steps)``: one meta-update per meta-iteration
+ALGORITHM_1_SETTING = (_DEFAULTS["steps_per_task"], 1)
 
 
 @dataclass
@@ -173,22 +177,49 @@ def measure(job: Job) -> Result:
     meta, naive = runs["MetaDQN"], runs["NaiveAveragingDQN"]
     ratio = statistics.median(m.wall / n.wall for m, n in zip(meta, naive))
     fastest = min(run.wall for run in meta) / min(run.wall for run in naive)
-    target = TARGETS[name]
+    judged = (job.steps_per_task, job.gradient_steps) == ALGORITHM_1_SETTING
+    verdict = f"; target <= {TARGETS[name]}x: {'ok' if fastest <= TARGETS[name] else 'MISSED'}" if judged else ""
     print(f"{name:<10} ratio MetaDQN / naive averaging: {ratio:.2f}x median of pairs, {fastest:.2f}x fastest runs "
-          f"({steps} env steps, {updates} updates each; target <= {target}x: "
-          f"{'ok' if fastest <= target else 'MISSED'})")
-    # wall ratio = 1 + share * (update ratio - 1), with share = the baseline's time in updates: what a target
-    # ratio asks of MetaDQN's updates at these settings
+          f"({steps} env steps, {updates} updates each{verdict})")
     share = statistics.median(run.updates_wall / run.wall for run in naive)
     update_ratio = statistics.median(m.updates_wall / n.updates_wall for m, n in zip(meta, naive))
     print(f"{name:<10} updates: {share:.0%} of naive averaging's time; a MetaDQN update costs {update_ratio:.2f}x "
-          f"a naive one (median of pairs); a wall ratio of 1.05x would need <= {1 + 0.05 / share:.2f}x, "
-          f"1.2x <= {1 + 0.2 / share:.2f}x")
+          "a naive one (median of pairs)")
     return Result(**asdict(job), updates=updates, env_steps_per_update=steps / updates,
                   meta_seconds=walls["MetaDQN"], naive_seconds=walls["NaiveAveragingDQN"],
                   meta_update_ms=update_ms["MetaDQN"], naive_update_ms=update_ms["NaiveAveragingDQN"],
                   ratio_median_of_pairs=ratio, ratio_fastest_runs=fastest, naive_update_share=share,
                   update_cost_ratio=update_ratio)
+
+
+def summary(results: list[Result], settings: list[tuple[int, int]]) -> str:
+    """A markdown table of the wall ratios, a row per domain and a column per setting, with the target at
+    Algorithm 1's setting.
+
+    :param results: the measured rows (one per domain and setting)
+    :param settings: the settings, in the order of the columns
+    """
+    def name(setting: tuple[int, int]) -> str:
+        steps, updates = setting
+        role = {ALGORITHM_1_SETTING: "Algorithm 1", DEFAULT_SETTING: "package default"}.get(setting)
+        return f"{steps}:{updates}" + (f" ({role})" if role else "")
+
+    by_key = {(r.domain, r.steps_per_task, r.gradient_steps): r for r in results}
+    header = ["domain", *(f"{name(setting)}: median of pairs / fastest runs" for setting in settings)]
+    if ALGORITHM_1_SETTING in settings:
+        header.append("target at Algorithm 1's setting (fastest runs)")
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for domain in sorted({r.domain for r in results}):
+        cells = [domain]
+        for steps, updates in settings:
+            row = by_key.get((domain, steps, updates))
+            cells.append("-" if row is None else f"{row.ratio_median_of_pairs:.2f}x / {row.ratio_fastest_runs:.2f}x")
+        if ALGORITHM_1_SETTING in settings:
+            row = by_key.get((domain, *ALGORITHM_1_SETTING))
+            met = "" if row is None else (" met" if row.ratio_fastest_runs <= TARGETS[domain] else " missed")
+            cells.append(f"<= {TARGETS[domain]}x{met}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _bool(text: str) -> bool:
@@ -256,7 +287,7 @@ def plot(results: list[Result], path: Path) -> None:
     for (domain, first_order, form, meta_batch_size), rows in lines.items():
         x = [row.env_steps_per_update for row in rows]
         style = {"color": colors.get(domain), "linestyle": ":" if first_order else "-"}
-        label = f"{domain}{', first order' if first_order else ''}{'' if form == 'auto' else ', ' + form}"
+        label = f"{domain}{', first order' if first_order else ''}{'' if form == 'vmap' else ', ' + form}"
         if len(meta_batch_sizes) > 1:
             label += f", {meta_batch_size} tasks per iteration"
         ax.plot(x, [row.ratio_median_of_pairs for row in rows], marker="o", label=f"{label}: median of pairs",
@@ -265,10 +296,11 @@ def plot(results: list[Result], path: Path) -> None:
                 label=f"{label}: fastest runs")
     for domain in sorted({result.domain for result in results}):
         ax.axhline(TARGETS[domain], color=colors.get(domain), linestyle="--", linewidth=0.8,
-                   label=f"{domain} target {TARGETS[domain]}x")
-    steps, updates = DEFAULT_SETTING
-    ax.axvline(_DEFAULTS["meta_batch_size"] * steps / updates, color="gray", linestyle=":", linewidth=1,
-               label=f"MetaDQN's defaults ({steps}:{updates})")
+                   label=f"{domain} target {TARGETS[domain]}x (at Algorithm 1's setting)")
+    for (steps, updates), what, style in ((DEFAULT_SETTING, "package default", ":"),
+                                          (ALGORITHM_1_SETTING, "Algorithm 1", "-.")):
+        ax.axvline(_DEFAULTS["meta_batch_size"] * steps / updates, color="gray", linestyle=style, linewidth=1,
+                   label=f"{what} ({steps}:{updates})")
     ax.set_xscale("log")
     ax.set_xlabel("env steps per update (meta_batch_size x steps_per_task / gradient_steps)")
     ax.set_ylabel("wall time, MetaDQN / naive averaging")
@@ -307,8 +339,9 @@ def _positive(text: str) -> int:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--domain", choices=[*DOMAINS, "all"], default="all")
-    parser.add_argument("--settings", type=_setting, nargs="+", default=[DEFAULT_SETTING], metavar="STEPS:UPDATES",
-                        help="steps_per_task:gradient_steps pairs (default: MetaDQN's, "
+    parser.add_argument("--settings", type=_setting, nargs="+", default=[ALGORITHM_1_SETTING, DEFAULT_SETTING],
+                        metavar="STEPS:UPDATES", help="steps_per_task:gradient_steps pairs (default: Algorithm 1's, "
+                        f"{ALGORITHM_1_SETTING[0]}:{ALGORITHM_1_SETTING[1]}, and the package default, "
                         f"{DEFAULT_SETTING[0]}:{DEFAULT_SETTING[1]})")
     size = parser.add_mutually_exclusive_group()
     size.add_argument("--timesteps", type=_positive, default=20_000, help="env steps of each run")
@@ -317,24 +350,28 @@ def main() -> None:
     parser.add_argument("--repeats", type=_positive, default=3)
     parser.add_argument("--meta-batch-size", type=_positive, default=_DEFAULTS["meta_batch_size"])
     parser.add_argument("--first-order", action="store_true", help="first-order MAML for MetaDQN")
-    parser.add_argument("--meta-gradient", choices=["auto", *META_LOSSES], default="auto",
+    parser.add_argument("--meta-gradient", choices=sorted(META_LOSSES), default="vmap",
                         help="MetaDQN's form of the meta-gradient")
     parser.add_argument("--csv", type=Path, help="append a row per domain and setting; rows already there are kept")
     parser.add_argument("--plot", type=Path, help="draw every row of --csv (or of this run) into this PNG")
     args = parser.parse_args()
     set_torch_threads()
     results = read_results(args.csv) if args.csv else []
-    measured = {result.job() for result in results}
+    measured = {result.job(): result for result in results}
+    these = []
     for name in DOMAINS if args.domain == "all" else [args.domain]:
         for steps_per_task, gradient_steps in args.settings:
             job = plan(name, steps_per_task, gradient_steps, args)
             if job in measured:
                 print(f"{name}: {steps_per_task}:{gradient_steps} is in {args.csv} already")
+                these.append(measured[job])
                 continue
             result = measure(job)
             results.append(result)
+            these.append(result)
             if args.csv:
                 append_result(args.csv, result)
+    print(summary(these, args.settings))
     if args.plot:
         plot(results, args.plot)
 

@@ -7,8 +7,12 @@ import sys
 
 def main() -> None:
     """Run the command line (:func:`sb3_metashape.experiments.cli.main`) and exit with its status."""
-    from sb3_metashape.experiments.cli import main as cli_main
-
+    try:
+        from sb3_metashape.experiments.cli import main as cli_main
+    except ImportError as exc:  # an extra is not installed (MissingExtraError): say which, without a traceback
+        if getattr(exc, "extra", None) is None:
+            raise
+        sys.exit(f"sb3-metashape: error: {exc}")
     sys.exit(cli_main())
 
 

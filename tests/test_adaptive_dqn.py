@@ -155,3 +155,28 @@ def test_from_meta_rejects_another_action_space(meta_model):
 
     with pytest.raises(ValueError, match="action space"):
         AdaptiveShapingDQN.from_meta(meta, ContinuousCartPoles().task(test[0].index).make_env())
+
+
+def test_from_meta_loads_the_class_that_was_saved(tmp_path):
+    """A NAIVE AVERAGING zip is loaded as a NaiveAveragingDQN (not as a MetaDQN); another algorithm's zip is refused."""
+    from stable_baselines3 import DQN
+
+    from sb3_metashape import NaiveAveragingDQN
+    from sb3_metashape.meta_dqn.multitask_dqn import saved_algorithm
+
+    train, test = CartPoles().split(4, 1, seed=0)
+    naive = NaiveAveragingDQN("MlpPolicy", train, meta_batch_size=2, steps_per_task=10, batch_size=8, seed=0)
+    meta = MetaDQN("MlpPolicy", train, meta_batch_size=2, steps_per_task=10, batch_size=8, seed=0)
+    for model in (naive, meta):
+        model.save(tmp_path / f"{type(model).__name__}.zip")
+        assert saved_algorithm(tmp_path / f"{type(model).__name__}.zip") is type(model)
+    assert saved_algorithm(tmp_path / "NaiveAveragingDQN") is NaiveAveragingDQN  # without the suffix, as SB3's load
+    adapted = AdaptiveShapingDQN.from_meta(tmp_path / "NaiveAveragingDQN.zip", test[0].make_env(), seed=0)
+    for (name, a), b in zip(naive.policy.state_dict().items(), adapted.policy.state_dict().values()):
+        assert th.equal(a, b), name
+    DQN("MlpPolicy", "CartPole-v1").save(tmp_path / "dqn.zip")
+    with pytest.raises(ValueError, match=r"dqn.zip is not a saved MetaDQN or NaiveAveragingDQN"):
+        AdaptiveShapingDQN.from_meta(tmp_path / "dqn.zip", test[0].make_env())
+    (tmp_path / "junk.zip").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="junk.zip is not a saved Stable-Baselines3 model"):
+        AdaptiveShapingDQN.from_meta(tmp_path / "junk.zip", test[0].make_env())

@@ -17,13 +17,11 @@ import pytest
 from sb3_metashape.experiments import runner, sweep
 from sb3_metashape.experiments.cli import main, parse_seeds
 from sb3_metashape.experiments.config import SCALES, ConfigError, config_path, load_config
+from sb3_metashape.experiments.domains import DOMAIN_NAMES, get_domain
 from sb3_metashape.experiments.report import render_report
 from sb3_metashape.experiments.results import CountsMismatchError, ResultFileError
 from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, JobError, plan
 from sb3_metashape.experiments.stats import Curves, auc, ours_beats, summarize
-
-DOMAINS = ("cartpoles", "cartpoles-continuous", "mazes", "coinrun")
-
 
 def reproduce(out: Path, domain: str = "cartpoles", case: str = "shaping", **kwargs):
     kwargs.setdefault("seeds", [0])
@@ -43,7 +41,37 @@ def cartpoles(tmp_path_factory):
 
 
 # --- configs and the plan --------------------------------------------------------------------------------------
-@pytest.mark.parametrize("domain", DOMAINS)
+def test_the_domain_list_is_one():
+    """The command line, the packaged configs and get_domain all read DOMAIN_NAMES."""
+    from sb3_metashape.experiments.cli import build_parser
+
+    assert DOMAIN_NAMES == ("cartpoles", "cartpoles-continuous", "mazes", "coinrun")
+    assert {p.stem for p in config_path("cartpoles").parent.glob("*.yaml")} == set(DOMAIN_NAMES)
+    domain_action = next(a for a in build_parser()._subparsers._group_actions[0].choices["reproduce"]._actions
+                         if a.dest == "domain")
+    assert tuple(domain_action.choices) == DOMAIN_NAMES
+    assert [get_domain(name).name for name in DOMAIN_NAMES if name != "coinrun"] == list(DOMAIN_NAMES[:3])
+    with pytest.raises(ValueError, match="unknown domain 'atari'"):
+        get_domain("atari")
+    code = "import sys, sb3_metashape.experiments.cli; print('procgen' in sys.modules)"  # only CoinRun needs it
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
+
+
+def test_a_missing_experiments_package_is_named_with_the_extra(tmp_path):
+    """Without a package of the experiments extra, the command says which and how to install it (no traceback)."""
+    (tmp_path / "sitecustomize.py").write_text(
+        "import importlib.util\nreal = importlib.util.find_spec\n"
+        "importlib.util.find_spec = lambda name, *a: None if name == 'rliable' else real(name, *a)\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    result = subprocess.run([sys.executable, "-m", "sb3_metashape", "reproduce", "--domain", "cartpoles", "--out",
+                             str(tmp_path)], capture_output=True, text=True, env=env)
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines()[-1] == (  # the last line: old gym's banner may come before it
+        "sb3-metashape: error: the experiments need rliable, which is not installed: "
+        "pip install 'sb3-metashape[experiments]'")
+
+
+@pytest.mark.parametrize("domain", DOMAIN_NAMES)
 def test_every_domain_has_every_scale(domain):
     for scale in SCALES:
         config = load_config(domain, scale)
@@ -78,13 +106,13 @@ def test_bad_config_is_refused(tmp_path):
 def test_stock_agents_take_test_agent_and_only_dqn_the_md3qn_network():
     from stable_baselines3 import DDPG, DQN
 
-    from sb3_metashape.experiments.evaluation import make_agent
-    from sb3_metashape.experiments.methods import METHODS, Context
     from sb3_metashape.experiments.domains import get_domain
+    from sb3_metashape.experiments.evaluation import make_agent
+    from sb3_metashape.experiments.methods import METHODS
 
     for name, cls in (("cartpoles-continuous", DDPG), ("cartpoles", DQN)):
-        domain, config = get_domain(name), load_config(name, "smoke")
-        ctx = Context(domain, config, 0, domain.make_distribution(config.get("distribution")))
+        config = load_config(name, "smoke")
+        ctx = get_domain(name).context(config, 0)
         agent = make_agent(METHODS["no_shaping"], ctx, "shaping", 0, None)
         assert type(agent) is cls and agent.gamma == ctx.distribution.gamma
         assert (agent.learning_starts, agent.batch_size) == (config["test"]["agent"]["learning_starts"],

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.common.torch_layers import FlattenExtractor, NatureCNN
 
+from sb3_metashape.common.extractors import MazeCNN
 from sb3_metashape.meta_dqn.maml import TDBatch, inner_step, meta_loss_loop, meta_loss_vmap, stack_batches, td_loss
 from sb3_metashape.meta_dqn.policies import MD3QNetwork
 
@@ -60,11 +61,15 @@ def test_vmap_and_loop_give_the_same_meta_gradient(dtype, tol, first_order):
         assert th.allclose(a, b, atol=tol, rtol=0)
 
 
-def test_meta_gradient_matches_finite_differences():
+@pytest.mark.parametrize("form", ["loop", "vmap"])
+def test_meta_gradient_matches_finite_differences(form):
     """Second-order MAML gradient == central differences of the whole meta-objective (inner step included)."""
     net = tiny_net()
     inner, outer = batches(3, 5, seed=3), batches(3, 5, seed=4)
-    _, grads = meta_gradient(meta_loss_loop, net, inner, outer)
+    if form == "vmap":
+        _, grads = meta_gradient(meta_loss_vmap, net, stack_batches(inner), stack_batches(outer))
+    else:
+        _, grads = meta_gradient(meta_loss_loop, net, inner, outer)
     analytic = th.cat([g.flatten() for g in grads])
 
     flat = th.cat([p.detach().flatten() for p in net.parameters()])
@@ -130,13 +135,9 @@ def test_inner_step_is_one_sgd_step_on_the_td_loss():
     assert loss.item() == pytest.approx(((batch.targets - chosen) ** 2).mean().item())
 
 
-# --- the task-batched form (batched matmuls, grouped convolutions) ------------------------------------------
+# --- the package's networks: MLPs and CNNs ------------------------------------------------------------------
 def md3q_net(kind, seed=0):
-    """Float32 MD3QN networks of each kind the task-batched form covers, with their observations' shape."""
-    from stable_baselines3.common.torch_layers import NatureCNN
-
-    from sb3_metashape.common.extractors import MazeCNN
-
+    """Float32 MD3QN networks (dueling MLP, plain-head MLP, MazeCNN, NatureCNN)."""
     th.manual_seed(seed)
     if kind in ("mlp", "mddqn"):
         space = spaces.Box(-1, 1, (4,), np.float32)
@@ -155,138 +156,64 @@ def image_batches(k, b, shape, n_actions=3, seed=1):
 
 @pytest.mark.parametrize("kind", ["mlp", "mddqn", "maze", "nature"])
 @pytest.mark.parametrize("first_order,huber", [(False, False), (True, False), (False, True)])
-def test_batched_gives_the_loop_meta_gradient(kind, first_order, huber):
-    from sb3_metashape.meta_dqn.maml import meta_loss_batched
-
+def test_vmap_gives_the_loop_meta_gradient_on_md3qn(kind, first_order, huber):
     net = md3q_net(kind)
-    shape = net.observation_space.shape
     if kind in ("mlp", "mddqn"):
-        inner, outer = batches(5, 16, obs_dim=4, n_actions=3, dtype=th.float32, seed=1), \
-            batches(5, 16, obs_dim=4, n_actions=3, dtype=th.float32, seed=2)
+        inner = batches(5, 16, obs_dim=4, n_actions=3, dtype=th.float32, seed=1)
+        outer = batches(5, 16, obs_dim=4, n_actions=3, dtype=th.float32, seed=2)
     else:
+        shape = net.observation_space.shape
         inner, outer = image_batches(3, 6, shape, seed=1), image_batches(3, 6, shape, seed=2)
     params = dict(net.named_parameters())
-    loop, _ = meta_loss_loop(net, params, inner, outer, ALPHA, first_order, huber)
-    batched, _ = meta_loss_batched(net, params, stack_batches(inner), stack_batches(outer), ALPHA, first_order, huber)
-    assert batched.item() == pytest.approx(loop.item(), rel=1e-5)
+    loop, loop_inner = meta_loss_loop(net, params, inner, outer, ALPHA, first_order, huber)
+    fast, fast_inner = meta_loss_vmap(net, params, stack_batches(inner), stack_batches(outer), ALPHA, first_order,
+                                      huber)
+    assert fast.item() == pytest.approx(loop.item(), rel=1e-5)
+    assert fast_inner.item() == pytest.approx(loop_inner.item(), rel=1e-5)
     for (name, _), a, b in zip(params.items(), th.autograd.grad(loop, list(params.values())),
-                               th.autograd.grad(batched, list(params.values()))):
+                               th.autograd.grad(fast, list(params.values()))):
         assert th.allclose(a, b, atol=1e-5, rtol=1e-4), (name, (a - b).abs().max())
 
 
-def test_batched_cnn_meta_gradient_matches_finite_differences():
-    """Float64, a tiny MazeCNN with a linear read-out: the task-batched second-order MAML gradient (grouped
-    convolutions, batched matmuls) == the per-task loop == central differences, along a random direction."""
-    from torch.func import functional_call
+class TinyCNN(th.nn.Module):
+    """A float64 MazeCNN with a linear Q head (MD3QNetwork's preprocessing would cast to float32)."""
 
-    from sb3_metashape.common.extractors import MazeCNN
-    from sb3_metashape.meta_dqn.task_batched import task_batched_forward
+    def __init__(self, n_actions=3):
+        super().__init__()
+        space = spaces.Box(0, 1, (2, 4, 4), np.float32)
+        self.features = MazeCNN(space, features_dim=5, channels=(3, 3), normalized_image=True)
+        self.head = th.nn.Linear(5, n_actions)
 
+    def forward(self, obs):
+        return self.head(self.features(obs))
+
+
+@pytest.mark.parametrize("first_order", [False, True])
+def test_cnn_meta_gradient_matches_finite_differences(first_order):
+    """Float64 tiny MazeCNN: the vmap meta-gradient == the loop's == central differences of the meta-objective
+    along random directions (second order; first order drops the inner step's dependence on theta, so there it
+    must differ from the differences)."""
     th.manual_seed(0)
-    net = MazeCNN(spaces.Box(0, 255, (2, 4, 4), np.uint8), features_dim=5, channels=(3, 3)).double()
-    k, b = 2, 6
+    net = TinyCNN().double()
     g = th.Generator().manual_seed(1)
-    x_in, x_out = th.randn(2, k, b, 2, 4, 4, generator=g, dtype=th.float64)
-    y_in, y_out = th.randn(2, k, b, generator=g, dtype=th.float64)
-    readout = th.randn(5, generator=g, dtype=th.float64)
-
-    def loop(params):
-        total = 0.0
-        for i in range(k):
-            inner = ((functional_call(net, params, (x_in[i],)) @ readout - y_in[i]) ** 2).mean()
-            grads = th.autograd.grad(inner, list(params.values()), create_graph=True)
-            phi = {name: p - ALPHA * grad for (name, p), grad in zip(params.items(), grads)}
-            total = total + ((functional_call(net, phi, (x_out[i],)) @ readout - y_out[i]) ** 2).mean()
-        return total / k
-
-    def batched(params):
-        theta = {name: p.expand(k, *p.shape) for name, p in params.items()}
-        inner = ((task_batched_forward(net, theta, "", x_in) @ readout - y_in) ** 2).mean(-1)
-        grads = th.autograd.grad(inner.sum(), list(theta.values()), create_graph=True)
-        phi = {name: p - ALPHA * grad for (name, p), grad in zip(theta.items(), grads)}
-        return ((task_batched_forward(net, phi, "", x_out) @ readout - y_out) ** 2).mean(-1).mean()
-
+    inner, outer = ([TDBatch(th.rand(6, 2, 4, 4, generator=g, dtype=th.float64), th.randint(0, 3, (6,), generator=g),
+                             th.randn(6, generator=g, dtype=th.float64)) for _ in range(2)] for _ in range(2))
     theta = {name: p.detach().clone().requires_grad_(True) for name, p in net.named_parameters()}
-    direction = {name: th.randn(p.shape, generator=g, dtype=th.float64) for name, p in theta.items()}
+    _, vmap_grads = meta_gradient(meta_loss_vmap, net, stack_batches(inner), stack_batches(outer), first_order)
+    _, loop_grads = meta_gradient(meta_loss_loop, net, inner, outer, first_order)
+    for a, b in zip(vmap_grads, loop_grads):
+        assert th.allclose(a, b, atol=1e-12, rtol=1e-10)
 
-    def along(fn):
-        grads = th.autograd.grad(fn(theta), list(theta.values()))
-        return sum((grad * direction[name]).sum() for grad, name in zip(grads, theta)).item()
+    def objective(step, direction):
+        moved = {name: (p + step * direction[name]).detach().requires_grad_(True) for name, p in theta.items()}
+        return meta_loss_loop(net, moved, inner, outer, ALPHA)[0].item()
 
-    def moved(step):
-        return {name: (p + step * direction[name]).detach().requires_grad_(True) for name, p in theta.items()}
-
-    eps = 1e-6
-    numeric = (loop(moved(eps)).item() - loop(moved(-eps)).item()) / (2 * eps)
-    assert along(batched) == pytest.approx(along(loop), rel=1e-12)
-    assert along(batched) == pytest.approx(numeric, rel=1e-6)
-
-
-def test_task_batching_coverage():
-    from sb3_metashape.meta_dqn.task_batched import supports_task_batching, task_batched_forward
-
-    for kind in ("mlp", "mddqn", "maze", "nature"):
-        assert supports_task_batching(md3q_net(kind))
-    assert not supports_task_batching(th.nn.Sequential(th.nn.Linear(2, 2), th.nn.LayerNorm(2)))
-    assert not supports_task_batching(th.nn.Conv2d(1, 1, 3, padding="same"))
-    with pytest.raises(TypeError, match="LayerNorm is not covered"):
-        task_batched_forward(th.nn.LayerNorm(2), {}, "", th.zeros(1, 1, 2))
-
-
-# --- the closed-form meta-gradient of ReLU MLPs -------------------------------------------------------------
-@pytest.mark.parametrize("dueling,net_arch", [(True, [32, 32]), (False, [32, 32]), (True, [])])
-@pytest.mark.parametrize("first_order,huber", [(False, False), (True, False), (False, True), (True, True)])
-def test_analytic_gives_the_loop_meta_gradient(dueling, net_arch, first_order, huber):
-    from sb3_metashape.meta_dqn.analytic_maml import meta_loss_analytic
-
-    th.manual_seed(0)
-    space = spaces.Box(-1, 1, (4,), np.float32)
-    net = MD3QNetwork(space, spaces.Discrete(3), FlattenExtractor(space), 4, net_arch, dueling=dueling)
-    inner = batches(5, 16, obs_dim=4, n_actions=3, dtype=th.float32, seed=1)
-    outer = batches(5, 16, obs_dim=4, n_actions=3, dtype=th.float32, seed=2)
-    params = dict(net.named_parameters())
-    loop, loop_inner = meta_loss_loop(net, params, inner, outer, ALPHA, first_order, huber)
-    analytic, analytic_inner = meta_loss_analytic(net, params, stack_batches(inner), stack_batches(outer), ALPHA,
-                                                  first_order, huber)
-    assert analytic.item() == pytest.approx(loop.item(), rel=1e-6)
-    assert analytic_inner.item() == pytest.approx(loop_inner.item(), rel=1e-6)
-    for (name, _), a, b in zip(params.items(), th.autograd.grad(loop, list(params.values())),
-                               th.autograd.grad(analytic, list(params.values()))):
-        assert th.allclose(a, b, atol=1e-6, rtol=1e-5), (name, (a - b).abs().max())
-
-
-@pytest.mark.parametrize("dueling,net_arch", [(True, [32, 32]), (False, [32, 32]), (True, [])])
-@pytest.mark.parametrize("huber", [False, True])
-def test_analytic_td_gradient_is_autograds(dueling, net_arch, huber):
-    """Naive averaging's update by the closed form: the TD loss and gradient of autograd on the same 64 rows."""
-    from sb3_metashape.meta_dqn.analytic_maml import analytic_td_gradient
-
-    th.manual_seed(0)
-    space = spaces.Box(-1, 1, (4,), np.float32)
-    net = MD3QNetwork(space, spaces.Discrete(3), FlattenExtractor(space), 4, net_arch, dueling=dueling)
-    batch = stack_batches(batches(1, 64, obs_dim=4, n_actions=3, dtype=th.float32, seed=3))
-    params = dict(net.named_parameters())
-    expected = td_loss(net(batch.observations[0]), batch.actions[0], batch.targets[0], huber)
-    loss, grads = analytic_td_gradient(net, params, batch, huber)
-    assert loss == pytest.approx(expected.item(), rel=1e-6)
-    assert sorted(grads) == sorted(params)
-    with pytest.raises(ValueError, match="leading dimension of 1"):
-        analytic_td_gradient(net, params, stack_batches(batches(2, 8, obs_dim=4, n_actions=3, dtype=th.float32)))
-    for (name, parameter), reference in zip(params.items(), th.autograd.grad(expected, list(params.values()))):
-        assert grads[name].shape == parameter.shape and grads[name].dtype == parameter.dtype
-        assert th.allclose(grads[name], reference, atol=1e-6, rtol=1e-5), (name, (grads[name] - reference).abs().max())
-
-
-def test_analytic_coverage():
-    from sb3_metashape.meta_dqn.analytic_maml import meta_loss_analytic, supports_analytic_meta_gradient
-
-    assert supports_analytic_meta_gradient(md3q_net("mlp")) and supports_analytic_meta_gradient(md3q_net("mddqn"))
-    assert not supports_analytic_meta_gradient(md3q_net("maze"))
-    space = spaces.Box(-1, 1, (4,), np.float32)
-    tanh = MD3QNetwork(space, spaces.Discrete(3), FlattenExtractor(space), 4, [8], activation_fn=th.nn.Tanh)
-    assert not supports_analytic_meta_gradient(tanh)
-    net = md3q_net("mlp")
-    params = dict(list(net.named_parameters())[:-1])
-    inner = stack_batches(batches(2, 4, obs_dim=4, n_actions=3, dtype=th.float32))
-    with pytest.raises(ValueError, match="every parameter"):
-        meta_loss_analytic(net, params, inner, inner, ALPHA)
+    for _ in range(2):
+        direction = {name: th.randn(p.shape, generator=g, dtype=th.float64) for name, p in theta.items()}
+        along = sum((grad * direction[name]).sum() for grad, name in zip(vmap_grads, theta)).item()
+        eps = 1e-6
+        numeric = (objective(eps, direction) - objective(-eps, direction)) / (2 * eps)
+        if first_order:
+            assert along != pytest.approx(numeric, rel=1e-4)
+        else:
+            assert along == pytest.approx(numeric, rel=1e-6)

@@ -7,8 +7,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 
 from sb3_metashape import MetaDQN, NaiveAveragingDQN, Prior
-from sb3_metashape.meta_dqn.maml import meta_loss_loop, stack_batches, unstack_batches
-from sb3_metashape.meta_dqn.meta_dqn import META_LOSSES
+from sb3_metashape.meta_dqn.maml import meta_loss_loop, meta_loss_vmap, stack_batches, unstack_batches
 from sb3_metashape.tasks import CartPoles, GridMazes
 
 SMALL = dict(meta_batch_size=4, steps_per_task=20, gradient_steps=3, batch_size=16, buffer_size=2_000,
@@ -57,18 +56,18 @@ def test_one_buffer_per_task_holds_that_tasks_data(splits):
             np.testing.assert_allclose(next_obs, buffers.next_observations[slot, i], rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("form", ["analytic", "batched", "vmap"])
-def test_meta_gradient_forms_equal_the_loop_on_sampled_batches(splits, form):
-    """On MetaDQN's own sampled batches, each fast form of the meta-loss gives the loop's value and gradient."""
+def test_vmap_equals_the_loop_on_sampled_batches(splits):
+    """On MetaDQN's own sampled batches, the vmap meta-loss gives the loop's value and gradient."""
     train, _ = splits
-    model = MetaDQN("MlpPolicy", train, meta_gradient=form, **SMALL).learn(4 * 20)
+    model = MetaDQN("MlpPolicy", train, **SMALL).learn(4 * 20)
+    assert model.meta_gradient == "vmap"  # the default
     np.random.seed(123)
     task_ids = [t.task_id for t in model._meta_batch]
     batches = unstack_batches(model._td_batches(model.replay_buffer.sample(task_ids * 2, 16), 8))
     params = dict(model.q_net.named_parameters())
     loop_loss, _ = meta_loss_loop(model.q_net, params, batches[:4], batches[4:], model.inner_learning_rate)
-    fast_loss, _ = META_LOSSES[form](model.q_net, params, stack_batches(batches[:4]), stack_batches(batches[4:]),
-                                     model.inner_learning_rate)
+    fast_loss, _ = meta_loss_vmap(model.q_net, params, stack_batches(batches[:4]), stack_batches(batches[4:]),
+                                  model.inner_learning_rate)
     assert fast_loss.item() == pytest.approx(loop_loss.item(), rel=1e-6)
     g_loop = th.autograd.grad(loop_loss, list(params.values()))
     g_fast = th.autograd.grad(fast_loss, list(params.values()))
@@ -76,31 +75,35 @@ def test_meta_gradient_forms_equal_the_loop_on_sampled_batches(splits, form):
         assert th.allclose(a, b, atol=1e-6)
 
 
-def test_auto_meta_gradient_picks_the_fastest_covered_form():
-    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+@pytest.mark.parametrize("policy", ["MlpPolicy", "CnnPolicy"])
+def test_vmap_and_loop_runs_take_the_same_updates(policy):
+    """A short run with each form from the same seed: the same data, updates and (to float32 rounding) weights."""
+    tasks = CartPoles().split(8, 1, seed=0)[0] if policy == "MlpPolicy" else GridMazes(size=5).split(8, 1, seed=0)[0]
+    settings = dict(SMALL, gradient_steps=2, learning_starts=0)
+    models = {form: MetaDQN(policy, tasks, meta_gradient=form, **settings).learn(4 * 20 * 2)
+              for form in ("vmap", "loop")}
+    assert models["vmap"]._n_updates == models["loop"]._n_updates == 4
+    start = MetaDQN(policy, tasks, **settings)
+    moved = False
+    for (name, a), b, c in zip(state(models["vmap"]).items(), state(models["loop"]).values(), state(start).values()):
+        assert th.allclose(a, b, atol=1e-5), (name, (a - b).abs().max())
+        moved = moved or not th.equal(a, c)
+    assert moved
 
-    class Custom(BaseFeaturesExtractor):
-        def __init__(self, space):
-            super().__init__(space, 4)
-            self.net = th.nn.Sequential(th.nn.Flatten(), th.nn.Linear(int(np.prod(space.shape)), 4), th.nn.LayerNorm(4))
 
-        def forward(self, obs):
-            return self.net(obs)
+@pytest.mark.parametrize("form", ["auto", "analytic", "batched", "fast"])
+def test_meta_gradient_is_vmap_or_loop(splits, form):
+    with pytest.raises(ValueError, match=r"meta_gradient must be one of \['loop', 'vmap'\]"):
+        MetaDQN("MlpPolicy", splits[0], meta_gradient=form)
 
-    cartpoles = CartPoles().split(4, 1, seed=0)[0]
-    mazes = GridMazes(size=5).split(4, 1, seed=0)[0]
-    assert MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2)._meta_gradient_form() == "analytic"
-    tanh = MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, policy_kwargs={"activation_fn": th.nn.Tanh})
-    assert tanh._meta_gradient_form() == "batched"
-    assert MetaDQN("CnnPolicy", mazes, meta_batch_size=2)._meta_gradient_form() == "vmap"
-    custom = MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, policy_kwargs={"features_extractor_class": Custom})
-    assert custom._meta_gradient_form() == "vmap"
-    assert MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, meta_gradient="loop")._meta_gradient_form() == "loop"
-    with pytest.raises(ValueError, match="'analytic' covers ReLU MLPs"):
-        MetaDQN("CnnPolicy", mazes, meta_batch_size=2, meta_gradient="analytic")
-    with pytest.raises(ValueError, match="'batched' does not cover"):
-        MetaDQN("MlpPolicy", cartpoles, meta_batch_size=2, meta_gradient="batched",
-                policy_kwargs={"features_extractor_class": Custom})
+
+def test_a_model_saved_with_an_unknown_form_is_refused_on_load(splits, tmp_path):
+    train, _ = splits
+    model = MetaDQN("MlpPolicy", train, **SMALL)
+    model.meta_gradient = "auto"  # a form this package does not have
+    model.save(tmp_path / "old.zip")
+    with pytest.raises(ValueError, match=r"meta_gradient must be one of \['loop', 'vmap'\], got 'auto'"):
+        MetaDQN.load(tmp_path / "old.zip")
 
 
 def test_naive_averaging_uses_one_shared_buffer_and_no_inner_step(splits):
@@ -111,35 +114,6 @@ def test_naive_averaging_uses_one_shared_buffer_and_no_inner_step(splits):
     assert model._n_updates == 9  # the same number of updates as MetaDQN with these settings
     meta = MetaDQN("MlpPolicy", train, **SMALL).learn(4 * 20 * 3)
     assert meta._n_updates == model._n_updates and meta.num_timesteps == model.num_timesteps
-
-
-def test_naive_averaging_closed_form_update_is_autograds(splits, monkeypatch):
-    """On the CPU naive averaging takes its gradient from the closed form, as MetaDQN does: one update gives the
-    parameters that autograd's gradient gives from the same state and batch."""
-    import copy
-
-    import sb3_metashape.meta_dqn.naive_averaging as naive_averaging
-
-    train, _ = splits
-    model = NaiveAveragingDQN("MlpPolicy", train, **SMALL).learn(4 * 20 * 3)
-    state = copy.deepcopy((model.policy.state_dict(), model.policy.optimizer.state_dict()))
-    calls = []
-    real = naive_averaging.analytic_td_gradient
-    monkeypatch.setattr(naive_averaging, "analytic_td_gradient", lambda *a: calls.append(1) or real(*a))
-    after = {}
-    for closed_form in (True, False):
-        model.policy.load_state_dict(state[0])
-        model.policy.optimizer.load_state_dict(copy.deepcopy(state[1]))  # Adam steps its loaded state in place
-        monkeypatch.setattr(NaiveAveragingDQN, "_closed_form_gradient", lambda self, ok=closed_form: ok)
-        np.random.seed(7)  # the same batch
-        model.train(1, 16)
-        after[closed_form] = {k: v.clone() for k, v in model.q_net.state_dict().items()}
-    assert len(calls) == 1
-    moved = False
-    for name, value in after[True].items():
-        assert th.allclose(value, after[False][name], atol=1e-6), name
-        moved = moved or not th.equal(value, state[0][f"q_net.{name}"])
-    assert moved
 
 
 def test_save_load_round_trip(splits, tmp_path):

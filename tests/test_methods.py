@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from sb3_metashape import Rainbow
-from sb3_metashape.experiments.domains import get_domain
+from sb3_metashape.experiments.domains import CASES, DOMAIN_NAMES, get_domain
 from sb3_metashape.experiments.evaluation import meta_test
-from sb3_metashape.experiments.methods import METHODS, Context, OraclePotential
+from sb3_metashape.experiments.methods import METHODS, OraclePotential
 from sb3_metashape.tasks import GridMazes
 
 CONFIG = {
@@ -26,6 +26,8 @@ def test_registry_holds_the_issue_names():
     assert METHODS["vanilla_maml"].cases == ("adaptation",)
     assert not METHODS["manhattan"].applies_to("cartpoles", "shaping")
     assert METHODS["oracle"].applies_to("mazes", "shaping") and not METHODS["oracle"].applies_to("mazes", "adaptation")
+    for method in METHODS.values():  # the names a method restricts itself to are domains and cases that exist
+        assert set(method.domains or ()) <= set(DOMAIN_NAMES) and set(method.cases) <= set(CASES)
 
 
 def test_oracle_potential_is_v_star_at_the_agent_cell():
@@ -39,9 +41,8 @@ def test_oracle_potential_is_v_star_at_the_agent_cell():
 @pytest.mark.parametrize("domain_name", ["cartpoles", "mazes"])
 def test_every_method_runs_end_to_end(domain_name, tmp_path):
     domain = get_domain(domain_name)
-    distribution = domain.make_distribution()
-    train, test = distribution.split(6, 1, seed=0)
-    ctx = Context(domain, CONFIG, 0, distribution)
+    ctx = domain.context(CONFIG, 0)
+    train, test = ctx.distribution.split(6, 1, seed=0)
     folders, counts = {}, set()
     for method in METHODS.values():
         if method.meta_train is None or not (method.domains is None or domain_name in method.domains):

@@ -57,7 +57,7 @@ def test_random_network_is_seeded_and_leaves_torch_rng_alone():
     a = RandomNetworkPotential(CARTPOLE, seed=5)
     np.testing.assert_array_equal(th.rand(3), expected_next)  # the global generator was not advanced
     b, c = RandomNetworkPotential(CARTPOLE, seed=5), RandomNetworkPotential(CARTPOLE, seed=6)
-    assert isinstance(a, Prior) and a.numpy_fast_path
+    assert isinstance(a, Prior)
     np.testing.assert_array_equal(a(OBS), b(OBS))
     assert not np.allclose(a(OBS), c(OBS))
     assert a.metadata["algorithm"] == "RandomNetworkPotential" and a.metadata["seed"] == 5

@@ -1,5 +1,5 @@
-"""Prior: evaluation (numpy and torch paths, preprocessing, batch invariance), the file format, atomic saves and
-every rejected input."""
+"""Prior: evaluation (batches by torch, one observation by numpy for MLPs, preprocessing as SB3), the file format,
+atomic saves and every rejected input."""
 
 from __future__ import annotations
 
@@ -8,8 +8,6 @@ import hashlib
 import io
 import os
 import pickle
-import sys
-import threading
 
 import numpy as np
 import pytest
@@ -18,13 +16,11 @@ from gymnasium import spaces
 from stable_baselines3 import DQN
 from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.torch_layers import FlattenExtractor, NatureCNN
-from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecTransposeImage
 from torch import nn
 
 import sb3_metashape.common.files
 from sb3_metashape.common.extractors import MazeCNN
-from sb3_metashape.shaping.numpy_network import MAX_CONV_BATCH, PLAN_BATCH, PLANS_PER_THREAD
 from sb3_metashape.meta_dqn.policies import MD3QNetwork
 from sb3_metashape.shaping.potentials import RandomNetworkPotential
 from sb3_metashape.shaping.prior import Prior, PriorFileError, check_gamma
@@ -67,161 +63,104 @@ def valid_payload(prior):
 
 
 # --- evaluation --------------------------------------------------------------------------------------------
+TOL = dict(rtol=1e-6, atol=1e-6)  # one observation alone and in a batch: float32 rounding (docs/prior.md)
+
+
 @pytest.mark.parametrize("activation", [nn.ReLU, nn.Tanh])
 @pytest.mark.parametrize("dueling", [True, False])
-def test_numpy_path_agrees_with_the_torch_network(activation, dueling):
+def test_values_are_the_md3qn_value_in_a_batch_and_one_at_a_time(activation, dueling):
     prior, network = mlp_prior(activation=activation, dueling=dueling)
-    assert prior.numpy_fast_path
+    assert prior._mlp is not None  # MD3QN and MDDQN MLP priors: value() multiplies by numpy
     obs = batch(BOX, 200)
     values = prior(obs)
     assert values.shape == (200,) and values.dtype == np.float64
     with th.no_grad():
         expected = network.value(th.as_tensor(obs)).numpy()
     np.testing.assert_allclose(values, expected, rtol=1e-5, atol=1e-6)
-
-
-def test_numpy_path_values_do_not_depend_on_the_batch():
-    prior, _ = mlp_prior(net_arch=(256, 128))
-    obs = batch(BOX, 70, seed=3)
-    single = np.array([prior(obs[i:i + 1])[0] for i in range(70)])
-    for n in (2, 3, 7, 8, 9, 16, 31, 64, 70):
-        np.testing.assert_array_equal(prior(obs[:n]), single[:n])
-    np.testing.assert_array_equal(prior(obs[1::2]), single[1::2])  # strided rows
-    padded = np.concatenate([np.zeros((1, 5), np.float32), obs])[1:]  # rows at another memory offset
-    np.testing.assert_array_equal(prior(padded), single)
-
-
-@pytest.mark.parametrize("net_arch, n_inputs", [((32, 32), 5), ((64, 64), 5), ((256, 128), 5), ((7,), 5),
-                                                ((32, 32), 1), ((32, 32), 300)])
-@pytest.mark.parametrize("activation", [nn.ReLU, nn.Tanh])
-@pytest.mark.parametrize("dueling", [True, False])
-def test_value_of_one_observation_equals_the_batch_bit_for_bit(net_arch, n_inputs, activation, dueling):
-    """Prior.value (the shaping wrapper's per-step call, a matrix-vector product per layer) gives each row of the
-    batched evaluation exactly."""
-    space = spaces.Box(-2.0, 3.0, (n_inputs,), np.float32)
-    prior, _ = mlp_prior(space=space, net_arch=net_arch, activation=activation, dueling=dueling)
-    obs = batch(space, 300, seed=1)
-    values = prior(obs)
     single = [prior.value(o) for o in obs]
     assert all(type(v) is float for v in single)
-    np.testing.assert_array_equal(single, values)
-    assert len(set(single)) > 1
+    np.testing.assert_allclose(single, values, **TOL)
+    assert len(set(single)) > 100
 
 
-def test_value_of_one_image_observation_equals_the_batch_and_sees_updates():
-    image_prior = RandomNetworkPotential(IMAGE, seed=0, n_actions=4)  # NatureCNN
-    frames = batch(IMAGE, 3)
-    for frame in frames:
-        assert image_prior.value(frame) == image_prior(frame[None])[0]
-        assert image_prior.value(frame.transpose(2, 0, 1)) == image_prior(frame[None])[0]  # channel-first, as SB3
-    before = image_prior.value(frames[0])
-    with th.no_grad():
-        image_prior.features_extractor.cnn[0].weight.mul_(0.5)  # after the one-frame plan exists
-    assert image_prior.value(frames[0]) != before
-    assert image_prior.value(frames[0]) == image_prior(frames[:1])[0]
-    prior, _ = mlp_prior()
-    with pytest.raises(ValueError, match="do not match the prior's observation space"):
-        prior.value(np.zeros(4, np.float32))
-    with th.no_grad():
-        prior.value_head[1].bias += 1.0  # the one-observation plan reads the parameters too
-    assert prior.value(batch(BOX, 1)[0]) == prior(batch(BOX, 1))[0]
+@pytest.mark.parametrize("net_arch, n_inputs", [((7,), 5), ((256, 128), 5), ((32, 32), 1), ((32, 32), 300)])
+def test_value_of_one_observation_equals_its_batch_row(net_arch, n_inputs):
+    space = spaces.Box(-2.0, 3.0, (n_inputs,), np.float32)
+    prior, _ = mlp_prior(space=space, net_arch=net_arch)
+    obs = batch(space, 64, seed=1)
+    values = prior(obs)
+    np.testing.assert_allclose([prior.value(o) for o in obs], values, **TOL)
+    for n in (1, 3, 17):
+        np.testing.assert_allclose(prior(obs[:n]), values[:n], **TOL)
+    np.testing.assert_allclose(prior(obs[1::2]), values[1::2], **TOL)  # strided rows
 
 
-def test_numpy_path_results_do_not_alias_its_buffers():
-    prior = Prior(*maze_cnn_network().prior_modules(), spaces.Box(0, 255, (8, 8, 3), np.uint8), 0.9)
-    network = prior._numpy_network
-    frames = batch(prior.network_observation_space, 2, seed=4)
-    first = network(frames[:1], 255.0)
-    kept = first.copy()
-    network(frames[1:], 255.0)  # the same plan, other values
-    np.testing.assert_array_equal(first, kept)
-    assert not np.array_equal(network(frames[1:], 255.0), kept)
+def maze_cnn_network(seed=0, space=spaces.Box(0, 255, (3, 8, 8), np.uint8)):
+    th.manual_seed(seed)
+    extractor = MazeCNN(space, features_dim=32, channels=(8, 16))  # 3x3 convolutions with padding 1
+    return MD3QNetwork(space, spaces.Discrete(4), extractor, extractor.features_dim, [16])
 
 
-@pytest.mark.parametrize("kind", ["mlp", "maze"])
-def test_numpy_path_threads_do_not_share_buffers(kind):
-    """Threads evaluating one prior at once get the values of a serial evaluation: each thread has its own plans."""
-    if kind == "mlp":
-        prior, space = mlp_prior(net_arch=(256, 256))[0], BOX
+@pytest.mark.parametrize("kind", ["nature", "maze"])
+def test_value_of_one_image_equals_its_batch_row_in_both_layouts(kind):
+    if kind == "nature":
+        prior, space = RandomNetworkPotential(IMAGE, seed=1, n_actions=4), IMAGE
     else:
         space = spaces.Box(0, 255, (8, 8, 3), np.uint8)
         prior = Prior(*maze_cnn_network().prior_modules(), space, 0.9)
-    observations = [batch(space, 20, seed=seed) for seed in range(4)]
-    expected = [[prior.value(o) for o in obs] for obs in observations]
-    results: list[list[float]] = [[] for _ in observations]
-
-    def evaluate(index: int) -> None:
-        for _ in range(20):
-            results[index] += [prior.value(o) for o in observations[index]]
-
-    interval = sys.getswitchinterval()
-    sys.setswitchinterval(1e-6)  # switch threads between (almost) any two numpy calls
-    try:
-        threads = [threading.Thread(target=evaluate, args=(i,)) for i in range(len(observations))]
-        for thread in threads:
-            thread.start()
-        for thread in threads:
-            thread.join()
-    finally:
-        sys.setswitchinterval(interval)
-    for got, want in zip(results, expected):
-        assert got == want * 20
+    assert prior._mlp is None  # CNNs: torch
+    frames = batch(space, 5, seed=2)
+    values = prior(frames)
+    for frame, expected in zip(frames, values):
+        assert prior.value(frame) == pytest.approx(expected, rel=1e-6, abs=1e-6)
+        # channel-first, as SB3 feeds a CnnPolicy
+        assert prior.value(frame.transpose(2, 0, 1)) == pytest.approx(expected, rel=1e-6, abs=1e-6)
+    assert len(set(values)) == 5  # the values depend on the frames
+    with pytest.raises(ValueError, match="do not match the prior's observation space"):
+        prior.value(frames[0][:, :, :2])
 
 
-def test_numpy_path_keeps_the_plans_used_last_and_evaluates_large_batches_in_chunks():
-    prior, _ = mlp_prior()
-    network = prior._numpy_network
-    plans = network._plans.__dict__
-    obs = batch(BOX, 2 * PLAN_BATCH + 3)
-    for n in range(1, PLANS_PER_THREAD + 4):
-        prior(obs[:n])
-    assert sorted(shape[0] for shape in plans) == list(range(4, PLANS_PER_THREAD + 4))  # the newest shapes
-    prior(obs[:4])  # used again: now the most recent
-    prior(obs[:PLANS_PER_THREAD + 4])  # a new shape drops the least recently used, 5
-    assert sorted(shape[0] for shape in plans) == [4, *range(6, PLANS_PER_THREAD + 5)]
-    single = np.array([prior.value(o) for o in obs])
-    np.testing.assert_array_equal(prior(obs), single)  # chunks of PLAN_BATCH, PLAN_BATCH and 3
-    assert max(shape[0] for shape in plans) == PLAN_BATCH and (3, 5) in plans
-
-
-def test_numpy_path_sees_in_place_updates_and_survives_copies():
+def test_value_sees_in_place_updates_and_survives_copies():
     prior, _ = mlp_prior()
     obs = batch(BOX, 4)
-    before = prior(obs)
+    before = [prior.value(o) for o in obs]
     with th.no_grad():
         prior.value_head[1].bias += 1.0  # Sequential(trunk, Linear, squeeze): the V layer
-    np.testing.assert_allclose(prior(obs), before + 1.0, rtol=1e-6)
+    np.testing.assert_allclose([prior.value(o) for o in obs], np.add(before, 1.0), rtol=1e-6)
     for clone in (copy.deepcopy(prior), pickle.loads(pickle.dumps(prior))):
-        np.testing.assert_array_equal(clone(obs), prior(obs))
+        np.testing.assert_array_equal([clone.value(o) for o in obs], [prior.value(o) for o in obs])
         with th.no_grad():
-            clone.value_head[1].bias += 1.0
-        np.testing.assert_allclose(clone(obs), before + 2.0, rtol=1e-6)
-        np.testing.assert_allclose(prior(obs), before + 1.0, rtol=1e-6)
+            clone.value_head[1].bias += 1.0  # the clone's numpy layers are views of the clone's parameters
+        np.testing.assert_allclose([clone.value(o) for o in obs], np.add(before, 2.0), rtol=1e-6)
+        np.testing.assert_allclose(clone(obs), np.add(before, 2.0), rtol=1e-6)
+        np.testing.assert_allclose([prior.value(o) for o in obs], np.add(before, 1.0), rtol=1e-6)
 
 
-def test_networks_outside_the_numpy_subset_use_torch():
+def test_networks_numpy_does_not_take_are_evaluated_by_torch():
     network = mlp_network()
     extractor, head = network.prior_modules()
     head.register_forward_hook(lambda module, args, out: out * 2)  # hooks only run in torch
     prior = Prior(extractor, head, BOX, 0.9)
-    assert not prior.numpy_fast_path
     obs = batch(BOX, 6)
     with th.no_grad():
-        np.testing.assert_allclose(prior(obs), 2 * network.value(th.as_tensor(obs)).numpy(), rtol=1e-5, atol=1e-6)
-    leaky = Prior(nn.Flatten(), nn.Sequential(nn.Linear(5, 4), nn.LeakyReLU(), nn.Linear(4, 1)), BOX, 0.9)
-    assert not leaky.numpy_fast_path
+        expected = 2 * network.value(th.as_tensor(obs)).numpy()
+    np.testing.assert_allclose(prior(obs), expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose([prior.value(o) for o in obs], expected, rtol=1e-5, atol=1e-6)
+    th.manual_seed(0)
+    leaky = Prior(nn.Flatten(), nn.Sequential(nn.Linear(5, 4), nn.LeakyReLU(0.5), nn.Linear(4, 1)), BOX, 0.9)
+    with th.no_grad():
+        expected = leaky.value_head(th.as_tensor(obs)).numpy()[:, 0]
+    np.testing.assert_allclose([leaky.value(o) for o in obs], expected, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("n", [3, 6])  # the numpy path (n <= MAX_CONV_BATCH), then torch
-def test_image_prior_same_values_channel_last_and_first_and_as_sb3_feeds_the_cnn(n):
+@pytest.mark.parametrize("layout", ["channel-last", "channel-first"])
+def test_image_prior_same_values_channel_last_and_first_and_as_sb3_feeds_the_cnn(layout):
     prior = RandomNetworkPotential(IMAGE, seed=0, n_actions=4)
     assert prior.transpose_images and prior.network_observation_space.shape == (3, 64, 64)
-    assert prior.numpy_fast_path and (n <= MAX_CONV_BATCH) == (n == 3)
-    obs = batch(IMAGE, n)
+    obs = batch(IMAGE, 3)
     channel_first = np.ascontiguousarray(obs.transpose(0, 3, 1, 2))
-    values = prior(obs)
-    np.testing.assert_array_equal(values, prior(channel_first))
-    np.testing.assert_array_equal(values, prior(obs.transpose(0, 3, 1, 2)))  # a non-contiguous view
+    values = prior(obs if layout == "channel-last" else channel_first)
+    np.testing.assert_allclose(values, prior(obs.transpose(0, 3, 1, 2)), **TOL)  # a non-contiguous view
     # SB3's pipeline with a CnnPolicy: VecTransposeImage, then the network (whose extract_features divides by 255)
     th.manual_seed(0)
     transposed = VecTransposeImage.transpose_space(IMAGE)
@@ -234,90 +173,27 @@ def test_image_prior_same_values_channel_last_and_first_and_as_sb3_feeds_the_cnn
     prior.check_observation_space(transposed)
 
 
-def maze_cnn_network(seed=0, space=spaces.Box(0, 255, (3, 8, 8), np.uint8)):
-    th.manual_seed(seed)
-    extractor = MazeCNN(space, features_dim=32, channels=(8, 16))  # 3x3 convolutions with padding 1
-    return MD3QNetwork(space, spaces.Discrete(4), extractor, extractor.features_dim, [16])
-
-
-@pytest.mark.parametrize("kind", ["nature", "maze"])
-def test_numpy_cnn_path_agrees_with_torch_and_does_not_depend_on_the_batch(kind):
-    if kind == "nature":
-        prior, space = RandomNetworkPotential(IMAGE, seed=1, n_actions=4), IMAGE
-    else:
-        space = spaces.Box(0, 255, (8, 8, 3), np.uint8)
-        prior = Prior(*maze_cnn_network().prior_modules(), space, 0.9)
-    assert prior.numpy_fast_path
-    obs = batch(space, 9, seed=2)
-    single = np.array([prior(obs[i:i + 1])[0] for i in range(9)])
-    expected = prior._torch_values(obs, channel_last=True)
-    np.testing.assert_allclose(single, expected, rtol=1e-5, atol=1e-6)
-    assert not np.array_equal(single, prior(np.zeros_like(obs[:9])))  # the values depend on the frames
-    for n in range(2, MAX_CONV_BATCH + 1):
-        np.testing.assert_array_equal(prior(obs[:n]), single[:n])
-        np.testing.assert_array_equal(prior(obs[9 - n:]), single[9 - n:])  # rows at another memory offset
-    np.testing.assert_allclose(prior(obs), single, rtol=1e-5, atol=1e-6)  # a larger batch: torch
-
-
-def test_numpy_cnn_path_sees_in_place_updates_of_every_kind():
-    space = spaces.Box(0, 255, (8, 8, 3), np.uint8)
-    prior = Prior(*maze_cnn_network().prior_modules(), space, 0.9)
-    obs = batch(space, 2)
-    conv, linear = prior.features_extractor.cnn[2], prior.features_extractor.linear[0]
-    target = copy.deepcopy(conv)
-    with th.no_grad():
-        target.weight.mul_(-1.0)
-    changes = (lambda: conv.weight.mul_(0.5),
-               lambda: conv.weight.data.mul_(2.0),
-               lambda: conv.weight.data.__setitem__(slice(None), 0.01),
-               lambda: conv.weight.detach().numpy().__imul__(3.0),  # through a numpy view
-               lambda: polyak_update([target.weight], [conv.weight], 0.5),  # SB3's target-network update
-               lambda: linear.weight.data.mul_(0.5))
-    before = prior(obs)
-    for change in changes:
-        with th.no_grad():
-            change()
-        values = prior(obs)
-        np.testing.assert_allclose(values, prior._torch_values(obs, channel_last=True), rtol=1e-5, atol=1e-6)
-        assert not np.array_equal(values, before)
-        before = values
-
-
-def test_convolutions_outside_the_numpy_subset_use_torch():
-    space = spaces.Box(0.0, 1.0, (2, 6, 6), np.float32)
-    for conv in (nn.Conv2d(2, 4, 3, dilation=2), nn.Conv2d(2, 4, 3, groups=2), nn.Conv2d(2, 4, 3, padding="same"),
-                 nn.Conv2d(2, 4, 3, padding=1, padding_mode="reflect")):
-        head = nn.Sequential(conv, nn.ReLU(), nn.Flatten(), nn.LazyLinear(1))
-        head(th.zeros(1, 2, 6, 6))  # materialise the lazy layer
-        prior = Prior(nn.Identity(), head, space, 0.9)
-        assert not prior.numpy_fast_path
-    plain = Prior(nn.Identity(), nn.Sequential(nn.Conv2d(2, 4, 3, stride=2, padding=1), nn.Tanh(), nn.Flatten(),
-                                               nn.Linear(36, 1)), space, 0.9)
-    assert plain.numpy_fast_path
-    obs = batch(space, 3)
-    np.testing.assert_allclose(plain(obs), plain._torch_values(obs, channel_last=False), rtol=1e-5, atol=1e-6)
-
-
 def test_image_mlp_prior_scales_and_transposes_like_sb3():
     small = spaces.Box(0, 255, (6, 6, 3), np.uint8)
     transposed = VecTransposeImage.transpose_space(small)
     network = mlp_network(space=transposed, net_arch=(16,))
     prior = Prior(*network.prior_modules(), small, 0.9)
-    assert prior.numpy_fast_path and prior.transpose_images
+    assert prior._mlp is not None and prior.transpose_images
     obs = batch(small, 5)
     channel_first = np.ascontiguousarray(obs.transpose(0, 3, 1, 2))
     with th.no_grad():
         expected = network.value(th.as_tensor(channel_first)).numpy()  # preprocess_obs: /255
     np.testing.assert_allclose(prior(obs), expected, rtol=1e-5, atol=1e-6)
-    np.testing.assert_array_equal(prior(obs), prior(channel_first))
+    np.testing.assert_allclose(prior(obs), prior(channel_first), **TOL)
     extractor, head = network.prior_modules()
     raw = Prior(extractor, head, small, 0.9, normalize_images=False, transpose_images=True)
     with th.no_grad():
         unscaled = head(extractor(th.as_tensor(channel_first).float())).numpy()
     np.testing.assert_allclose(raw(obs), unscaled, rtol=1e-5, atol=1e-5)
     assert not np.allclose(raw(obs), prior(obs))
-    for each in (prior, raw):  # one channel-last frame is flattened in the network's channel-first order too
-        assert [each.value(o) for o in obs] == list(each(obs))
+    for each, want in ((prior, expected), (raw, unscaled)):
+        # one channel-last frame is scaled, and flattened in the network's channel-first order
+        np.testing.assert_allclose([each.value(o) for o in obs], want, rtol=1e-5, atol=1e-5)
 
 
 def test_discrete_prior_one_hot_as_sb3():
@@ -341,8 +217,8 @@ def test_an_empty_batch_gives_no_values(kind):
     assert values.shape == (0,) and values.dtype == np.float64
 
 
-def test_networks_numpy_would_evaluate_differently_from_torch_are_rejected():
-    double = mlp_network().double()  # numpy leaves it to torch, which cannot take the float32 input
+def test_networks_with_other_parameter_dtypes_are_rejected():
+    double = mlp_network().double()  # torch cannot take the float32 input
     with pytest.raises(ValueError, match="cannot evaluate an observation.*dtype"):
         Prior(*double.prior_modules(), BOX, 0.9)
 
@@ -423,7 +299,7 @@ def test_save_load_round_trip(tmp_path):
     loaded = Prior.load(tmp_path / "sub" / "prior.pt")
     obs = batch(BOX, 50)
     np.testing.assert_array_equal(loaded(obs), prior(obs))
-    assert loaded.gamma == 0.95 and loaded.observation_space == BOX and loaded.numpy_fast_path
+    assert loaded.gamma == 0.95 and loaded.observation_space == BOX
     assert loaded.metadata == {"algorithm": "test", "package_version": __version__}
     assert (loaded.normalize_images, loaded.transpose_images) == (True, False)
     assert oct(os.stat(tmp_path / "sub" / "prior.pt").st_mode & 0o777) == oct(0o666 & ~_umask())
@@ -547,4 +423,6 @@ def test_body_that_cannot_be_unpickled(tmp_path):
 def test_repr_and_to():
     prior, _ = mlp_prior()
     assert "gamma=0.95" in repr(prior) and "trained_by=test" in repr(prior)
-    assert prior.to("cpu") is prior and prior.numpy_fast_path
+    obs = batch(BOX, 3)
+    assert prior.to("cpu") is prior
+    np.testing.assert_allclose([prior.value(o) for o in obs], prior(obs), **TOL)

@@ -1,5 +1,5 @@
-"""PotentialShapingWrapper / VecPotentialShaping: Definition 1 arithmetic, auto-reset, Monitor order, SB3 DQN, policy
-invariance (Ng et al. 1999) and Theorem 1 on tabular MDPs."""
+"""PotentialShapingWrapper / VecPotentialShaping: Definition 1 arithmetic, auto-reset, original rewards, wrapper order
+(Monitor, VecMonitor, VecNormalize) with SB3 DQN, policy invariance (Ng et al. 1999) and Theorem 1 on tabular MDPs."""
 
 from __future__ import annotations
 
@@ -17,9 +17,8 @@ from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, is_vecenv_wrapped
+from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize, is_vecenv_wrapped
 
-from sb3_metashape.shaping.numpy_network import MAX_CONV_BATCH
 from sb3_metashape.shaping.potentials import RandomNetworkPotential
 from sb3_metashape.shaping.prior import PriorFileError
 from sb3_metashape.shaping.wrappers import (
@@ -163,7 +162,9 @@ def _rollout(venv, actions):
 
 
 @pytest.mark.parametrize("case", ["chain-numpy", "chain-prior", "cartpole-prior"])
-def test_vec_equals_per_env_wrapper_bit_for_bit(case):
+def test_vec_equals_per_env_wrapper(case):
+    """Bit for bit with a numpy potential of each row; a Prior (batches by torch, one observation by numpy) agrees
+    to float32 rounding."""
     n_envs, n_steps = 4, 300
     if case.startswith("chain"):
         make, space = (lambda: chain(start=None, max_steps=6)), ChainEnv.observation_space
@@ -181,7 +182,10 @@ def test_vec_equals_per_env_wrapper_bit_for_bit(case):
     assert len(counting.calls) == 1 + n_steps  # one batched call per reset and per step
     n_done = 0
     for (ra, da, ta, oa), (rb, db, tb, ob) in zip(out_a, out_b):
-        np.testing.assert_array_equal(ra, rb)
+        if case == "chain-numpy":
+            np.testing.assert_array_equal(ra, rb)
+        else:
+            np.testing.assert_allclose(ra, rb, rtol=1e-5, atol=1e-5)  # float32 rewards of values ~1e-7 apart
         np.testing.assert_array_equal(da, db)
         assert oa == ob
         for x, y in zip(ta, tb):
@@ -192,11 +196,8 @@ def test_vec_equals_per_env_wrapper_bit_for_bit(case):
     assert n_done > 20  # many auto-resets were exercised
 
 
-@pytest.mark.parametrize("n_envs", [2, 6])
-def test_vec_with_cnn_prior_agrees_with_per_env(n_envs):
-    """CNN priors take batches of up to MAX_CONV_BATCH observations by numpy, one observation at a time (bit for bit
-    the per-env values), larger ones batched by torch (equal to float32 rounding; docs/prior.md). The vec wrapper's
-    batch holds up to 2 * n_envs observations (the first observations of auto-reset envs too)."""
+def test_vec_with_cnn_prior_agrees_with_per_env():
+    """The vec wrapper's batch holds up to 2 * n_envs frames (the first observations of auto-reset envs too)."""
 
     class Frames(gym.Env):
         observation_space = spaces.Box(0, 255, (64, 64, 3), np.uint8)
@@ -214,6 +215,7 @@ def test_vec_with_cnn_prior_agrees_with_per_env(n_envs):
         def _frame(self):
             return self.np_random.integers(0, 256, (64, 64, 3), dtype=np.uint8)
 
+    n_envs = 3
     prior = RandomNetworkPotential(Frames.observation_space, seed=0)
     per_env = DummyVecEnv([lambda: PotentialShapingWrapper(Frames(), prior) for _ in range(n_envs)])
     vec = VecPotentialShaping(DummyVecEnv([Frames for _ in range(n_envs)]), prior)
@@ -222,13 +224,54 @@ def test_vec_with_cnn_prior_agrees_with_per_env(n_envs):
     actions = np.random.default_rng(1).integers(0, 2, size=(12, n_envs))
     _, out_a = _rollout(per_env, actions)
     _, out_b = _rollout(vec, actions)
-    exact = 2 * n_envs <= MAX_CONV_BATCH
     for (ra, da, _, _), (rb, db, _, _) in zip(out_a, out_b):
-        if exact:
-            np.testing.assert_array_equal(ra, rb)
-        else:
-            np.testing.assert_allclose(ra, rb, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(ra, rb, rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(da, db)
+    assert sum(int(da.sum()) for _, da, _, _ in out_a) >= n_envs * 2  # auto-resets
+
+
+# --- original rewards ------------------------------------------------------------------------------------------
+def test_get_original_reward_of_the_wrapper():
+    env = PotentialShapingWrapper(chain(start=2, max_steps=5), linear_phi, gamma=0.5)
+    assert env.get_original_reward() == 0.0  # before the first step
+    env.reset()
+    seen = []
+    for action in (0, 1, 1, 1):  # 2 -> 1 -> 2 -> 3 -> 4: the goal
+        _, shaped, *_, info = env.step(action)
+        seen.append((env.get_original_reward(), shaped, info["original_reward"]))
+    assert seen == [(-0.25, -0.25 + 0.5 * 1.5 - 2.0, -0.25), (-0.25, -0.25 + 0.5 * 2.0 - 1.5, -0.25),
+                    (-0.25, -0.25 + 0.5 * 2.5 - 2.0, -0.25), (1.0, 1.0 - 2.5, 1.0)]
+    assert type(env.get_original_reward()) is float
+    env.reset()
+    assert env.get_original_reward() == 1.0  # the last step's, as VecNormalize's
+
+
+def test_get_original_reward_of_the_vec_wrapper():
+    venv = VecPotentialShaping(DummyVecEnv([lambda: chain(start=1), lambda: chain(start=3)]), linear_phi, gamma=0.5)
+    np.testing.assert_array_equal(venv.get_original_reward(), [0.0, 0.0])
+    venv.reset()
+    _, shaped, _, _ = venv.step(np.array([1, 1]))  # env 1 reaches the goal
+    original = venv.get_original_reward()
+    assert original.shape == (2,) and original.dtype == np.float32
+    np.testing.assert_array_equal(original, [-0.25, 1.0])
+    np.testing.assert_array_equal(shaped, [-0.75, 1.0 - 2.5])
+    original[:] = 7.0  # a copy, as VecNormalize's
+    np.testing.assert_array_equal(venv.get_original_reward(), [-0.25, 1.0])
+    venv.step(np.array([0, 0]))
+    np.testing.assert_array_equal(venv.get_original_reward(), [-0.25, -0.25])
+
+
+def test_vec_normalize_outside_the_shaping():
+    """VecNormalize outside: the agent learns from normalized shaped rewards; VecNormalize's own
+    get_original_reward gives the shaped rewards, the shaping wrapper's the env's."""
+    shaping = VecPotentialShaping(DummyVecEnv([lambda: chain(start=1), lambda: chain(start=3)]), linear_phi, 0.5)
+    venv = VecNormalize(shaping, norm_obs=False, gamma=0.5)
+    venv.reset()
+    _, normalized, dones, infos = venv.step(np.array([1, 1]))
+    np.testing.assert_array_equal(venv.get_original_reward(), [-0.75, 1.0 - 2.5])
+    np.testing.assert_array_equal(shaping.get_original_reward(), [-0.25, 1.0])
+    assert not np.allclose(normalized, venv.get_original_reward())
+    assert dones[1] and infos[1]["episode"]["r"] == 1.0  # the VecMonitor added inside: the original return
 
 
 # --- potentials, gamma, spaces -------------------------------------------------------------------------------
@@ -243,7 +286,7 @@ def test_prior_gamma_default_override_and_path(tmp_path):
         env.reset()
         _, reward, *_ = env.step(1)
         p1, p2 = prior(np.array([[1.0], [2.0]], dtype=np.float32))
-        assert reward == -0.25 + 0.8 * p2 - p1
+        assert reward == pytest.approx(-0.25 + 0.8 * p2 - p1, rel=1e-6, abs=1e-6)
     with pytest.raises(FileNotFoundError, match="no prior file"):
         PotentialShapingWrapper(chain(), tmp_path / "missing.pt")
     (tmp_path / "junk.pt").write_text("hello")
@@ -348,40 +391,49 @@ def test_dqn_logs_original_returns_with_the_monitor_added_inside():
     assert returns == lengths  # evaluate_policy reads the inner Monitor too
 
 
-def test_dqn_and_monitor_file_report_original_returns_with_monitor_inside(tmp_path):
+def test_dqn_and_monitor_file_report_original_returns_with_monitor_inside(tmp_path, recwarn):
     env = PotentialShapingWrapper(Monitor(gym.make("CartPole-v1"), str(tmp_path / "inside")), cartpole_phi, 0.99)
     model = _dqn(env)
     model.learn(600)
+    assert not [w for w in recwarn if issubclass(w.category, OuterEpisodeStatisticsWarning)]
     rows = _monitor_rows(tmp_path / "inside.monitor.csv")
     assert len(rows) >= 10 and all(r == length for r, length in rows)
     assert [(ep["r"], ep["l"]) for ep in model.ep_info_buffer] == rows[-len(model.ep_info_buffer):]
 
 
 @pytest.mark.parametrize("between", [False, True])
-def test_dqn_and_monitor_file_report_original_returns_with_monitor_outside(tmp_path, between, recwarn):
+def test_monitor_outside_records_shaped_returns_and_warns(tmp_path, between):
     env = PotentialShapingWrapper(gym.make("CartPole-v1"), cartpole_phi, 0.99)
     if between:  # another wrapper between the Monitor and the shaping
         env = gym.wrappers.TimeLimit(env, 300)
     env = Monitor(env, str(tmp_path / "outside"))
     model = _dqn(env)
-    model.learn(600)
+    with pytest.warns(OuterEpisodeStatisticsWarning, match="SHAPED returns") as caught:
+        model.learn(600)
+    assert len([w for w in caught if issubclass(w.category, OuterEpisodeStatisticsWarning)]) == 1
     rows = _monitor_rows(tmp_path / "outside.monitor.csv")
-    assert len(rows) >= 10 and all(r == length for r, length in rows)
+    assert len(rows) >= 10 and all(r != length for r, length in rows)  # shaped returns, not episode lengths
     assert [(ep["r"], ep["l"]) for ep in model.ep_info_buffer] == rows[-len(model.ep_info_buffer):]
-    assert env.get_episode_rewards() == [float(length) for _, length in rows]
-    assert not np.all(model.replay_buffer.rewards[:600, 0] == 1.0)  # the agent still learned from shaped rewards
-    assert not [w for w in recwarn if issubclass(w.category, OuterEpisodeStatisticsWarning)]
 
 
-def test_vec_monitor_outside_reports_original_returns(tmp_path):
-    venv = VecMonitor(VecPotentialShaping(DummyVecEnv([lambda: gym.make("CartPole-v1")] * 2), cartpole_phi, 0.99),
-                      str(tmp_path / "vec"))
-    model = _dqn(venv)
-    model.learn(600)
-    rows = _monitor_rows(tmp_path / "vec.monitor.csv")
-    assert len(rows) >= 10 and all(r == length for r, length in rows)
-    assert all(ep["r"] == ep["l"] for ep in model.ep_info_buffer)
-    assert not np.all(model.replay_buffer.rewards[:300] == 1.0)
+def test_vec_monitor_outside_records_shaped_returns(tmp_path):
+    shaping = VecPotentialShaping(DummyVecEnv([lambda: gym.make("CartPole-v1")] * 2), cartpole_phi, 0.99)
+    venv = VecMonitor(shaping, str(tmp_path / "vec"))
+    venv.seed(0)
+    venv.reset()
+    rng = np.random.default_rng(0)
+    shaped_sums, original_sums, ends = np.zeros(2), np.zeros(2), []
+    for _ in range(300):
+        _, rewards, dones, infos = venv.step(rng.integers(0, 2, 2))
+        shaped_sums += rewards
+        original_sums += shaping.get_original_reward()
+        for i in np.flatnonzero(dones):
+            ends.append((infos[i]["episode"]["r"], shaped_sums[i], original_sums[i], infos[i]["episode"]["l"]))
+            shaped_sums[i] = original_sums[i] = 0.0
+    assert len(ends) >= 10
+    for recorded, shaped, original, length in ends:
+        assert recorded == pytest.approx(shaped, rel=1e-5, abs=1e-4) and original == length
+    assert any(abs(recorded - length) > 1.0 for recorded, _, _, length in ends)
 
 
 class EpisodeSums(gym.Wrapper):

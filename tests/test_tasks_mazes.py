@@ -1,5 +1,6 @@
 """GridMazes: maps, rules, observations, V*, the array VecEnv, potentials and MazeCNN with stock DQN."""
 
+import time
 import warnings
 
 import gymnasium as gym
@@ -203,6 +204,33 @@ def test_splits_disjoint_and_param_key():
     assert len({tiny._param_key(t.params) for t in list(train) + list(test)}) == 40
     with pytest.raises(ValueError, match="distinct tasks"):
         tiny.split(40, 10, seed=0)
+
+
+@pytest.mark.parametrize("size, bound", [(2, 48), (3, 9216)])
+def test_impossible_split_is_refused_at_once(size, bound):
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match=f"at most {bound} distinct tasks, cannot draw 10010"):
+        GridMazes(size=size).split(10_000, 10, seed=0)
+    assert time.perf_counter() - start < 1.0
+
+
+def test_distinct_map_bound_holds():
+    from itertools import product
+
+    from sb3_metashape.tasks.mazes import goal_distances
+
+    tiny = GridMazes(size=2)
+    solvable = 0
+    for pattern in product([False, True], repeat=4):
+        walls = np.array(pattern).reshape(2, 2)
+        for start, goal in product(np.argwhere(~walls), repeat=2):
+            solvable += tuple(start) != tuple(goal) and goal_distances(walls, tuple(goal))[tuple(start)] > 0
+    assert solvable == 44 <= tiny._max_distinct_tasks() == 48
+    assert GridMazes(size=3, wall_prob=0.0)._max_distinct_tasks() == 72  # no walls: only start and goal vary
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match="found only 44 distinct tasks"):  # below the bound, above the maps
+        tiny.split(40, 5, seed=0)
+    assert time.perf_counter() - start < 5.0
 
 
 def test_check_env():

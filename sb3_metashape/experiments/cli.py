@@ -8,11 +8,9 @@ import time
 import traceback
 
 from sb3_metashape.experiments.config import SCALES
+from sb3_metashape.experiments.domains import CASES, DOMAIN_NAMES
 
 __all__ = ["build_parser", "main", "parse_seeds"]
-
-DOMAINS = ("cartpoles", "cartpoles-continuous", "mazes", "coinrun")
-CASES = ("shaping", "adaptation")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -46,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Meta-train every method on each seed, meta-test it on the seed's test tasks, check that all "
         "methods used the same env interactions and updates, and write summary.json, REPORT.md and figures/. "
         "Finished jobs in --out are not run again.")
-    run.add_argument("--domain", required=True, choices=DOMAINS)
+    run.add_argument("--domain", required=True, choices=DOMAIN_NAMES)
     run.add_argument("--case", default="shaping", choices=CASES, help="meta-test case (default: shaping)")
     run.add_argument("--scale", default="smoke", choices=SCALES, help="a block of the domain's config file")
     run.add_argument("--seeds", type=parse_seeds, default=list(range(5)), help="e.g. 0-4 (default) or 0,2")

@@ -1,17 +1,27 @@
-"""The paper's domains as the experiments see them: which tasks, which network, which stock agent."""
+"""The paper's domains as the experiments see them: which tasks, which network, which stock agent.
+
+:data:`DOMAIN_NAMES` is the one list of domains: the command line's choices, the packaged config files
+(``configs/<name>.yaml``) and :func:`get_domain` read it. A domain's task sampler and agent are imported when the
+domain is built, so that only CoinRun needs procgen.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from functools import cache
+from typing import TYPE_CHECKING, Any
 
-import gymnasium as gym
-from stable_baselines3 import DDPG, DQN
-from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+if TYPE_CHECKING:
+    import gymnasium as gym
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from sb3_metashape.tasks import CartPoles, ContinuousCartPoles, GridMazes, TaskSampler
+    from sb3_metashape.tasks import TaskSampler
 
-__all__ = ["Domain", "DOMAINS", "get_domain"]
+__all__ = ["CASES", "Context", "Domain", "DOMAIN_NAMES", "get_domain"]
+
+#: the meta-testing cases: shaping only (a potential for a stock agent) or adaptation (an agent that starts from theta)
+CASES = ("shaping", "adaptation")
 
 
 @dataclass(frozen=True)
@@ -37,7 +47,7 @@ class Domain:
     agent_uses_md3qn_network: bool = True
     test_distribution: type[TaskSampler] | None = None
     has_optimal_values: bool = False
-    cases: tuple[str, ...] = ("shaping", "adaptation")
+    cases: tuple[str, ...] = CASES
 
     def make_distribution(self, kwargs: dict[str, Any] | None = None) -> TaskSampler:
         """The meta-training distribution."""
@@ -48,26 +58,74 @@ class Domain:
         distribution = (self.test_distribution or self.distribution)(**(kwargs or {}))
         return distribution.task(task_index).make_env()
 
+    def context(self, config: dict[str, Any], seed: int) -> Context:
+        """What a method runs with on this domain: ``config``, ``seed`` and the distribution of ``config``."""
+        return Context(self, config, seed, self.make_distribution(config.get("distribution")))
 
-DOMAINS: dict[str, Domain] = {
-    "cartpoles": Domain("cartpoles", CartPoles, "MlpPolicy", DQN),
-    "cartpoles-continuous": Domain("cartpoles-continuous", CartPoles, "MlpPolicy", DDPG,
-                                   agent_uses_md3qn_network=False, test_distribution=ContinuousCartPoles,
-                                   cases=("shaping",)),
-    "mazes": Domain("mazes", GridMazes, "CnnPolicy", DQN, has_optimal_values=True),
-}
+
+@dataclass(frozen=True)
+class Context:
+    """What a method needs to know about the job: the domain, its config, the seed, the distribution.
+
+    Built by :meth:`Domain.context`.
+    """
+
+    domain: Domain
+    config: dict[str, Any]
+    seed: int
+    distribution: TaskSampler
+
+
+def _cartpoles() -> Domain:
+    from stable_baselines3 import DQN
+
+    from sb3_metashape.tasks import CartPoles
+
+    return Domain("cartpoles", CartPoles, "MlpPolicy", DQN)
+
+
+def _cartpoles_continuous() -> Domain:
+    from stable_baselines3 import DDPG
+
+    from sb3_metashape.tasks import CartPoles, ContinuousCartPoles
+
+    return Domain("cartpoles-continuous", CartPoles, "MlpPolicy", DDPG, agent_uses_md3qn_network=False,
+                  test_distribution=ContinuousCartPoles, cases=("shaping",))
+
+
+def _mazes() -> Domain:
+    from stable_baselines3 import DQN
+
+    from sb3_metashape.tasks import GridMazes
+
+    return Domain("mazes", GridMazes, "CnnPolicy", DQN, has_optimal_values=True)
 
 
 def _coinrun() -> Domain:
+    from stable_baselines3 import DQN
+
     from sb3_metashape.tasks.coinrun import CoinRunLevels
 
     return Domain("coinrun", CoinRunLevels, "CnnPolicy", DQN)
 
 
+_BUILDERS: dict[str, Callable[[], Domain]] = {
+    "cartpoles": _cartpoles,
+    "cartpoles-continuous": _cartpoles_continuous,
+    "mazes": _mazes,
+    "coinrun": _coinrun,
+}
+
+#: every domain, in the paper's order
+DOMAIN_NAMES: tuple[str, ...] = tuple(_BUILDERS)
+
+
+@cache
 def get_domain(name: str) -> Domain:
-    """The domain called ``name`` (``cartpoles``, ``cartpoles-continuous``, ``mazes``, ``coinrun``)."""
-    if name == "coinrun":
-        return _coinrun()
-    if name not in DOMAINS:
-        raise ValueError(f"unknown domain {name!r}; choose from {sorted([*DOMAINS, 'coinrun'])}")
-    return DOMAINS[name]
+    """The domain called ``name`` (one of :data:`DOMAIN_NAMES`).
+
+    :raises ValueError: an unknown name
+    """
+    if name not in _BUILDERS:
+        raise ValueError(f"unknown domain {name!r}; choose from {list(DOMAIN_NAMES)}")
+    return _BUILDERS[name]()

@@ -12,7 +12,8 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from sb3_metashape.experiments.methods import Context, Method, policy_kwargs
+from sb3_metashape.experiments.domains import Context
+from sb3_metashape.experiments.methods import Method, policy_kwargs
 from sb3_metashape.shaping.wrappers import PotentialShapingWrapper
 
 __all__ = ["GradientStepEvaluation", "make_agent", "meta_test"]

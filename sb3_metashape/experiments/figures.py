@@ -25,8 +25,10 @@ import numpy as np  # noqa: E402
 from sb3_metashape.experiments.report import method_label  # noqa: E402
 from sb3_metashape.tasks import GridMazes, Task  # noqa: E402
 
-__all__ = ["FIGURE4A_METHODS", "learning_curves", "value_map", "domain_figures"]
+__all__ = ["FIGURE2_FILE", "FIGURE4A_METHODS", "learning_curves", "value_map", "domain_figures"]
 
+#: Figure 2's file under a sweep's ``figures/``
+FIGURE2_FILE = "figure2_mazes_value_map.png"
 FIGURE4A_METHODS = ("ours", "manhattan", "euclidean", "no_shaping", "oracle")
 _COLORS = {"ours": "tab:red", "no_shaping": "tab:gray", "naive_averaging": "tab:blue",
            "rainbow_naive_averaging": "tab:cyan", "mddqn": "tab:green", "vanilla_maml": "tab:purple",
@@ -78,7 +80,8 @@ def value_map(prior: Any, task: Task, correlation: dict[str, Any], path: Path) -
 
     :param prior: the meta-learned potential (``prior(observations) -> values``)
     :param task: the maze (a GridMazes task not seen in meta-training)
-    :param correlation: Spearman statistics over all test mazes (``median``, ``mean``, ``n_maps``)
+    :param correlation: Spearman statistics over all test mazes (``median``, ``mean``, ``n_maps``:
+        :func:`~sb3_metashape.experiments.stats.value_map_statistics`)
     :param path: the PNG to write
     """
     cells, observations = GridMazes.free_cell_observations(task)

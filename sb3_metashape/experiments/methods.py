@@ -17,7 +17,7 @@ import numpy as np
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_metashape.meta_test import AdaptiveShapingDQN, VanillaMAMLDQN
-from sb3_metashape.experiments.domains import Domain
+from sb3_metashape.experiments.domains import CASES, Context
 from sb3_metashape.meta_dqn.meta_dqn import MetaDQN
 from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
 from sb3_metashape.meta_dqn.naive_averaging import NaiveAveragingDQN
@@ -30,7 +30,7 @@ from sb3_metashape.shaping.potentials import (
 from sb3_metashape.shaping.prior import Prior
 from sb3_metashape.rainbow import Rainbow
 from sb3_metashape.shaping.wrappers import Potential
-from sb3_metashape.tasks import GridMazes, Task, TaskSampler, TaskSet
+from sb3_metashape.tasks import GridMazes, Task, TaskSet
 from sb3_metashape.tasks.meta_batch import MetaBatchVecEnv
 
 __all__ = ["Method", "MetaTrained", "METHODS", "get_method", "OraclePotential"]
@@ -46,16 +46,6 @@ class MetaTrained:
     folder: Path
     env_steps: int
     updates: int
-
-
-@dataclass(frozen=True)
-class Context:
-    """What a method needs to know about the job: the domain, its config, the seed, the distribution."""
-
-    domain: Domain
-    config: dict[str, Any]
-    seed: int
-    distribution: TaskSampler
 
 
 MetaTrainFn = Callable[[Context, TaskSet, Path], MetaTrained]
@@ -217,18 +207,17 @@ def _rainbow_adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicy
 
 
 # --- the registry -------------------------------------------------------------------------------------------------
-BOTH = ("shaping", "adaptation")
 MAZES = frozenset({"mazes"})
 
 METHODS: dict[str, Method] = {m.name: m for m in [
-    Method("ours", _multitask(MetaDQN), _prior_potential, _from_theta(AdaptiveShapingDQN), BOTH,
+    Method("ours", _multitask(MetaDQN), _prior_potential, _from_theta(AdaptiveShapingDQN), CASES,
            description="MetaDQN (Alg. 1); shaping by V_theta or adaptation by Alg. 2"),
     Method("no_shaping", None, None, None, ("shaping",), description="the stock agent on the raw task"),
-    Method("naive_averaging", _multitask(NaiveAveragingDQN), _prior_potential, _from_theta(AdaptiveShapingDQN), BOTH,
+    Method("naive_averaging", _multitask(NaiveAveragingDQN), _prior_potential, _from_theta(AdaptiveShapingDQN), CASES,
            description="one replay buffer for all tasks, plain Q-learning (Konidaris & Barto; Snel & Whiteson)"),
-    Method("rainbow_naive_averaging", _rainbow_meta_train, _rainbow_potential, _rainbow_adapt, BOTH,
+    Method("rainbow_naive_averaging", _rainbow_meta_train, _rainbow_potential, _rainbow_adapt, CASES,
            description="naive averaging with a Rainbow agent"),
-    Method("mddqn", _multitask(MetaDQN, dueling=False), _prior_potential, _from_theta(AdaptiveShapingDQN), BOTH,
+    Method("mddqn", _multitask(MetaDQN, dueling=False), _prior_potential, _from_theta(AdaptiveShapingDQN), CASES,
            description="MetaDQN without the dueling head: V = max_a Q, A = Q - V"),
     Method("vanilla_maml", None, None, _from_theta(VanillaMAMLDQN), ("adaptation",), meta_train_as="ours",
            description="Q-learning from OURS' theta without shaping"),
@@ -236,9 +225,9 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            description="negative Manhattan distance to the goal"),
     Method("euclidean", None, _fixed(euclidean_potential), None, ("shaping",), MAZES,
            description="negative Euclidean distance to the goal"),
-    Method("random_noise", None, _random_noise, _from_random_init(potential_noise=1.0), BOTH, MAZES,
+    Method("random_noise", None, _random_noise, _from_random_init(potential_noise=1.0), CASES, MAZES,
            description="Gaussian noise wherever a potential is needed"),
-    Method("random_network", None, _random_network, _from_random_init(), BOTH, MAZES,
+    Method("random_network", None, _random_network, _from_random_init(), CASES, MAZES,
            description="V head of a randomly initialised MD3QN"),
     Method("oracle", None, lambda ctx, folder, task: (OraclePotential(task), ctx.distribution.gamma), None,
            ("shaping",), MAZES, description="Phi = V* (the limit; not in the paper)"),

@@ -29,9 +29,9 @@ from stable_baselines3.common.utils import set_random_seed
 from tqdm import tqdm
 
 from sb3_metashape.experiments.config import merge
-from sb3_metashape.experiments.domains import get_domain
+from sb3_metashape.experiments.domains import Context, get_domain
 from sb3_metashape.experiments.evaluation import checkpoints, meta_test
-from sb3_metashape.experiments.methods import Context, get_method
+from sb3_metashape.experiments.methods import get_method
 from sb3_metashape.experiments.results import RESULT_FORMAT, file_digest, read_result, write_result
 from sb3_metashape.tasks import TaskSet
 from sb3_metashape.common.threads import set_torch_threads
@@ -118,13 +118,12 @@ class Job:
         return read_result(self.result_path(out), self.id, self.key, n)
 
     def context(self, verbose: int = 0) -> Context:
-        """The :class:`~sb3_metashape.experiments.methods.Context` the method runs with (SB3's logs at verbose 2)."""
-        domain = get_domain(self.domain)
+        """The :class:`~sb3_metashape.experiments.domains.Context` the method runs with (SB3's logs at verbose 2)."""
         config = self.config
         if verbose >= 2:
             loud = {"verbose": 1}
             config = merge(config, {"meta": loud, "test": {"agent": loud}})
-        return Context(domain, config, self.seed, domain.make_distribution(config.get("distribution")))
+        return get_domain(self.domain).context(config, self.seed)
 
 
 def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int],

@@ -25,7 +25,7 @@ from scipy.stats import spearmanr
 from sb3_metashape.tasks import GridMazes, Task
 
 __all__ = ["Curves", "collect_curves", "auc", "summarize", "describe_interval", "ours_beats", "value_correlations",
-           "REFERENCE"]
+           "value_map_statistics", "REFERENCE"]
 
 #: the method whose improvement over the others is measured
 REFERENCE = "ours"
@@ -201,3 +201,19 @@ def value_correlations(prior: Any, tasks: list[Task]) -> list[float]:
             continue
         correlations.append(float(spearmanr(predicted, true[keep]).statistic))
     return correlations
+
+
+def value_map_statistics(priors: dict[int, Any], test_tasks: dict[int, list[Task]]) -> dict[str, Any] | None:
+    """Figure 2's numbers: the Spearman correlation of ``V_theta`` with ``V*`` over the test mazes of every seed, each
+    with its own seed's prior (:func:`value_correlations`), pooled over seeds.
+
+    :param priors: each seed's meta-learned prior
+    :param test_tasks: each seed's meta-test mazes (GridMazes tasks), in the seeds' order
+    :return: ``median``, ``mean``, ``n_maps`` and ``prior_seed`` (the first seed: the figure draws its prior on its
+        first test maze); ``None`` where no maze gives a correlation
+    """
+    correlations = [c for seed, tasks in test_tasks.items() for c in value_correlations(priors[seed], tasks)]
+    if not correlations:
+        return None
+    return {"median": round(float(np.median(correlations)), 6), "mean": round(float(np.mean(correlations)), 6),
+            "n_maps": len(correlations), "prior_seed": next(iter(test_tasks))}

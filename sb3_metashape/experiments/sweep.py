@@ -12,8 +12,6 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from sb3_metashape.experiments import figures, stats
 from sb3_metashape.experiments.config import load_config
 from sb3_metashape.experiments.domains import get_domain
@@ -96,26 +94,10 @@ def _by_method(results: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]
     return grouped
 
 
-def _figure2(out: Path, jobs: list[Job], config: dict[str, Any],
-             splits: list[Split]) -> tuple[dict[str, Any], Path] | None:
-    """Figure 2 from OURS' priors: V_theta beside V* on the first test maze of the first seed, and the Spearman
-    correlation over the test mazes of every seed (each with its own seed's prior); ``None`` without OURS' priors."""
-    priors = {job.seed: job.folder(out) / PRIOR_FILE for job in jobs
-              if job.kind == META_TRAIN and job.method == stats.REFERENCE}
-    if not priors:
-        return None
-    distribution = get_domain(jobs[0].domain).make_distribution(config.get("distribution"))
-    correlations = []
-    loaded = {split.seed: Prior.load(priors[split.seed]) for split in splits}
-    for split in splits:
-        correlations += stats.value_correlations(loaded[split.seed], [distribution.task(k) for k in split.test])
-    if not correlations:
-        return None
-    record = {"median": round(float(np.median(correlations)), 6), "mean": round(float(np.mean(correlations)), 6),
-              "n_maps": len(correlations), "prior_seed": splits[0].seed}
-    path = figures.value_map(loaded[splits[0].seed], distribution.task(splits[0].test[0]), record,
-                             out / "figures" / "figure2_mazes_value_map.png")
-    return record, path
+def _reference_priors(out: Path, jobs: list[Job]) -> dict[int, Prior]:
+    """OURS' meta-learned prior of each seed (none where OURS did not meta-train)."""
+    return {job.seed: Prior.load(job.folder(out) / PRIOR_FILE) for job in jobs
+            if job.kind == META_TRAIN and job.method == stats.REFERENCE}
 
 
 def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: list[int] | None = None,
@@ -124,7 +106,7 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
               progress: bool = True, config_file: str | Path | None = None) -> dict[str, Any]:
     """Run (or resume) a sweep and write its summary, report and figures.
 
-    :param domain: ``cartpoles``, ``cartpoles-continuous``, ``mazes`` or ``coinrun``
+    :param domain: one of :data:`~sb3_metashape.experiments.domains.DOMAIN_NAMES`
     :param case: ``shaping`` or ``adaptation``
     :param scale: ``smoke``, ``small`` or ``paper`` (a block of the domain's config file)
     :param seeds: the runs (default 0-4, as the paper)
@@ -140,6 +122,7 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     :return: the summary (as written to ``summary.json``)
     """
     set_torch_threads(torch_threads)
+    spec = get_domain(domain)
     config = load_config(domain, scale, config_file)
     seeds = list(range(5)) if seeds is None else list(seeds)
     methods = default_methods(domain, case) if methods is None else list(methods)
@@ -155,11 +138,16 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     summary = summarize_sweep(jobs, results, splits, config)
     summary["run"] = run
     paths = figures.domain_figures(summary, domain, case, out / "figures")
-    if get_domain(domain).has_optimal_values:
-        figure2 = _figure2(out, jobs, config, splits)
-        if figure2 is not None:
-            summary["figure2"], path = figure2
-            paths.append(path)
+    priors = _reference_priors(out, jobs) if spec.has_optimal_values else {}
+    if priors:  # Figure 2: V_theta beside V* on the test mazes
+        distribution = spec.make_distribution(config.get("distribution"))
+        test_tasks = {split.seed: [distribution.task(k) for k in split.test] for split in splits}
+        record = stats.value_map_statistics(priors, test_tasks)
+        if record is not None:
+            summary["figure2"] = record
+            seed = record["prior_seed"]
+            paths.append(figures.value_map(priors[seed], test_tasks[seed][0], record,
+                                           out / "figures" / figures.FIGURE2_FILE))
     summary["figures"] = [str(path.relative_to(out)) for path in paths]
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     atomic_write_text(out / "REPORT.md", render_report(summary))

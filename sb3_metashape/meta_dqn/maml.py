@@ -1,8 +1,8 @@
 """MAML over TD losses (the paper's eq. 8 and eq. 9) as pure functions of a parameter dict.
 
-Two forms compute the same meta-gradient: :func:`meta_loss_vmap` (``torch.func.vmap`` over tasks; fastest for small
-MLPs) and :func:`meta_loss_loop` (one task at a time; as fast or faster for CNNs on CPU, where oneDNN prefers many
-small convolutions). Both differentiate through the inner step unless ``first_order``.
+Two forms compute the same meta-gradient: :func:`meta_loss_loop`, one task at a time, the readable reference (and
+the tests' oracle), and :func:`meta_loss_vmap`, ``torch.func.vmap`` over tasks, the fast form for any network. Both
+differentiate through the inner step unless ``first_order``.
 """
 
 from __future__ import annotations
@@ -14,10 +14,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.func import functional_call, grad_and_value, vmap
 
-from sb3_metashape.meta_dqn.task_batched import task_batched_q
-
 __all__ = ["TDBatch", "double_dqn_targets", "td_loss", "inner_step", "meta_loss_loop", "meta_loss_vmap",
-           "meta_loss_batched", "task_td_losses", "stack_batches", "unstack_batches"]
+           "stack_batches", "unstack_batches"]
 
 Params = dict[str, th.Tensor]
 
@@ -45,15 +43,10 @@ def double_dqn_targets(
     return rewards + discounts * (1.0 - dones) * next_q_target.gather(-1, greedy).squeeze(-1)
 
 
-def _td_errors(q_values: th.Tensor, actions: th.Tensor, targets: th.Tensor, huber: bool) -> th.Tensor:
-    """Per-transition ``||y - Q(s, a)||^2`` (or Huber), of the shape of ``targets``."""
-    chosen = q_values.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
-    return F.smooth_l1_loss(chosen, targets, reduction="none") if huber else (chosen - targets).square()
-
-
 def td_loss(q_values: th.Tensor, actions: th.Tensor, targets: th.Tensor, huber: bool = False) -> th.Tensor:
     """The Q-learning loss ``L^Q = E ||y - Q(s, a)||^2`` (squared as in the paper, or Huber)."""
-    return _td_errors(q_values, actions, targets, huber).mean()
+    chosen = q_values.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+    return F.smooth_l1_loss(chosen, targets) if huber else (chosen - targets).square().mean()
 
 
 def _batch_loss(q_net: nn.Module, params: Params, batch: TDBatch, huber: bool) -> th.Tensor:
@@ -81,8 +74,8 @@ def meta_loss_loop(q_net: nn.Module, params: Params, inner: list[TDBatch], outer
     """
     outer_losses, inner_losses = [], []
     for inner_batch, outer_batch in zip(inner, outer):
-        phi, inner_loss = inner_step(q_net, params, inner_batch, alpha, first_order, huber)
-        outer_losses.append(_batch_loss(q_net, phi, outer_batch, huber))
+        phi, inner_loss = inner_step(q_net, params, inner_batch, alpha, first_order, huber)  # eq. 8
+        outer_losses.append(_batch_loss(q_net, phi, outer_batch, huber))  # eq. 9, task i's term
         inner_losses.append(inner_loss.detach())
     return th.stack(outer_losses).mean(), th.stack(inner_losses).mean()
 
@@ -100,39 +93,13 @@ def meta_loss_vmap(q_net: nn.Module, params: Params, inner: TDBatch, outer: TDBa
         return _batch_loss(q_net, p, TDBatch(obs, actions, targets), huber)
 
     def one_task(p: Params, inner_b: TDBatch, outer_b: TDBatch) -> tuple[th.Tensor, th.Tensor]:
-        grads, inner_loss = grad_and_value(loss)(p, *inner_b)  # eq. 8
+        grads, inner_loss = grad_and_value(loss)(p, *inner_b)
         if first_order:
             grads = {name: g.detach() for name, g in grads.items()}
-        phi = {name: p[name] - alpha * grads[name] for name in p}
-        return loss(phi, *outer_b), inner_loss
+        phi = {name: p[name] - alpha * grads[name] for name in p}  # eq. 8
+        return loss(phi, *outer_b), inner_loss  # eq. 9, task i's term
 
     outer_losses, inner_losses = vmap(one_task, in_dims=(None, 0, 0), randomness="same")(params, inner, outer)
-    return outer_losses.mean(), inner_losses.detach().mean()
-
-
-def task_td_losses(q_values: th.Tensor, actions: th.Tensor, targets: th.Tensor, huber: bool = False) -> th.Tensor:
-    """:func:`td_loss` of each task at once: ``(K, B, n_actions)`` Q-values, ``(K, B)`` actions and targets -> ``(K,)``."""
-    return _td_errors(q_values, actions, targets, huber).mean(dim=-1)
-
-
-def meta_loss_batched(q_net: nn.Module, params: Params, inner: TDBatch, outer: TDBatch, alpha: float,
-                      first_order: bool = False, huber: bool = False) -> tuple[th.Tensor, th.Tensor]:
-    """Eq. 9 batched over tasks by :func:`~sb3_metashape.meta_dqn.task_batched.task_batched_q` (batched matmuls and grouped
-    convolutions in one autograd graph); same value and gradient as :func:`meta_loss_loop`, and the fastest form on
-    CPU for the networks it covers.
-
-    :param inner: the inner batches stacked over tasks (leading dim K, see :func:`stack_batches`)
-    :param outer: the outer batches stacked the same way
-    :return: ``(outer loss, mean inner loss)``
-    """
-    n_tasks = inner.observations.shape[0]
-    theta = {name: p.expand(n_tasks, *p.shape) for name, p in params.items()}
-    inner_losses = task_td_losses(task_batched_q(q_net, theta, inner.observations), inner.actions, inner.targets,
-                                  huber)
-    # eq. 8 for every task at once: the tasks' losses depend on disjoint slices of theta's expansion
-    grads = th.autograd.grad(inner_losses.sum(), list(theta.values()), create_graph=not first_order)
-    phi = {name: p - alpha * g for (name, p), g in zip(theta.items(), grads)}
-    outer_losses = task_td_losses(task_batched_q(q_net, phi, outer.observations), outer.actions, outer.targets, huber)
     return outer_losses.mean(), inner_losses.detach().mean()
 
 

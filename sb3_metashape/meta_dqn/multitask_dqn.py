@@ -10,8 +10,10 @@ the update differs.
 from __future__ import annotations
 
 import io
+import json
 import pickle
 import random
+import zipfile
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -22,7 +24,6 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.dqn import DQN
 
-from sb3_metashape.meta_dqn.analytic_maml import supports_analytic_meta_gradient
 from sb3_metashape.common.files import atomic_write_bytes
 from sb3_metashape.meta_dqn.maml import TDBatch, double_dqn_targets
 from sb3_metashape.meta_dqn.policies import CnnPolicy, MD3QNPolicy, MlpPolicy
@@ -30,7 +31,7 @@ from sb3_metashape.shaping.prior import Prior
 from sb3_metashape.meta_dqn.buffers import TaskReplayBuffers
 from sb3_metashape.tasks.base import Task, TaskSampler, TaskSet
 
-__all__ = ["MultiTaskDQN", "CheckpointError"]
+__all__ = ["MultiTaskDQN", "CheckpointError", "saved_algorithm"]
 
 SelfMultiTaskDQN = TypeVar("SelfMultiTaskDQN", bound="MultiTaskDQN")
 _CHECKPOINT_FORMAT = "sb3_metashape.checkpoint/1"
@@ -118,6 +119,7 @@ class MultiTaskDQN(DQN):
         self.steps_per_task = steps_per_task
         self.huber = huber
         self.meta_iterations = 0
+        self.algorithm = type(self).__name__  # saved in the zip: what saved_algorithm() reads
         self._task_rng = np.random.default_rng(seed)
         self._meta_batch: list[Task] = []
         super().__init__(
@@ -250,23 +252,10 @@ class MultiTaskDQN(DQN):
         rows = (samples.observations, samples.actions.flatten().long(), targets)
         return TDBatch(*(x.view(n_batches, -1, *x.shape[1:]) for x in rows))
 
-    def _closed_form_gradient(self) -> bool:
-        """Whether updates take their gradient from the numpy closed form (:mod:`~sb3_metashape.meta_dqn.analytic_maml`):
-        for the networks it covers, on the CPU. MetaDQN's ``"auto"`` and naive averaging share this rule, so that
-        their updates differ only by what MAML adds."""
-        return self.device.type == "cpu" and supports_analytic_meta_gradient(self.q_net)
-
-    def _apply_gradient(self, loss: th.Tensor | None = None, *, grads: dict[str, th.Tensor] | None = None) -> None:
-        """One optimizer step of the online network, with gradient clipping, on the gradient of ``loss`` or on
-        ``grads`` (by parameter name of ``q_net``): exactly one of them."""
-        if (loss is None) == (grads is None):
-            raise ValueError("give either loss or grads")
+    def _apply_gradient(self, loss: th.Tensor) -> None:
+        """One optimizer step of the online network on the gradient of ``loss``, with gradient clipping."""
         self.policy.optimizer.zero_grad()
-        if grads is not None:
-            for name, parameter in self.q_net.named_parameters():
-                parameter.grad = grads[name]
-        else:
-            loss.backward()
+        loss.backward()
         th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
         self.policy.optimizer.step()
 
@@ -343,3 +332,29 @@ class MultiTaskDQN(DQN):
         th.set_rng_state(torch_state)
         random.setstate(py_state)
         return model
+
+
+def saved_algorithm(path: str | Path) -> type[MultiTaskDQN]:
+    """The :class:`MultiTaskDQN` subclass that saved the zip at ``path`` (its ``algorithm`` attribute).
+
+    :param path: a zip written by ``save`` (``.zip`` may be left out, as with SB3's ``load``)
+    :raises ValueError: not an SB3 zip, or the zip of an algorithm that is not a ``MultiTaskDQN``
+    """
+    path = Path(path)
+    if not path.exists() and path.with_suffix(".zip").exists():
+        path = path.with_suffix(".zip")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{path} is not a saved Stable-Baselines3 model: {exc}") from exc
+    name = data.get("algorithm") if isinstance(data, dict) else None
+    classes = {cls.__name__: cls for cls in _subclasses(MultiTaskDQN)}
+    if name not in classes:
+        raise ValueError(f"{path} is not a saved {' or '.join(sorted(classes))}: meta-testing starts from a "
+                         "meta-trained MultiTaskDQN")
+    return classes[name]
+
+
+def _subclasses(cls: type) -> list[type]:
+    return [sub for direct in cls.__subclasses__() for sub in (direct, *_subclasses(direct))]

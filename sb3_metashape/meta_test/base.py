@@ -14,7 +14,7 @@ from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecTransposeImage
 from stable_baselines3.dqn import DQN
 
-from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
+from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN, saved_algorithm
 from sb3_metashape.meta_dqn.policies import CnnPolicy, MD3QNPolicy, MlpPolicy
 from sb3_metashape.shaping.prior import describe_space_mismatch
 
@@ -43,16 +43,15 @@ class MetaTestDQN(DQN):
                   **kwargs: Any) -> SelfMetaTestDQN:
         """Start from the parameters theta of a meta-trained model (or the path of its saved zip).
 
-        :param meta: a :class:`~sb3_metashape.MetaDQN` (or another ``MultiTaskDQN``) or the path of its ``.zip``
+        :param meta: a :class:`~sb3_metashape.MetaDQN` (or another ``MultiTaskDQN``) or the path of its ``.zip``,
+            loaded as the class that saved it (a :class:`~sb3_metashape.NaiveAveragingDQN` zip as one)
         :param env: the new task's env; its spaces must be the meta-training ones (for another action space use
             shaping-only: ``PotentialShapingWrapper(env, meta.prior())``)
         :param kwargs: arguments of this class; ``gamma`` and ``n_steps`` default to the meta model's
-        :raises ValueError: the env's spaces differ from the meta model's
+        :raises ValueError: the env's spaces differ from the meta model's, or the zip is not a saved ``MultiTaskDQN``
         """
         if isinstance(meta, (str, Path)):
-            from sb3_metashape.meta_dqn.meta_dqn import MetaDQN
-
-            meta = MetaDQN.load(meta, device="cpu")
+            meta = saved_algorithm(meta).load(meta, device="cpu")
         if isinstance(env, str):
             env = gym.make(env)
         _check_spaces(meta, env.observation_space, env.action_space)

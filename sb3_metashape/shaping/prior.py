@@ -30,7 +30,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_metashape.common.files import atomic_write_bytes
-from sb3_metashape.shaping.numpy_network import NumpyNetwork, numpy_network
+from sb3_metashape.shaping._numpy_mlp import NumpyMLP, numpy_mlp
 from sb3_metashape.version import __version__
 
 __all__ = ["Prior", "PriorFileError", "check_gamma", "describe_space_mismatch"]
@@ -92,7 +92,7 @@ def _non_finite(modules: dict[str, nn.Module]) -> str | None:
 
 
 class Prior:
-    """A potential function learned by meta-training: ``prior(obs_batch) -> values``.
+    """A potential function learned by meta-training: ``prior(obs_batch) -> values``, ``prior.value(obs) -> float``.
 
     .. code-block:: python
 
@@ -100,14 +100,10 @@ class Prior:
         values = prior(np.zeros((5, 4), dtype=np.float32))   # shape (5,)
         env = PotentialShapingWrapper(gym.make("CartPole-v1"), prior)
 
-    Networks that are plain stacks of ``Conv2d``/``Flatten``/``Linear``/``ReLU``/``Tanh`` on a Box space (the MLP,
-    NatureCNN and MazeCNN MD3QN priors) are evaluated on the CPU by a numpy path (:attr:`numpy_fast_path`,
-    :mod:`sb3_metashape.shaping.numpy_network`), about 2x (CNN) to several times (MLP) faster than torch on one observation,
-    that multiplies each observation on its own: a value never depends on the batch it is evaluated in. It agrees with
-    the torch modules to float32 rounding. CNNs on batches of more than
-    :data:`~sb3_metashape.shaping.numpy_network.MAX_CONV_BATCH` observations, and other networks, are evaluated batched by
-    torch (channels_last memory for images), whose kernels depend on the batch size: there the value of one
-    observation may differ from its value alone in the last float32 bits (about 1e-7 relative).
+    Batches are evaluated by torch under ``inference_mode``. :meth:`value`, the shaping wrapper's call for one
+    observation, evaluates MLP priors on the CPU by numpy matrix-vector products
+    (:mod:`sb3_metashape.shaping._numpy_mlp`), every other prior by torch. The value of an observation alone and in
+    a batch agree to float32 rounding (about 1e-7 relative), not bit for bit: the kernels depend on the batch size.
 
     :param features_extractor: module mapping preprocessed observations to features
     :param value_head: module mapping features to one value per observation (shape ``(n,)`` or ``(n, 1)``)
@@ -158,8 +154,7 @@ class Prior:
         self._scale_images = self.normalize_images and is_image_space(self.network_observation_space)
         self.metadata = dict(metadata or {})
         self.metadata.setdefault("package_version", __version__)
-        self._channels_last = len(self.network_observation_space.shape) == 3
-        self._numpy_network = self._compile_numpy()
+        self._mlp = self._compile_mlp()
         self._probe()
 
     # --- evaluation -----------------------------------------------------------------------------------
@@ -174,30 +169,31 @@ class Prior:
         channel_last = self._check_batch(obs)
         if len(obs) == 0:
             return np.zeros(0)
-        if self._numpy_network is not None and self._numpy_network.takes(len(obs)):
-            return self._numpy_values(np.transpose(obs, (0, 3, 1, 2)) if channel_last else obs)
-        return self._torch_values(obs, channel_last)
+        with th.inference_mode():
+            tensor = th.as_tensor(obs, device=self.device)
+            if channel_last:
+                tensor = tensor.permute(0, 3, 1, 2)
+            if isinstance(self.network_observation_space, spaces.Discrete):  # as SB3's preprocess_obs
+                tensor = F.one_hot(tensor.long(), num_classes=int(self.network_observation_space.n)).float()
+            else:
+                tensor = tensor.float() / 255.0 if self._scale_images else tensor.float()
+            values = self.value_head(self.features_extractor(tensor))
+        if values.numel() != len(obs):
+            raise ValueError(f"the value head must give one value per observation, got shape {tuple(values.shape)} "
+                             f"for {len(obs)} observations")
+        return values.reshape(len(obs)).cpu().numpy().astype(np.float64)
 
     def value(self, observation: np.ndarray) -> float:
-        """Potential of one observation: ``prior(observation[None])[0]``, bit for bit, without the batch path's checks
-        and copies on the numpy path (what :class:`~sb3_metashape.PotentialShapingWrapper` calls each step).
+        """Potential of one observation: ``prior(observation[None])[0]`` to float32 rounding (what
+        :class:`~sb3_metashape.PotentialShapingWrapper` calls each step).
 
         :param observation: one observation of :attr:`observation_space` (or its channel-first form)
         :return: the value, a float
         """
         obs = np.asarray(observation)
-        network = self._numpy_network
-        if network is None or obs.shape != self.observation_space.shape:
-            return float(self(obs[None])[0])  # the batch path, and its checks
-        # one output per observation: the construction's probe went through the batch path's check
-        return network.one(obs.transpose(2, 0, 1) if self.transpose_images else obs,
-                           255.0 if self._scale_images else None)[0]
-
-    @property
-    def numpy_fast_path(self) -> bool:
-        """Whether the prior is evaluated by the numpy path (networks of the numpy subset on a Box space, on the CPU;
-        CNNs only on batches of up to :data:`~sb3_metashape.shaping.numpy_network.MAX_CONV_BATCH` observations)."""
-        return self._numpy_network is not None
+        if self._mlp is None or obs.shape != self.observation_space.shape:
+            return float(self(obs[None])[0])  # torch, and the batch's checks
+        return self._mlp(obs.transpose(2, 0, 1) if self.transpose_images else obs, self._scale_images)
 
     def _check_batch(self, obs: np.ndarray) -> bool:
         """Check the batch's shape; return whether it is channel-last images the network takes channel-first."""
@@ -212,40 +208,11 @@ class Prior:
             f"expected a batch of shape (n, {', '.join(map(str, shape))})"
         )
 
-    def _torch_values(self, obs: np.ndarray, channel_last: bool) -> np.ndarray:
-        with th.inference_mode():
-            tensor = th.as_tensor(obs, device=self.device)
-            if channel_last:
-                tensor = tensor.permute(0, 3, 1, 2)
-            if self._channels_last:  # one memory layout whichever layout came in, so both give the same values
-                tensor = tensor.contiguous(memory_format=th.channels_last)
-            if isinstance(self.network_observation_space, spaces.Discrete):  # as SB3's preprocess_obs
-                tensor = F.one_hot(tensor.long(), num_classes=int(self.network_observation_space.n)).float()
-            else:
-                tensor = tensor.float() / 255.0 if self._scale_images else tensor.float()
-            values = self.value_head(self.features_extractor(tensor))
-        if values.numel() != len(obs):
-            raise ValueError(f"the value head must give one value per observation, got shape {tuple(values.shape)} "
-                             f"for {len(obs)} observations")
-        return values.reshape(len(obs)).cpu().numpy().astype(np.float64)
-
-    def _numpy_values(self, obs: np.ndarray) -> np.ndarray:
-        values = self._numpy_network(obs, 255.0 if self._scale_images else None)  # type: ignore[misc]
-        if values.shape[1] != 1:
-            raise ValueError(f"the value head must give one value per observation, got {values.shape[1]} values "
-                             "per observation")
-        return values.reshape(len(obs)).astype(np.float64)
-
-    def _compile_numpy(self) -> NumpyNetwork | None:
-        """The networks as numpy layers if they are in the numpy subset on a Box space on the CPU, else ``None``."""
-        if self._channels_last:
-            # Image networks on channels_last memory: torch's convolutions are faster on it, a channel-last batch is
-            # a view, and numpy's convolution matrices are views of the weights.
-            for module in (self.features_extractor, self.value_head):
-                module.to(memory_format=th.channels_last)
+    def _compile_mlp(self) -> NumpyMLP | None:
+        """The numpy evaluation of one observation, for MLP networks on a Box space on the CPU, else ``None``."""
         if not isinstance(self.observation_space, spaces.Box) or self.device.type != "cpu":
             return None
-        return numpy_network([self.features_extractor, self.value_head], 1 + len(self.network_observation_space.shape))
+        return numpy_mlp([self.features_extractor, self.value_head], len(self.network_observation_space.shape))
 
     def _probe(self) -> None:
         """Evaluate one observation of the space, so that a prior whose networks do not fit fails now, not later."""
@@ -255,15 +222,13 @@ class Prior:
         else:
             probe = np.asarray(space.start, dtype=space.dtype)
         try:
-            values = self(probe[None])
-            # the torch path too, which takes what numpy does not (large CNN batches, other devices after to())
-            reference = self._torch_values(probe[None], self._check_batch(probe[None]))
-        except (RuntimeError, ValueError) as exc:  # torch's and numpy's shape and dtype errors
+            value = self(probe[None])[0]
+        except (RuntimeError, ValueError) as exc:  # torch's shape and dtype errors
             raise ValueError(f"the networks cannot evaluate an observation of {space}: {exc}") from exc
-        if not np.isfinite(values).all():
-            raise ValueError(f"the networks give a non-finite value ({values[0]}) for an observation of {space}")
-        if not np.allclose(values, reference, rtol=1e-4, atol=1e-5):
-            raise ValueError(f"the numpy evaluation of the networks gives {values[0]} and torch gives {reference[0]} "
+        if not np.isfinite(value):
+            raise ValueError(f"the networks give a non-finite value ({value}) for an observation of {space}")
+        if self._mlp is not None and not np.isclose(self.value(probe), value, rtol=1e-4, atol=1e-5):
+            raise ValueError(f"the numpy evaluation of the networks gives {self.value(probe)} and torch gives {value} "
                              f"for an observation of {space}: a module numpy mistakes for another")
 
     def check_observation_space(self, observation_space: spaces.Space, what: str = "env") -> None:
@@ -292,18 +257,18 @@ class Prior:
         self.device = th.device(device)
         self.features_extractor.to(self.device)
         self.value_head.to(self.device)
-        self._numpy_network = self._compile_numpy()
+        self._mlp = self._compile_mlp()
         return self
 
     def __getstate__(self) -> dict[str, Any]:
         # The numpy layers are views of the parameters: rebuild them from the copied modules, never copy them.
         state = dict(self.__dict__)
-        del state["_numpy_network"]
+        del state["_mlp"]
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
-        self._numpy_network = self._compile_numpy()
+        self._mlp = self._compile_mlp()
 
     # --- files ----------------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:

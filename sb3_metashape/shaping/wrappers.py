@@ -3,17 +3,18 @@
 ``r' = r + gamma * Phi(s') - Phi(s)``, with ``Phi(s') = 0`` when the episode *terminates* and ``Phi(s')`` kept when it
 is only *truncated* by a time limit (so time limits do not bias the shaping).
 
-Episode statistics (``Monitor``, ``VecMonitor``, SB3's ``rollout/ep_rew_mean``) report the *original* returns
-whichever side of the shaping the Monitor is on: the wrappers add a Monitor inside when there is none, and make a
-Monitor (VecMonitor) found outside them sum the original rewards (see :class:`OriginalRewards`). Any other wrapper
-outside that overwrites ``info["episode"]`` is warned about (see docs/shaping.md).
+This module holds :func:`shaped_reward` (the arithmetic), :func:`resolve_potential` (a prior, a prior's path or a
+callable, checked), :class:`PotentialShapingWrapper` (a gymnasium env), :class:`VecPotentialShaping` (an SB3 VecEnv)
+and :class:`OuterEpisodeStatisticsWarning`. Both wrappers add a Monitor (VecMonitor) *inside* when the env has none,
+so that SB3's episode statistics report the original returns; ``info["original_reward"]`` and
+``get_original_reward()`` (as on SB3's ``VecNormalize``) give the original rewards. A Monitor put *outside* sums the
+shaped rewards: docs/shaping.md tells which order reports what.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import sys
 import warnings
 from collections.abc import Callable
 from typing import Any, SupportsFloat, Union
@@ -27,8 +28,8 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from sb3_metashape.shaping.prior import Prior, check_gamma
 
-__all__ = ["PotentialShapingWrapper", "VecPotentialShaping", "OuterEpisodeStatisticsWarning", "OriginalRewards",
-           "OriginalReturns", "Potential", "shaped_reward", "resolve_potential"]
+__all__ = ["PotentialShapingWrapper", "VecPotentialShaping", "OuterEpisodeStatisticsWarning", "Potential",
+           "shaped_reward", "resolve_potential"]
 
 #: A potential: a :class:`Prior`, the path of a saved prior, or a callable mapping a batch of observations
 #: (array of shape ``(n, *obs_shape)``) to ``n`` floats.
@@ -105,77 +106,15 @@ class OuterEpisodeStatisticsWarning(UserWarning):
     """A wrapper outside :class:`PotentialShapingWrapper` recorded episode statistics from the *shaped* rewards."""
 
 
-#: how many wrapper frames above a shaping wrapper's ``reset`` / ``step_wait`` are searched for a Monitor
-_MAX_WRAPPER_DEPTH = 16
-
-
-def _outer_monitor(wrapper: Any, monitor_class: type, child: str, frame: Any) -> Any:
-    """The ``monitor_class`` instance (``Monitor`` or ``VecMonitor``) outside ``wrapper`` that is calling it now.
-
-    Wrappers call their inner env from their own methods, so the calling Monitor is the ``self`` of a frame up the
-    stack, with only wrappers in between; ``child`` (``"env"`` or ``"venv"``) is the attribute linking a wrapper to
-    the env it wraps. ``None`` if there is none.
-
-    :param frame: the frame that called the shaping wrapper's ``reset`` / ``step_wait``
-    """
-    for _ in range(_MAX_WRAPPER_DEPTH):
-        caller = frame.f_locals.get("self") if frame is not None else None
-        if caller is None or not hasattr(caller, child):
-            return None
-        if isinstance(caller, monitor_class):
-            inner = getattr(caller, child)
-            for _ in range(_MAX_WRAPPER_DEPTH):
-                if inner is wrapper:
-                    return caller
-                inner = getattr(inner, child, None)
-            return None
-        frame = frame.f_back
-    return None
-
-
-class OriginalRewards(list):
-    """The reward list of a ``Monitor`` outside a :class:`PotentialShapingWrapper`: it stores the env's original
-    reward of each step in place of the shaped one the Monitor is handed, so the Monitor's episode return (its file,
-    ``info["episode"]``, SB3's ``rollout/ep_rew_mean``) is the original return.
-
-    The wrapper installs it at each reset the Monitor passes on (``Monitor.reset`` starts a fresh list first).
-
-    :param wrapper: the shaping wrapper; its ``original_reward`` is the reward of the step the Monitor records
-    """
-
-    def __init__(self, wrapper: PotentialShapingWrapper) -> None:
-        super().__init__()
-        self.wrapper = wrapper
-
-    def append(self, shaped_reward: float) -> None:  # noqa: ARG002 - the shaped value is replaced
-        super().append(float(self.wrapper.original_reward))
-
-
-class OriginalReturns(np.ndarray):
-    """The running returns of a ``VecMonitor`` outside a :class:`VecPotentialShaping`: ``returns += shaped`` adds the
-    original rewards of the step instead, so the VecMonitor's episode returns are the original ones.
-
-    Made from the VecMonitor's array (a view, keeping what it holds) at the first step after each of its resets.
-    """
-
-    wrapper: VecPotentialShaping
-
-    def __iadd__(self, shaped_rewards: np.ndarray) -> OriginalReturns:  # noqa: ARG002 - replaced, as above
-        np.add(self, self.wrapper.original_rewards, out=self, casting="unsafe")
-        return self
-
-
 class PotentialShapingWrapper(gym.Wrapper):
     """Shape an env's reward with a potential: ``r' = r + gamma * Phi(s') - Phi(s)`` (Definition 1).
 
-    ``Phi(s') = 0`` when ``terminated``; kept when only ``truncated``. ``info["original_reward"]`` holds the unshaped
-    reward. If the env has no :class:`~stable_baselines3.common.monitor.Monitor`, one is added *inside* the wrapper,
-    so SB3 adds none outside and ``rollout/ep_rew_mean`` reports the original return. A Monitor put outside,
-    ``Monitor(PotentialShapingWrapper(env, potential), filename)``, records the original rewards too: at each reset it
-    passes on, the wrapper gives it an :class:`OriginalRewards` list. Another wrapper outside that writes
-    ``info["episode"]`` (gymnasium's ``RecordEpisodeStatistics``) sees shaped rewards: the wrapper detects that it
-    replaced the inner Monitor's ``info["episode"]`` at the next reset and warns (:class:`OuterEpisodeStatisticsWarning`),
-    once.
+    ``Phi(s') = 0`` when ``terminated``; kept when only ``truncated``. ``info["original_reward"]`` and
+    :meth:`get_original_reward` hold the unshaped reward. If the env has no
+    :class:`~stable_baselines3.common.monitor.Monitor`, one is added *inside* the wrapper, so SB3 adds none outside
+    and ``rollout/ep_rew_mean`` reports the original return. A wrapper put outside that writes ``info["episode"]``
+    (a ``Monitor``) sums the shaped rewards: the wrapper notices at the next reset that the inner Monitor's
+    ``info["episode"]`` was replaced by another return and warns, once (:class:`OuterEpisodeStatisticsWarning`).
 
     .. code-block:: python
 
@@ -184,7 +123,8 @@ class PotentialShapingWrapper(gym.Wrapper):
         from sb3_metashape import PotentialShapingWrapper
 
         env = PotentialShapingWrapper(gym.make("CartPole-v1"), "cartpoles_prior.pt")
-        DQN("MlpPolicy", env).learn(10_000)
+        DQN("MlpPolicy", env).learn(10_000)   # ep_rew_mean: original returns
+        env.get_original_reward()             # the env's reward of the last step
 
     :param env: the env to shape
     :param potential: a :class:`Prior`, the path of a saved prior, or a callable ``obs_batch -> values``
@@ -198,9 +138,14 @@ class PotentialShapingWrapper(gym.Wrapper):
         self.potential, self.gamma = resolve_potential(potential, gamma, env.observation_space)
         self._value_of = self.potential.value if isinstance(self.potential, Prior) else self._batched_value
         self._phi = 0.0
-        self.original_reward: SupportsFloat = 0.0  #: the env's reward of the last step
+        self._original_reward = 0.0
         self._episode_end: tuple[dict[str, Any], Any] | None = None  # (info, info["episode"]) of the last episode end
         self._warned = False
+
+    def get_original_reward(self) -> float:
+        """The env's (unshaped) reward of the last step, as SB3's ``VecNormalize.get_original_reward``; 0.0 before
+        the first step."""
+        return self._original_reward
 
     def _batched_value(self, observation: Any) -> float:
         return self.potential(np.asarray(observation)[None]).item()
@@ -219,9 +164,6 @@ class PotentialShapingWrapper(gym.Wrapper):
         :return: the env's ``(observation, info)``
         """
         self._check_outer_episode_statistics()
-        monitor = _outer_monitor(self, Monitor, "env", sys._getframe(1))
-        if monitor is not None:
-            monitor.rewards = OriginalRewards(self)
         observation, info = self.env.reset(seed=seed, options=options)
         self._phi = self._phi_of(observation)
         return observation, info
@@ -237,7 +179,8 @@ class PotentialShapingWrapper(gym.Wrapper):
         next_phi = 0.0 if terminated else self._phi_of(observation)
         shaped = shaped_reward(reward, self._phi, next_phi, bool(terminated), self.gamma)
         self._phi = next_phi
-        self.original_reward = info["original_reward"] = reward
+        self._original_reward = float(reward)
+        info["original_reward"] = reward
         if terminated or truncated:
             self._episode_end = (info, info.get("episode"))
         return observation, shaped, terminated, truncated, info
@@ -265,19 +208,21 @@ class VecPotentialShaping(VecEnvWrapper):
     """:class:`PotentialShapingWrapper` for an SB3 VecEnv: the same arithmetic with one batched potential call per step.
 
     At an auto-reset ``Phi(s')`` is taken from ``infos[i]["terminal_observation"]``; termination versus truncation from
-    ``infos[i]["TimeLimit.truncated"]`` (as SB3 VecEnvs report it). If the sub-envs have no Monitor and the VecEnv no
-    VecMonitor, a VecMonitor is added *inside*, so logged returns are the original ones; a VecMonitor put outside,
-    ``VecMonitor(VecPotentialShaping(venv, potential))``, sums the original rewards too (:class:`OriginalReturns`).
+    ``infos[i]["TimeLimit.truncated"]`` (as SB3 VecEnvs report it). ``infos[i]["original_reward"]`` and
+    :meth:`get_original_reward` hold the unshaped rewards. If the sub-envs have no Monitor and the VecEnv no
+    VecMonitor, a VecMonitor is added *inside*, so logged returns are the original ones; a VecMonitor put outside sums
+    the shaped rewards (docs/shaping.md).
 
-    With a potential whose values do not depend on the batch (a numpy function of each observation, an MLP
-    :class:`Prior`), the results equal those of :class:`PotentialShapingWrapper` on each sub-env bit for bit, as
-    long as the original rewards are float32 numbers (DummyVecEnv stores rewards as float32 before any VecEnv wrapper
-    sees them).
+    With a potential whose values do not depend on the batch (a numpy function of each observation), the results
+    equal those of :class:`PotentialShapingWrapper` on each sub-env bit for bit, as long as the original rewards are
+    float32 numbers (DummyVecEnv stores rewards as float32 before any VecEnv wrapper sees them). A :class:`Prior`
+    agrees to float32 rounding.
 
     .. code-block:: python
 
         from stable_baselines3.common.env_util import make_vec_env
         venv = VecPotentialShaping(make_vec_env("CartPole-v1", n_envs=8), prior)
+        venv.get_original_reward()   # shape (8,): the envs' rewards of the last step
 
     :param venv: the VecEnv to shape
     :param potential: a :class:`Prior`, the path of a saved prior, or a callable ``obs_batch -> values``
@@ -290,9 +235,12 @@ class VecPotentialShaping(VecEnvWrapper):
         super().__init__(venv)
         self.potential, self.gamma = resolve_potential(potential, gamma, venv.observation_space)
         self._phi = np.zeros(self.num_envs)
-        self.original_rewards = np.zeros(self.num_envs, dtype=np.float32)  #: the envs' rewards of the last step
-        self._outer_monitor: VecMonitor | None = None
-        self._find_outer_monitor = True  # on the first step after a reset, when an outer VecMonitor calls
+        self._original_rewards = np.zeros(self.num_envs, dtype=np.float32)
+
+    def get_original_reward(self) -> np.ndarray:
+        """The envs' (unshaped) rewards of the last step, shape ``(n_envs,)``, as SB3's
+        ``VecNormalize.get_original_reward`` (a copy); zeros before the first step."""
+        return self._original_rewards.copy()
 
     def reset(self) -> np.ndarray:
         """Reset all envs and evaluate ``Phi`` of their first observations (one potential call).
@@ -301,7 +249,6 @@ class VecPotentialShaping(VecEnvWrapper):
         """
         observations = self.venv.reset()
         self._phi = self._potential_of(observations)
-        self._find_outer_monitor = True
         return observations
 
     def step_wait(self) -> VecEnvStepReturn:
@@ -330,23 +277,8 @@ class VecPotentialShaping(VecEnvWrapper):
         self._phi[done_idx] = values[self.num_envs:]
         for i in range(self.num_envs):
             infos[i]["original_reward"] = float(rewards[i])
-        self.original_rewards = rewards
-        self._redirect_outer_monitor(sys._getframe(1))
+        self._original_rewards = rewards
         return observations, shaped.astype(rewards.dtype), dones, infos
-
-    def _redirect_outer_monitor(self, caller: Any) -> None:
-        """Make a VecMonitor outside sum the original rewards (it resets its running returns after each reset).
-
-        :param caller: the frame that called :meth:`step_wait`
-        """
-        if self._find_outer_monitor:
-            self._outer_monitor = _outer_monitor(self, VecMonitor, "venv", caller)
-            self._find_outer_monitor = False
-        monitor = self._outer_monitor
-        if monitor is not None and not isinstance(monitor.episode_returns, OriginalReturns):
-            returns = monitor.episode_returns.view(OriginalReturns)
-            returns.wrapper = self
-            monitor.episode_returns = returns
 
     def _potential_of(self, observations: np.ndarray) -> np.ndarray:
         values = self.potential(observations)

@@ -22,6 +22,12 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 __all__ = ["Task", "TaskSampler", "TaskSet", "as_rng"]
 
+#: :meth:`TaskSampler.split` and :meth:`TaskSampler.sample` give up after this many consecutive draws that find no
+#: new task (where the distribution's size is neither known nor bounded). After that many misses in a row, a new
+#: task turns up in fewer than 3 draws in 1000 (95% confidence): a request that is still possible would take
+#: thousands of draws per task, and an impossible one is refused within a second.
+EXHAUSTED_AFTER = 1000
+
 
 def as_rng(seed: int | np.random.Generator | None) -> np.random.Generator:
     """Return ``seed`` if it is already a generator, else a new generator seeded with it."""
@@ -63,7 +69,8 @@ class TaskSampler(abc.ABC):
     """A seeded distribution over tasks.
 
     Subclasses implement :meth:`_params` (the parameters of task ``k``) and :meth:`make_env`; they may override
-    :meth:`make_vec_env` with a faster vectorised form and :meth:`_num_tasks` where the distribution is finite.
+    :meth:`make_vec_env` with a faster vectorised form, :meth:`_num_tasks` where the distribution is finite and
+    :meth:`_max_distinct_tasks` where different indices can give the same task but their number can be bounded.
 
     :param name: short name used in task ids
     :param gamma: discount factor of the domain
@@ -90,6 +97,14 @@ class TaskSampler(abc.ABC):
     def _num_tasks(self) -> int | None:
         """How many distinct task indices exist (``None``: effectively unbounded)."""
         return None
+
+    def _max_distinct_tasks(self) -> int | None:
+        """At most how many distinct tasks (distinct :meth:`_param_key`) the distribution holds (``None``: unknown).
+
+        :meth:`split` and :meth:`sample` refuse a request for more at once. The default is :meth:`_num_tasks`; a
+        sampler whose indices can repeat a task overrides it with a bound where one is known (GridMazes).
+        """
+        return self._num_tasks()
 
     def _index_space(self) -> int:
         """Task indices are drawn from ``range(_index_space())``."""
@@ -127,18 +142,24 @@ class TaskSampler(abc.ABC):
 
     def _draw_indices(self, n: int, rng: np.random.Generator) -> list[int]:
         space = self._index_space()
-        if n > space:
-            raise ValueError(f"{self.name} has only {space} tasks, cannot draw {n}")
+        bound = self._max_distinct_tasks()
+        limit = space if bound is None else min(space, bound)
+        if n > limit:
+            raise ValueError(f"{self.name} holds at most {limit} distinct tasks, cannot draw {n}")
         if space <= 10 * n:
             return [int(k) for k in rng.choice(space, size=n, replace=False)]
         chosen: list[int] = []
         seen_idx: set[int] = set()
         seen_key: set[Any] = set()
-        max_draws = 1000 + 100 * n  # far above what collecting n distinct tasks needs unless fewer than n exist
-        for _ in range(max_draws):
-            if len(chosen) == n:
-                break
+        misses = 0  # consecutive draws that found no new task
+        while len(chosen) < n:
+            if misses == EXHAUSTED_AFTER:
+                raise ValueError(
+                    f"{self.name}: found only {len(chosen)} distinct tasks, cannot draw {n} (the last "
+                    f"{EXHAUSTED_AFTER} draws found no new one: the distribution seems to hold fewer distinct tasks)"
+                )
             k = int(rng.integers(space))
+            misses += 1
             if k in seen_idx:
                 continue
             seen_idx.add(k)
@@ -148,11 +169,7 @@ class TaskSampler(abc.ABC):
                     continue
                 seen_key.add(key)
             chosen.append(k)
-        if len(chosen) < n:
-            raise ValueError(
-                f"{self.name}: found only {len(chosen)} distinct tasks in {max_draws} draws, cannot draw {n} "
-                "(the distribution seems to hold fewer distinct tasks)"
-            )
+            misses = 0
         return chosen
 
     def split(self, n_train: int, n_test: int, seed: int) -> tuple[TaskSet, TaskSet]:

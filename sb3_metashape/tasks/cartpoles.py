@@ -199,6 +199,10 @@ class CartPoles(TaskSampler):
     def _param_key(self, params: dict[str, Any]) -> Any:
         return params["pole_length"]
 
+    def _max_distinct_tasks(self) -> int | None:
+        low, high = self.pole_length_range
+        return 1 if low == high else None
+
     def make_env(self, task: Task) -> gym.Env:
         """CartPole-v1 with the task's pole length, inside a ``TimeLimit`` of ``max_episode_steps``."""
         env_class = ContinuousCartPoleEnv if self.continuous else PoleLengthCartPoleEnv

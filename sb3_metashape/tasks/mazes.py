@@ -269,7 +269,8 @@ class GridMazes(TaskSampler):
 
     Task ``k`` draws its map from ``default_rng(k)``, drawing again from the same generator until the goal can be
     reached from the start (so task ``k`` is always the same map). Different indices can give the same map (likely
-    only for small sizes): :meth:`split` and :meth:`sample` count them as one task.
+    only for small sizes): :meth:`split` and :meth:`sample` count them as one task, and refuse at once a request for
+    more maps than :meth:`_max_distinct_tasks` allows.
 
     :param size: side of the square map (>= 2; the paper uses 8)
     :param wall_prob: probability that a cell other than start and goal is a wall, in ``[0, 1]``
@@ -319,6 +320,13 @@ class GridMazes(TaskSampler):
 
     def _param_key(self, params: dict[str, Any]) -> Any:
         return params["walls"].tobytes(), params["start"], params["goal"]
+
+    def _max_distinct_tasks(self) -> int:
+        """A bound on the distinct maps: ordered (start, goal) pairs times the wall patterns of the other cells (one
+        pattern when ``wall_prob`` is 0 or 1); e.g. 48 for ``size=2`` (44 of them solvable), 9216 for ``size=3``."""
+        cells = self.size * self.size
+        patterns = 2 ** (cells - 2) if 0.0 < self.wall_prob < 1.0 else 1
+        return cells * (cells - 1) * patterns
 
     def make_env(self, task: Task) -> GridMazeEnv:
         """A :class:`GridMazeEnv` of the task's map."""

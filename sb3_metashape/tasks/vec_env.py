@@ -1,5 +1,4 @@
-"""``ArrayVecEnv``: a VecEnv whose envs are stepped together as numpy arrays, the fast path of the domains'
-``make_vec_env``."""
+"""``ArrayVecEnv``: the VecEnv base of the domains' fast ``make_vec_env``, all envs stepped as numpy arrays."""
 
 from __future__ import annotations
 
