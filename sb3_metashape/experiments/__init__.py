@@ -10,7 +10,7 @@ from importlib.util import find_spec
 __all__ = ["MissingExtraError", "REQUIRED_PACKAGES"]
 
 #: the modules of the ``experiments`` extra, with the name pip installs each by
-REQUIRED_PACKAGES = {"yaml": "pyyaml", "tqdm": "tqdm", "scipy": "scipy", "matplotlib": "matplotlib",
+REQUIRED_PACKAGES = {"yaml": "pyyaml", "scipy": "scipy", "matplotlib": "matplotlib",
                      "rliable": "rliable"}
 
 
