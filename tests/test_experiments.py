@@ -407,3 +407,11 @@ def test_ray_backend_gives_the_local_results(cartpoles, tmp_path):
         ray.shutdown()
     for name in ("ours", "no_shaping"):
         assert summary["methods"][name]["curve"] == cartpoles[1]["methods"][name]["curve"]
+
+
+def test_a_config_that_repeats_a_key_is_refused(tmp_path):
+    """YAML keeps the last of two equal keys; the loader refuses the file instead (a second `gates:` would win)."""
+    path = tmp_path / "cartpoles.yaml"
+    path.write_text(config_path("cartpoles").read_text() + "  stats: {bootstrap_reps: 10}\n")
+    with pytest.raises(ConfigError, match=r"repeated keys \['stats'\]"):
+        load_config("cartpoles", "paper", path)

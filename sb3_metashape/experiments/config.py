@@ -11,7 +11,10 @@ resolved config are:
 - ``test``: meta-testing: ``agent`` (keyword arguments of every meta-test agent: the domain's stock SB3 agent,
   DQN or DDPG, and the adaptation agents), ``total_gradient_steps``, ``eval_interval``, ``n_eval_episodes``;
 - ``random_noise_scale``: standard deviation of RANDOM NOISE SHAPING;
-- ``stats``: ``bootstrap_reps`` and, for CoinRun, ``solved_return`` (a level counts as solved at this return).
+- ``stats``: ``bootstrap_reps`` and, for CoinRun, ``solved_return`` (a level counts as solved at this return);
+- ``tune``: the grid search that chooses ``test.agent`` (:mod:`~sb3_metashape.experiments.tuning`);
+- ``gates``: the reference comparisons a sweep must pass before it ranks methods, per case
+  (:func:`~sb3_metashape.experiments.stats.evaluate_gates`).
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ import yaml
 __all__ = ["ConfigError", "SCALES", "config_path", "load_config", "merge"]
 
 SCALES = ("smoke", "small", "paper")
-SECTIONS = frozenset({"distribution", "split", "meta", "rainbow", "test", "random_noise_scale", "stats"})
+SECTIONS = frozenset({"distribution", "split", "meta", "rainbow", "test", "random_noise_scale", "stats", "tune",
+                      "gates"})
 REQUIRED = {
     "split": ("n_train", "n_test"),
     "meta": ("total_timesteps", "meta_batch_size", "steps_per_task", "gradient_steps", "batch_size", "buffer_size"),
@@ -37,6 +41,17 @@ REQUIRED = {
 
 class ConfigError(ValueError):
     """A config file that is missing, unreadable or incomplete."""
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a mapping that repeats a key (plain YAML keeps the last one silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        keys = [self.construct_object(key, deep=deep) for key, _ in node.value]
+        repeated = sorted({str(key) for key in keys if keys.count(key) > 1})
+        if repeated:
+            raise yaml.constructor.ConstructorError(None, None, f"repeated keys {repeated}", node.start_mark)
+        return super().construct_mapping(node, deep=deep)
 
 
 def config_path(domain: str) -> Path:
@@ -71,7 +86,7 @@ def load_config(domain: str, scale: str, path: str | Path | None = None) -> dict
         raise ConfigError(f"unknown scale {scale!r}; choose from {list(SCALES)}")
     path = Path(path) if path is not None else config_path(domain)
     try:
-        document = yaml.safe_load(path.read_text())
+        document = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)  # noqa: S506 - a safe loader
     except (OSError, yaml.YAMLError) as exc:
         raise ConfigError(f"cannot read the config file {path}: {exc}") from exc
     if not isinstance(document, dict) or scale not in document:

@@ -1,4 +1,5 @@
-"""``REPORT.md``: the summary as a table, and a plain statement of where OURS does not beat a baseline."""
+"""``REPORT.md``: whether the scale can rank methods (its reference gates), the summary as a table, and a plain
+statement of where OURS does not beat a baseline."""
 
 from __future__ import annotations
 
@@ -57,8 +58,63 @@ def _counts_text(methods: dict[str, Any]) -> list[str]:
     return lines
 
 
+_METRIC_LABELS = {"auc": "AUC", "final_return": "final return"}
+
+
+def _gate_name(gate: dict[str, Any]) -> str:
+    return f"`{gate['name']}`"
+
+
+def _gate_compares(gate: dict[str, Any]) -> str:
+    metric = _METRIC_LABELS[gate["metric"]]
+    if gate["kind"] == "comparison":
+        better, than = method_label(gate["better"]), method_label(gate["than"])
+        return f"P({better} > {than}) on the {metric}; passes if its 95% CI lies above 0.5"
+    return (f"share of {method_label(gate['method'])}'s tasks with {metric} >= {gate['at_least']:g}; "
+            f"passes if >= {gate['share']:g}")
+
+
+def _gate_result(gate: dict[str, Any]) -> str:
+    if gate["passed"] is None:
+        return f"skipped: {gate['skipped']}"
+    return "pass" if gate["passed"] else "**fail**"
+
+
+def _verdict_line(summary: dict[str, Any]) -> str:
+    """The report's first line: whether this scale can rank methods, and if not which gates stop it."""
+    gates, run = summary.get("gates") or [], summary["run"]
+    where = f"{run['domain']}/{run['case']} at scale {run['scale']}"
+    if not gates:
+        return (f"**This scale cannot rank methods**: no reference gates are declared for {where} "
+                "(docs/experiments.md#gates).")
+    if summary.get("can_rank"):
+        return (f"The references separate: all {len(gates)} reference gates of {where} passed "
+                f"({', '.join(_gate_name(g) for g in gates)}), so its comparisons can rank methods.")
+    stopped = [f"{_gate_name(g)} ({'failed' if g['passed'] is False else 'skipped: ' + g['skipped']})"
+               for g in gates if g["passed"] is not True]
+    return (f"**This scale cannot rank methods**: the reference gate{'s' if len(stopped) > 1 else ''} "
+            f"{', '.join(stopped)} of {where} did not pass, so the comparisons below do not rank the methods.")
+
+
+def _gates_text(summary: dict[str, Any]) -> list[str]:
+    """The first line and the table of the reference gates."""
+    lines = [_verdict_line(summary), ""]
+    gates = summary.get("gates") or []
+    if not gates:
+        return lines
+    lines += ["## Reference gates", "",
+              "Sanity references, not claims of the paper: a scale ranks methods only when all of them pass. "
+              "Figures are rliable's, with 95% stratified-bootstrap CIs (seeds as strata).", "",
+              "| gate | what is compared | figure [95% CI] | result |", "|---|---|---|---|"]
+    for gate in gates:
+        figure = "-" if gate["ci"] is None else describe_interval(
+            {"point": gate["probability"], "ci_low": gate["ci"][0], "ci_high": gate["ci"][1]})
+        lines.append(f"| {_gate_name(gate)} | {_gate_compares(gate)} | {figure} | {_gate_result(gate)} |")
+    return lines + [""]
+
+
 def render_report(summary: dict[str, Any]) -> str:
-    """The Markdown report of a sweep.
+    """The Markdown report of a sweep: its first line says whether the scale can rank methods (the gates).
 
     :param summary: the sweep's summary (``summary.json``)
     """
@@ -68,6 +124,7 @@ def render_report(summary: dict[str, Any]) -> str:
     solve_header = " final solve ratio, mean ± std over runs (the paper's statistic) |" \
         if summary["aggregation"] == "solve_ratio" else ""
     lines = [
+        *_gates_text(summary),
         f"# sb3-metashape: {run['domain']}, {run['case']} (scale {run['scale']})",
         "",
         f"Seeds {run['seeds']}; {any_entry['n_tasks']} meta-test tasks in all "

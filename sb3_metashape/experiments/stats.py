@@ -7,6 +7,11 @@ curve is reduced to its area under the curve (AUC, normalised by the x-range: th
 and its final return, and ``rliable`` gives their interquartile mean (IQM) with 95% stratified-bootstrap confidence
 intervals and the probability of improvement of OURS over each baseline, P(OURS > baseline).
 
+A sweep ranks methods only once its config's reference gates hold (:func:`evaluate_gates`): sanity comparisons
+(e.g. ORACLE > NO SHAPING on mazes) and learning bars (e.g. NO SHAPING's final return reaches 80% of the maximum on
+the median CartPole), computed with the same seeded stratified bootstrap. A gate is a check that the scale is long
+enough to tell methods apart, not a claim of the paper.
+
 For rliable a method's scores are a matrix of shape ``(tasks per seed, seeds)``: the seeds are the strata (each
 seed has its own split, so the bootstrap resamples the tasks of a seed among themselves), and P(X > Y) is the
 Mann-Whitney probability over the tasks of a seed, averaged over seeds.
@@ -22,10 +27,13 @@ import numpy as np
 from scipy import integrate
 from scipy.stats import spearmanr
 
+from sb3_metashape.experiments.config import ConfigError
+from sb3_metashape.experiments.domains import CASES
 from sb3_metashape.tasks import GridMazes, Task
 
-__all__ = ["Curves", "collect_curves", "auc", "summarize", "describe_interval", "ours_beats", "value_correlations",
-           "value_map_statistics", "REFERENCE"]
+__all__ = ["Curves", "collect_curves", "auc", "final_return", "summarize", "describe_interval", "separates",
+           "ours_beats", "case_gates", "validate_gates", "evaluate_gates", "can_rank", "value_correlations",
+           "value_map_statistics", "REFERENCE", "GATE_METRICS"]
 
 #: the method whose improvement over the others is measured
 REFERENCE = "ours"
@@ -83,6 +91,15 @@ def auc(curves: Curves) -> np.ndarray:
     return integrate.trapezoid(curves.returns, x, axis=-1) / float(x[-1] - x[0])
 
 
+def final_return(curves: Curves) -> np.ndarray:
+    """The return at the last checkpoint of each learning curve: ``(seeds, tasks)``."""
+    return curves.returns[..., -1]
+
+
+#: the per-task scores a gate can compare: name -> ``curves -> (seeds, tasks)``
+GATE_METRICS = {"auc": auc, "final_return": final_return}
+
+
 def _quartiles(values: np.ndarray, axis: int | None = None) -> dict[str, Any]:
     q25, median, q75 = np.percentile(values, [25, 50, 75], axis=axis)
     return {"median": _list(median), "q25": _list(q25), "q75": _list(q75)}
@@ -123,6 +140,14 @@ def _bootstrap(estimates: dict[str, Any], func: Any, reps: int) -> dict[str, dic
     return intervals
 
 
+def _improvement(pairs: dict[str, tuple[np.ndarray, np.ndarray]], reps: int) -> dict[str, dict[str, float]]:
+    """P(X > Y) with its 95% CI for each ``(X, Y)`` pair of ``(seeds, tasks)`` scores (rliable, seeds as strata)."""
+    from rliable import metrics
+
+    rliable_pairs = {name: (_rliable_scores(x), _rliable_scores(y)) for name, (x, y) in pairs.items()}
+    return _bootstrap(rliable_pairs, lambda x, y: np.array([metrics.probability_of_improvement(x, y)]), reps)
+
+
 def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], config: dict[str, Any]) -> dict[str, Any]:
     """Per method: the paper's aggregate curves, AUC and final-return statistics, IQM with CIs, P(OURS > method).
 
@@ -136,14 +161,13 @@ def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], conf
     reps = int(config["stats"]["bootstrap_reps"])
     solved = config["stats"].get("solved_return")
     aucs = {name: auc(c) for name, c in curves.items()}
-    finals = {name: c.returns[..., -1] for name, c in curves.items()}
+    finals = {name: final_return(c) for name, c in curves.items()}
     iqm = lambda scores: np.array([metrics.aggregate_iqm(scores)])  # noqa: E731
     iqm_auc = _bootstrap({n: _rliable_scores(a) for n, a in aucs.items()}, iqm, reps)
     iqm_final = _bootstrap({n: _rliable_scores(f) for n, f in finals.items()}, iqm, reps)
     improvement: dict[str, dict[str, float]] = {}
     if REFERENCE in curves:
-        pairs = {n: (_rliable_scores(aucs[REFERENCE]), _rliable_scores(a)) for n, a in aucs.items() if n != REFERENCE}
-        improvement = _bootstrap(pairs, lambda x, y: np.array([metrics.probability_of_improvement(x, y)]), reps)
+        improvement = _improvement({n: (aucs[REFERENCE], a) for n, a in aucs.items() if n != REFERENCE}, reps)
     methods = {}
     for name, c in curves.items():
         entry: dict[str, Any] = {
@@ -167,9 +191,133 @@ def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], conf
             "aggregation": "solve_ratio" if solved is not None else "median_iqr", "methods": methods}
 
 
+def separates(improvement: dict[str, float]) -> bool:
+    """Whether X beats Y: the 95% CI of P(X > Y) lies above 0.5."""
+    return improvement["ci_low"] > 0.5
+
+
 def ours_beats(improvement: dict[str, float] | None) -> bool | None:
     """Whether OURS beats a method: the 95% CI of P(OURS > method) lies above 0.5 (``None``: not measured)."""
-    return None if improvement is None else improvement["ci_low"] > 0.5
+    return None if improvement is None else separates(improvement)
+
+
+# --- reference gates ---------------------------------------------------------------------------------------------
+_GATE_KEYS = {"comparison": ("name", "better", "than", "metric"),
+              "bar": ("name", "method", "metric", "at_least", "share")}
+
+
+def _gate_kind(spec: Any, where: str) -> str:
+    if not isinstance(spec, dict):
+        raise ConfigError(f"{where}: a gate is a mapping, got {spec!r}")
+    kinds = [kind for kind, key in (("comparison", "better"), ("bar", "method")) if key in spec]
+    if len(kinds) != 1 or spec.get("kind", kinds[0]) != kinds[0]:  # "kind" is optional: the keys tell it
+        raise ConfigError(f"{where}: unknown kind of gate {spec!r}: a comparison has the keys "
+                          f"{list(_GATE_KEYS['comparison'])}, a bar {list(_GATE_KEYS['bar'])}")
+    return kinds[0]
+
+
+def validate_gates(specs: Any, where: str = "gates") -> list[dict[str, Any]]:
+    """Check a case's gate specs (``[{name, better, than, metric}, {name, method, metric, at_least, share}, ...]``).
+
+    :param specs: the case's list of gates, as in the config
+    :param where: what the errors name (e.g. ``gates.shaping``)
+    :return: the specs, each with its ``kind`` added
+    :raises ConfigError: not a list, a gate of no or both kinds, unknown or missing keys, an unknown metric, a bad
+        bar or share, a comparison of a method with itself, or two gates of one name
+    """
+    if not isinstance(specs, list):
+        raise ConfigError(f"{where}: a list of gates, got {specs!r}")
+    checked, names = [], set()
+    for spec in specs:
+        kind = _gate_kind(spec, where)
+        keys = _GATE_KEYS[kind]
+        unknown, missing = sorted(set(spec) - {"kind", *keys}), [key for key in keys if key not in spec]
+        if unknown or missing:
+            raise ConfigError(f"{where}: the {kind} gate {spec.get('name', spec)!r} has "
+                              f"{f'unknown keys {unknown}' if unknown else ''}{' and ' if unknown and missing else ''}"
+                              f"{f'no {missing}' if missing else ''}; a {kind} has exactly {list(keys)}")
+        name = spec["name"]
+        if not isinstance(name, str) or not name or name in names:
+            raise ConfigError(f"{where}: gate names must be distinct non-empty strings, got {name!r}")
+        names.add(name)
+        if spec["metric"] not in GATE_METRICS:
+            raise ConfigError(f"{where}: gate {name!r}: unknown metric {spec['metric']!r}; choose from "
+                              f"{sorted(GATE_METRICS)}")
+        if kind == "comparison" and spec["better"] == spec["than"]:
+            raise ConfigError(f"{where}: gate {name!r} compares {spec['better']!r} with itself")
+        if kind == "bar":
+            if isinstance(spec["at_least"], bool) or not isinstance(spec["at_least"], (int, float)):
+                raise ConfigError(f"{where}: gate {name!r}: at_least must be a number, got {spec['at_least']!r}")
+            share = spec["share"]
+            if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 < share <= 1:
+                raise ConfigError(f"{where}: gate {name!r}: share must be in (0, 1], got {share!r}")
+        checked.append({**spec, "kind": kind})
+    return checked
+
+
+def case_gates(config: dict[str, Any], case: str) -> list[dict[str, Any]]:
+    """The validated gates of ``case`` in a config's ``gates`` section (``{case: [gate, ...]}``; none: ``[]``).
+
+    :raises ConfigError: a section that is not a mapping of cases, or a bad gate (:func:`validate_gates`)
+    """
+    section = config.get("gates") or {}
+    if not isinstance(section, dict) or set(section) - set(CASES):
+        raise ConfigError(f"gates: a mapping from cases {list(CASES)} to lists of gates, got {section!r}")
+    for other, specs in section.items():  # a bad gate of the other case is refused too
+        validate_gates(specs, f"gates.{other}")
+    return validate_gates(section.get(case, []), f"gates.{case}")
+
+
+def _gate_record(spec: dict[str, Any]) -> dict[str, Any]:
+    return {key: spec[key] for key in ("name", "kind", "metric", *_GATE_KEYS[spec["kind"]][1:]) if key in spec}
+
+
+def evaluate_gates(curves: dict[str, Curves], gate_specs: list[dict[str, Any]],
+                   config: dict[str, Any]) -> list[dict[str, Any]]:
+    """The reference gates of a sweep, each with its figure, 95% CI and verdict.
+
+    A comparison ``{name, better: A, than: B, metric}`` is P(A > B) on the metric (AUC or final return), computed as
+    P(OURS > method) is in :func:`summarize`; it passes when its 95% CI lies above 0.5. A bar ``{name, method: M,
+    metric, at_least: X, share: s}`` is the share of M's meta-test tasks (all seeds pooled) whose metric is ``>= X``,
+    with a 95% stratified-bootstrap CI (seeds as strata); it passes when the share is ``>= s`` (``s = 0.5``: the
+    median task reaches the bar). A gate whose methods did not run in the sweep is skipped (``passed: None`` and a
+    ``skipped`` reason); it does not count as passed.
+
+    :param curves: each method's curves
+    :param gate_specs: the case's gates (:func:`case_gates`)
+    :param config: the sweep's config (``stats.bootstrap_reps``)
+    :return: per gate ``name``, ``kind``, ``metric``, ``better`` and ``than`` or ``method``, ``at_least`` and
+        ``share``, ``probability`` (P(A > B) or the share), ``ci`` (``[low, high]``) and ``passed``
+    :raises ConfigError: a bad gate spec
+    """
+    reps = int(config["stats"]["bootstrap_reps"])
+    records = []
+    for spec in validate_gates(gate_specs):
+        record = _gate_record(spec)
+        needed = [spec["better"], spec["than"]] if spec["kind"] == "comparison" else [spec["method"]]
+        absent = [name for name in needed if name not in curves]
+        if absent:
+            records.append({**record, "probability": None, "ci": None, "passed": None,
+                            "skipped": f"{' and '.join(absent)} did not run in this sweep"})
+            continue
+        metric = GATE_METRICS[spec["metric"]]
+        if spec["kind"] == "comparison":
+            estimate = _improvement({spec["name"]: (metric(curves[spec["better"]]), metric(curves[spec["than"]]))},
+                                    reps)[spec["name"]]
+            passed = separates(estimate)
+        else:
+            bar = float(spec["at_least"])
+            estimate = _bootstrap({spec["name"]: _rliable_scores(metric(curves[spec["method"]]))},
+                                  lambda scores: np.array([np.mean(scores >= bar)]), reps)[spec["name"]]
+            passed = estimate["point"] >= spec["share"]
+        records.append({**record, "probability": estimate["point"], "ci": [estimate["ci_low"], estimate["ci_high"]],
+                        "passed": bool(passed)})
+    return records
+
+
+def can_rank(gates: list[dict[str, Any]]) -> bool:
+    """Whether a sweep can rank methods: it has at least one gate and every gate passed (a skipped one did not)."""
+    return bool(gates) and all(gate["passed"] is True for gate in gates)
 
 
 def describe_interval(estimate: dict[str, float] | None, digits: int = 2) -> str:

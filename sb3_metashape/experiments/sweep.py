@@ -2,7 +2,8 @@
 
 :func:`reproduce` is what ``sb3-metashape reproduce`` runs. Its outputs under ``out``: the per-job result files
 (:mod:`~sb3_metashape.experiments.runner`), ``run.json`` (what the folder holds: domain, case, scale, seeds, splits),
-``summary.json``, ``REPORT.md`` and ``figures/*.png``.
+``summary.json``, ``REPORT.md`` and ``figures/*.png``. ``summary.json`` also holds the reference gates of the sweep's
+case (``gates``, :func:`~sb3_metashape.experiments.stats.evaluate_gates`) and ``can_rank``: whether they all passed.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_metashape.experiments import figures, stats
-from sb3_metashape.experiments.config import load_config
+from sb3_metashape.experiments.config import ConfigError, load_config
 from sb3_metashape.experiments.domains import get_domain
 from sb3_metashape.experiments.methods import METHODS, PRIOR_FILE
 from sb3_metashape.experiments.report import render_report
@@ -24,7 +25,7 @@ from sb3_metashape.shaping.prior import Prior
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
 
-__all__ = ["SweepFolderError", "default_methods", "reproduce", "summarize_sweep"]
+__all__ = ["SweepFolderError", "check_gates", "default_methods", "reproduce", "summarize_sweep"]
 
 
 class SweepFolderError(ValueError):
@@ -51,9 +52,24 @@ def _claim(out: Path, record: dict[str, Any]) -> None:
     atomic_write_text(path, json.dumps(record, indent=1) + "\n")
 
 
+def check_gates(config: dict[str, Any], domain: str, case: str) -> list[dict[str, Any]]:
+    """The validated gates of ``case``: each names registered methods that take part in ``domain`` and ``case``.
+
+    :raises ConfigError: a bad gate (:func:`~sb3_metashape.experiments.stats.case_gates`) or one naming a method
+        that is not registered or does not take part in this domain and case (it could never be evaluated)
+    """
+    gates = stats.case_gates(config, case)
+    for gate in gates:
+        for name in (gate["better"], gate["than"]) if gate["kind"] == "comparison" else (gate["method"],):
+            if name not in METHODS or not METHODS[name].applies_to(domain, case):
+                raise ConfigError(f"gates.{case}: gate {gate['name']!r} names {name!r}, which does not take part in "
+                                  f"{domain}/{case}; methods: {default_methods(domain, case)}")
+    return gates
+
+
 def summarize_sweep(jobs: list[Job], results: dict[str, dict[str, Any]], splits: list[Split],
                     config: dict[str, Any]) -> dict[str, Any]:
-    """Check the counts and compute the statistics of every meta-tested method.
+    """Check the counts, compute the statistics of every meta-tested method and evaluate the case's gates.
 
     :param jobs: the sweep's jobs
     :param results: their results, by job id
@@ -81,6 +97,9 @@ def summarize_sweep(jobs: list[Job], results: dict[str, dict[str, Any]], splits:
             "meta_test": {key: list(sums.values()) for key, sums in per_seed.items()},
         }
     summary = stats.summarize(curves, counts, config)
+    case = next(job.case for job in jobs if job.kind != META_TRAIN)
+    summary["gates"] = stats.evaluate_gates(curves, stats.case_gates(config, case), config)
+    summary["can_rank"] = stats.can_rank(summary["gates"])
     summary["wall_time_s"] = {kind: round(sum(r["wall_time_s"] for r in group), 1)
                               for kind, group in (("meta_train", meta), ("meta_test", tests))}
     return summary
@@ -127,6 +146,7 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     seeds = list(range(5)) if seeds is None else list(seeds)
     methods = default_methods(domain, case) if methods is None else list(methods)
     jobs, splits = plan(domain, case, config, seeds, methods)
+    check_gates(config, domain, case)  # before any job runs
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run = {"domain": domain, "case": case, "scale": scale, "seeds": seeds, "methods": methods,

@@ -32,6 +32,9 @@ smoke:
     eval_interval: 20
     n_eval_episodes: 1
   stats: {bootstrap_reps: 200}
+  gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
+    shaping:                  # stock DDPG learns the raw task within the horizon: final return >= 80% of 100
+      - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 80, share: 0.5}
 
 small:                        # all methods, 5 seeds: ~14 min on 2 cores
   distribution: {max_episode_steps: 200}
@@ -42,6 +45,9 @@ small:                        # all methods, 5 seeds: ~14 min on 2 cores
     total_gradient_steps: 1000
     eval_interval: 100
     n_eval_episodes: 3
+  gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
+    shaping:                  # stock DDPG learns the raw task within the horizon: final return >= 80% of 200
+      - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 160, share: 0.5}
 
 paper:
   split: {n_train: 500, n_test: 40}
@@ -52,3 +58,6 @@ paper:
     eval_interval: 500
     n_eval_episodes: 10
   stats: {bootstrap_reps: 10000}
+  gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
+    shaping:                  # stock DDPG learns the raw task within the horizon: final return >= 80% of 500
+      - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 400, share: 0.5}

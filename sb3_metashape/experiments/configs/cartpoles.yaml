@@ -35,6 +35,19 @@ smoke:                        # the whole pipeline in a minute or two; numbers m
     eval_interval: 20
     n_eval_episodes: 1
   stats: {bootstrap_reps: 200}
+  gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
+    shaping:                  # the stock agent learns the raw task within the horizon: final return >= 80% of 100
+      - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 80, share: 0.5}
+    adaptation:               # no oracle here: plain Q-learning from OURS' theta learns within the horizon
+      - {name: vanilla_maml_learns, method: vanilla_maml, metric: final_return, at_least: 80, share: 0.5}
+  tune:                       # sb3-metashape tune (docs/tuning.md): 4 candidates x 2 tasks, seconds; numbers mean nothing
+    grid:
+      learning_rate: [0.001, 0.0005]
+      train_freq+gradient_steps: [[2, 1], [1, 1]]
+    seeds: [0, 1]
+    tasks_per_seed: 1
+    total_gradient_steps: 40
+    eval_interval: 20
 
 small:                        # all methods, 5 seeds: ~7-9 min per case on 2 quiet cores, twice that under load
   distribution: {max_episode_steps: 200}
@@ -46,6 +59,21 @@ small:                        # all methods, 5 seeds: ~7-9 min per case on 2 qui
     eval_interval: 100
     n_eval_episodes: 3
   stats: {bootstrap_reps: 2000}
+  gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
+    shaping:                  # the stock agent learns the raw task within the horizon: final return >= 80% of 200
+      - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 160, share: 0.5}
+    adaptation:               # no oracle here: plain Q-learning from OURS' theta learns within the horizon
+      - {name: vanilla_maml_learns, method: vanilla_maml, metric: final_return, at_least: 160, share: 0.5}
+  tune:                       # sb3-metashape tune (docs/tuning.md): NO SHAPING on meta-training tasks only
+    grid:                     # 2 x 2 x 2 x 2 = 16 candidates over test.agent; 96 jobs, ~40 min with --workers 2
+      learning_rate: [0.00025, 0.001]
+      target_update_interval: [250, 1000]
+      train_freq+gradient_steps: [[4, 1], [1, 1]]   # env steps per gradient step: 4 or 1
+      exploration_fraction: [0.1, 0.3]               # of each run's env-step budget (so: of the horizon)
+    seeds: [0, 1, 2]
+    tasks_per_seed: 2
+    total_gradient_steps: 10000   # a probe (lr 1e-3, target every 500) reached 200 only after 7-9k gradient steps
+    eval_interval: 500
 
 paper:                        # paper: 500 meta-train tasks, 200 meta-iterations of 10 tasks, 40 meta-test tasks
   split: {n_train: 500, n_test: 40}
@@ -56,3 +84,8 @@ paper:                        # paper: 500 meta-train tasks, 200 meta-iterations
     eval_interval: 500
     n_eval_episodes: 10
   stats: {bootstrap_reps: 10000}
+  gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
+    shaping:                  # the stock agent learns the raw task within the horizon: final return >= 80% of 500
+      - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 400, share: 0.5}
+    adaptation:               # no oracle here: plain Q-learning from OURS' theta learns within the horizon
+      - {name: vanilla_maml_learns, method: vanilla_maml, metric: final_return, at_least: 400, share: 0.5}

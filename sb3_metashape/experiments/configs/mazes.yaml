@@ -23,6 +23,12 @@ defaults:
       exploration_final_eps: 0.05
   random_noise_scale: 1.0
   stats: {bootstrap_reps: 2000}
+  gates:                      # what must hold before a scale can rank methods (docs/experiments.md#gates)
+    shaping:                  # Phi = V* must help, and must solve most maps within the horizon (return 1 = solved)
+      - {name: oracle_beats_no_shaping, better: oracle, than: no_shaping, metric: auc}
+      - {name: oracle_solves, method: oracle, metric: final_return, at_least: 1.0, share: 0.8}
+    adaptation:               # no oracle here: plain Q-learning from OURS' theta solves most maps within the horizon
+      - {name: vanilla_maml_solves, method: vanilla_maml, metric: final_return, at_least: 1.0, share: 0.5}
 
 smoke:                        # 5x5 mazes: the whole pipeline in a minute or two; numbers mean nothing
   distribution: {size: 5, max_episode_steps: 25}
@@ -35,6 +41,14 @@ smoke:                        # 5x5 mazes: the whole pipeline in a minute or two
     eval_interval: 10
     n_eval_episodes: 1
   stats: {bootstrap_reps: 200}
+  tune:                       # sb3-metashape tune (docs/tuning.md): 4 candidates x 2 tasks, seconds; numbers mean nothing
+    grid:
+      learning_rate: [0.0005, 0.001]
+      target_update_interval: [50, 100]
+    seeds: [0, 1]
+    tasks_per_seed: 1
+    total_gradient_steps: 20
+    eval_interval: 10
 
 small:                        # all methods, 5 seeds: ~10-20 min per case on 2 cores (depends on the load)
   split: {n_train: 100, n_test: 4}
@@ -44,6 +58,16 @@ small:                        # all methods, 5 seeds: ~10-20 min per case on 2 c
     total_gradient_steps: 400
     eval_interval: 40
     n_eval_episodes: 3        # random starts: average a few episodes
+  tune:                       # sb3-metashape tune (docs/tuning.md): NO SHAPING (stock DQN, MazeCNN) on meta-training
+    grid:                     # mazes only; 2 x 2 x 2 x 2 = 16 candidates over test.agent (not run yet)
+      learning_rate: [0.00025, 0.001]
+      target_update_interval: [250, 1000]
+      train_freq+gradient_steps: [[4, 1], [1, 1]]   # env steps per gradient step: 4 or 1
+      exploration_fraction: [0.1, 0.3]               # of each run's env-step budget (so: of the horizon)
+    seeds: [0, 1, 2]
+    tasks_per_seed: 2
+    total_gradient_steps: 10000   # the paper's meta-test horizon on mazes
+    eval_interval: 500
 
 paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tasks, 40 test maps
   split: {n_train: 1000, n_test: 40}
