@@ -75,3 +75,25 @@ def test_rainbow_prior_is_expected_value_at_the_greedy_action(tmp_path):
         probs = model.policy.q_net(th.as_tensor(obs), noise=False).exp()  # (n, actions, atoms), mean weights
         expected = (probs * model.q_net.support).sum(-1).max(-1).values.numpy()
     np.testing.assert_allclose(model.potential(obs), expected, rtol=1e-5, atol=1e-6)
+
+
+def test_shaping_network_gives_the_stock_agent_its_own_network():
+    """``test.shaping_network`` replaces the meta-trained architecture of the shaping case's stock agent (an MLP on
+    the flattened maze frame instead of MazeCNN); the adaptation agents are not affected by it."""
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    from sb3_metashape.common.extractors import MazeCNN
+    from sb3_metashape.experiments.config import load_config
+    from sb3_metashape.experiments.evaluation import make_agent
+
+    config = load_config("mazes", "smoke")
+    ctx = get_domain("mazes").context(config, seed=0)
+    task = ctx.distribution.split(config["split"]["n_train"], config["split"]["n_test"], seed=0)[1][0].index
+    default = make_agent(METHODS["oracle"], ctx, "shaping", task, None)
+    assert isinstance(default.q_net.features_extractor, MazeCNN)
+    config["test"]["shaping_network"] = {"policy": "MlpPolicy", "policy_kwargs": {"net_arch": [48, 16]}}
+    ctx = get_domain("mazes").context(config, seed=0)
+    agent = make_agent(METHODS["oracle"], ctx, "shaping", task, None)
+    assert isinstance(agent.q_net.features_extractor, FlattenExtractor)
+    widths = [m.out_features for m in agent.q_net.q_net if hasattr(m, "out_features")]
+    assert widths == [48, 16, 4]

@@ -9,7 +9,9 @@ resolved config are:
 - ``meta``: :class:`~sb3_metashape.meta_dqn.multitask_dqn.MultiTaskDQN` keyword arguments and ``total_timesteps``;
 - ``rainbow``: extra keyword arguments of RAINBOW + NAIVE AVERAGING's agent;
 - ``test``: meta-testing: ``agent`` (keyword arguments of every meta-test agent: the domain's stock SB3 agent,
-  DQN or DDPG, and the adaptation agents), ``total_gradient_steps``, ``eval_interval``, ``n_eval_episodes``;
+  DQN or DDPG, and the adaptation agents), ``total_gradient_steps``, ``eval_interval``, ``n_eval_episodes``, and
+  optionally ``shaping_network`` (``{policy, policy_kwargs}`` of the shaping case's stock agent, when it is not the
+  meta-trained network's architecture);
 - ``random_noise_scale``: standard deviation of RANDOM NOISE SHAPING;
 - ``stats``: ``bootstrap_reps`` and, for CoinRun, ``solved_return`` (a level counts as solved at this return);
 - ``tune``: the grid search that chooses ``test.agent`` (:mod:`~sb3_metashape.experiments.tuning`);
@@ -37,6 +39,8 @@ REQUIRED = {
     "test": ("agent", "total_gradient_steps", "eval_interval", "n_eval_episodes"),
     "stats": ("bootstrap_reps",),
 }
+#: optional keys of ``test``: the shaping case's stock network (``{policy, policy_kwargs}``)
+OPTIONAL_TEST_KEYS = ("shaping_network",)
 
 
 class ConfigError(ValueError):
@@ -99,8 +103,9 @@ def load_config(domain: str, scale: str, path: str | Path | None = None) -> dict
         missing = [key for key in keys if key not in config.get(section, {})]
         if missing:
             raise ConfigError(f"{path} ({scale}): {section} lacks {missing}")
-    unknown = set(config["test"]) - set(REQUIRED["test"])
+    allowed = {*REQUIRED["test"], *OPTIONAL_TEST_KEYS}
+    unknown = set(config["test"]) - allowed
     if unknown:  # e.g. a file from before test.ddpg_agent became test.agent: its settings would be silently dropped
         raise ConfigError(f"{path} ({scale}): unknown keys {sorted(unknown)} in test; allowed: "
-                          f"{sorted(REQUIRED['test'])} (every meta-test agent's arguments, DDPG's too, go in test.agent)")
+                          f"{sorted(allowed)} (every meta-test agent's arguments, DDPG's too, go in test.agent)")
     return config

@@ -58,7 +58,12 @@ class GradientStepEvaluation(BaseCallback):
 
 
 def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder: Path | None) -> OffPolicyAlgorithm:
-    """The agent that ``method`` meta-tests with on task ``task_index`` in ``case``."""
+    """The agent that ``method`` meta-tests with on task ``task_index`` in ``case``.
+
+    In the shaping case it is the domain's stock agent with the arguments of ``test.agent``, and the meta-trained
+    network's architecture unless ``test.shaping_network`` (``{policy, policy_kwargs}``) names another: shaping only
+    takes any agent, while the prior stays the meta-trained ``V_theta``.
+    """
     env = ctx.domain.make_test_env(task_index, ctx.config.get("distribution"))
     if case == "adaptation":
         assert method.adapt is not None, f"{method.name} has no adaptation case"
@@ -67,9 +72,13 @@ def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder:
         potential, gamma = method.potential(ctx, folder, ctx.distribution.task(task_index))
         env = PotentialShapingWrapper(env, potential, gamma)
     kwargs: dict[str, Any] = dict(ctx.config["test"]["agent"])
-    if ctx.domain.agent_uses_md3qn_network:
-        kwargs["policy_kwargs"] = policy_kwargs(ctx)
-    policy = "CnnPolicy" if ctx.domain.policy == "CnnPolicy" else "MlpPolicy"
+    network = ctx.config["test"].get("shaping_network")  # the stock agent's own network, e.g. an MLP on maze frames
+    if network is not None:
+        policy, kwargs["policy_kwargs"] = network["policy"], dict(network.get("policy_kwargs", {}))
+    else:
+        if ctx.domain.agent_uses_md3qn_network:
+            kwargs["policy_kwargs"] = policy_kwargs(ctx)
+        policy = "CnnPolicy" if ctx.domain.policy == "CnnPolicy" else "MlpPolicy"
     return ctx.domain.shaping_agent(policy, env, gamma=ctx.distribution.gamma, seed=ctx.seed, device="cpu", **kwargs)
 
 
