@@ -415,3 +415,21 @@ def test_a_config_that_repeats_a_key_is_refused(tmp_path):
     path.write_text(config_path("cartpoles").read_text() + "  stats: {bootstrap_reps: 10}\n")
     with pytest.raises(ConfigError, match=r"repeated keys \['stats'\]"):
         load_config("cartpoles", "paper", path)
+
+
+def test_both_cases_share_one_meta_training_in_meta_out(tmp_path, monkeypatch):
+    """With the same ``meta_out``, the adaptation sweep meta-tests from the shaping sweep's meta-training: no
+    meta-train job runs again, and the sweep folders hold meta-test results only."""
+    meta = tmp_path / "meta"
+    shaping = reproduce(tmp_path / "shaping", methods=["ours", "no_shaping"], meta_out=meta)
+    trained = (meta / "seed0" / "meta" / "ours" / "result.json").read_bytes()
+    executed = []
+    real = runner.execute_job
+    monkeypatch.setattr(runner, "execute_job", lambda job, *args: executed.append(job.kind) or real(job, *args))
+    adaptation = reproduce(tmp_path / "adaptation", case="adaptation", methods=["ours", "vanilla_maml"],
+                           meta_out=meta)
+    assert executed and set(executed) == {META_TEST}
+    assert (meta / "seed0" / "meta" / "ours" / "result.json").read_bytes() == trained
+    assert not list(tmp_path.glob("shaping/seed0/meta")) and not list(tmp_path.glob("adaptation/seed0/meta"))
+    assert shaping["methods"]["ours"]["counts"]["meta_train"] == adaptation["methods"]["ours"]["counts"]["meta_train"]
+    assert json.loads((tmp_path / "adaptation" / "run.json").read_text())["meta_out"] == str(meta)

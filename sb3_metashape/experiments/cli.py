@@ -1,4 +1,5 @@
-"""The command line: ``sb3-metashape reproduce --domain mazes --case shaping --scale small --out results/mazes``."""
+"""The command line: ``sb3-metashape reproduce --domain mazes --case shaping --scale small --out results/mazes``, and
+``sb3-metashape tune --domain mazes --scale small --out tune/mazes`` (the meta-test agent's settings)."""
 
 from __future__ import annotations
 
@@ -35,6 +36,18 @@ def _methods(values: list[str]) -> list[str]:
     return [name for value in values for name in value.split(",") if name]
 
 
+def _job_options(parser: argparse.ArgumentParser) -> None:
+    """The options of how jobs run, shared by ``reproduce`` and ``tune``."""
+    parser.add_argument("--workers", type=int, help="parallel jobs (default: the CPUs; 1 runs them in this process)")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local")
+    parser.add_argument("--ray-address", help="run every job as a Ray task on this cluster (auto or HOST:PORT)")
+    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per job (default: 1)")
+    parser.add_argument("--config", dest="config_file", help="a config file instead of the packaged one")
+    parser.add_argument("--verbose", "-v", action="count", default=0,
+                        help="-v: a line per finished job; -vv: also SB3's logs inside each job")
+    parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``sb3-metashape`` argument parser."""
     parser = argparse.ArgumentParser(prog="sb3-metashape", description="Reproduce the experiments of the paper.")
@@ -51,14 +64,21 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--methods", nargs="+", metavar="METHOD",
                      help="methods, space- or comma-separated (default: all that take part in the domain and case)")
     run.add_argument("--out", required=True, help="output folder, one per domain and case")
-    run.add_argument("--workers", type=int, help="parallel jobs (default: the CPUs; 1 runs them in this process)")
-    run.add_argument("--backend", choices=("local", "ray"), default="local")
-    run.add_argument("--ray-address", help="run every job as a Ray task on this cluster (auto or HOST:PORT)")
-    run.add_argument("--torch-threads", type=int, default=1, help="torch threads per job (default: 1)")
-    run.add_argument("--config", dest="config_file", help="a config file instead of the packaged one")
-    run.add_argument("--verbose", "-v", action="count", default=0,
-                     help="-v: a line per finished job; -vv: also SB3's logs inside each job")
-    run.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    run.add_argument("--meta-out", help="folder of the meta-training jobs (default: --out); the sweeps of both cases "
+                     "of a domain meta-train once when given the same one")
+    _job_options(run)
+    tune = commands.add_parser(
+        "tune", help="choose the shared meta-test agent's settings by a grid search (NO SHAPING, meta-training "
+        "tasks only)",
+        description="Meta-test NO SHAPING with every candidate of the config's tune.grid on the first meta-training "
+        "tasks of each seed's split, rank the candidates by mean AUC (then final return), and write tuning.json, "
+        "TUNING.md and tuning_curves.png (docs/tuning.md). Finished jobs in --out are not run again.")
+    tune.add_argument("--domain", required=True, choices=DOMAIN_NAMES)
+    tune.add_argument("--scale", default="smoke", choices=SCALES, help="a block of the domain's config file")
+    tune.add_argument("--seeds", type=parse_seeds, help="seeds whose meta-training tasks are used, e.g. 0-2 "
+                      "(default: the config's tune.seeds)")
+    tune.add_argument("--out", required=True, help="output folder, one per domain and scale")
+    _job_options(tune)
     return parser
 
 
@@ -71,18 +91,28 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.workers is not None and args.workers < 1:
         build_parser().error("--workers must be >= 1")
-    from sb3_metashape.experiments.sweep import reproduce  # the heavy imports only once the arguments are fine
-
     start = time.perf_counter()
-    try:
-        summary = reproduce(args.domain, args.case, args.scale, args.seeds,
-                            _methods(args.methods) if args.methods else None, args.out, args.workers, args.backend,
-                            args.ray_address, args.torch_threads, args.verbose, args.progress, args.config_file)
+    try:  # the heavy imports only once the arguments are fine
+        if args.command == "tune":
+            from sb3_metashape.experiments.tuning import tune
+
+            record = tune(args.domain, args.scale, args.out, args.seeds, args.workers, args.backend,
+                          args.ray_address, args.torch_threads, args.verbose, args.progress, args.config_file)
+            done = (f"{args.domain} ({args.scale}): {len(record['candidates'])} candidates, best "
+                    f"{record['candidates'][0]['id']}; see {args.out}/TUNING.md")
+        else:
+            from sb3_metashape.experiments.sweep import reproduce
+
+            summary = reproduce(args.domain, args.case, args.scale, args.seeds,
+                                _methods(args.methods) if args.methods else None, args.out, args.workers,
+                                args.backend, args.ray_address, args.torch_threads, args.verbose, args.progress,
+                                args.config_file, args.meta_out)
+            done = (f"{args.domain}/{args.case} ({args.scale}): {len(summary['methods'])} methods; "
+                    f"see {args.out}/REPORT.md")
     except (ValueError, RuntimeError) as exc:  # bad config or folder, stale results, counts mismatch, failed job
         if args.verbose:
             traceback.print_exc()
         print(f"sb3-metashape: error: {exc}", file=sys.stderr)
         return 1
-    print(f"{args.domain}/{args.case} ({args.scale}): {len(summary['methods'])} methods, "
-          f"{time.perf_counter() - start:.1f} s; see {args.out}/REPORT.md", file=sys.stderr)
+    print(f"{done} ({time.perf_counter() - start:.1f} s)", file=sys.stderr)
     return 0

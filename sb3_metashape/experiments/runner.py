@@ -9,6 +9,11 @@ Layout under the output folder::
 
     seed<k>/meta/<method>/        model.zip, prior.pt, result.json   (a meta-train job)
     seed<k>/test/<case>/<method>/task<i>.json                         (a meta-test job)
+
+Meta-train jobs may live in a folder of their own (``plan(..., meta_out=...)``, ``--meta-out``): the two cases of a
+domain then share one meta-training per method and seed, since a meta-train job's key does not depend on the case.
+
+A job with a ``prefix`` lives under ``<prefix>/`` (the tuning's candidates: :mod:`~sb3_metashape.experiments.tuning`).
 """
 
 from __future__ import annotations
@@ -71,6 +76,10 @@ class Job:
     :param task_index: meta-test task
     :param train_indices: meta-training tasks
     :param dependency: the meta-train job whose artifacts a meta-test job reads
+    :param home: the folder a meta-train job lives in when it is not the sweep's output folder (meta-training shared
+        by the cases of a domain); ``None``: the output folder
+    :param prefix: a folder above the job's usual path (e.g. a tuning candidate's), so that jobs that differ only
+        in their config do not share an id; ``""`` (a sweep's jobs): none
     """
 
     kind: str
@@ -82,13 +91,18 @@ class Job:
     task_index: int | None = None
     train_indices: tuple[int, ...] = ()
     dependency: Job | None = None
+    prefix: str = ""
+    home: str | None = None
 
     @property
     def id(self) -> str:
-        """The job's path under the output folder, e.g. ``seed0/meta/ours`` or ``seed0/test/shaping/ours/task7``."""
+        """The job's path under the output folder, e.g. ``seed0/meta/ours`` or ``seed0/test/shaping/ours/task7``
+        (under ``prefix/`` where the job has one)."""
         if self.kind == META_TRAIN:
-            return f"seed{self.seed}/meta/{self.method}"
-        return f"seed{self.seed}/test/{self.case}/{self.method}/task{self.task_index}"
+            path = f"seed{self.seed}/meta/{self.method}"
+        else:
+            path = f"seed{self.seed}/test/{self.case}/{self.method}/task{self.task_index}"
+        return f"{self.prefix}/{path}" if self.prefix else path
 
     @property
     def key(self) -> str:
@@ -106,11 +120,11 @@ class Job:
 
     def folder(self, out: Path) -> Path:
         """The folder of a meta-train job's artifacts."""
-        return out / self.id
+        return (Path(self.home) if self.home is not None else out) / self.id
 
     def result_path(self, out: Path) -> Path:
         """The job's result file."""
-        return out / self.id / RESULT_FILE if self.kind == META_TRAIN else out / f"{self.id}.json"
+        return self.folder(out) / RESULT_FILE if self.kind == META_TRAIN else out / f"{self.id}.json"
 
     def load(self, out: Path) -> dict[str, Any]:
         """The job's validated result (:func:`~sb3_metashape.experiments.results.read_result`)."""
@@ -126,8 +140,8 @@ class Job:
         return get_domain(self.domain).context(config, self.seed)
 
 
-def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int],
-         methods: list[str]) -> tuple[list[Job], list[Split]]:
+def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int], methods: list[str],
+         meta_out: str | Path | None = None) -> tuple[list[Job], list[Split]]:
     """The jobs of a sweep, in the order they should start, and the split of each seed.
 
     :param domain: domain name
@@ -135,6 +149,8 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int],
     :param config: resolved config
     :param seeds: the runs' seeds (each draws its own split at the start)
     :param methods: the methods to meta-test (all must apply to the domain and case)
+    :param meta_out: the folder of the meta-train jobs (``None``: the sweep's output folder); give the sweeps of
+        both cases of a domain the same one, and they meta-train once
     :raises ValueError: a method that does not take part in ``case`` on ``domain``
     """
     spec = get_domain(domain)
@@ -156,7 +172,8 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int],
         for name in methods:
             artifact = get_method(name).artifact_key
             if artifact is not None and artifact not in meta_jobs:
-                meta_jobs[artifact] = Job(META_TRAIN, domain, artifact, seed, config, train_indices=split.train)
+                meta_jobs[artifact] = Job(META_TRAIN, domain, artifact, seed, config, train_indices=split.train,
+                                          home=None if meta_out is None else str(meta_out))
         trainers += meta_jobs.values()
         for name in methods:
             artifact = get_method(name).artifact_key

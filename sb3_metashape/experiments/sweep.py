@@ -122,7 +122,8 @@ def _reference_priors(out: Path, jobs: list[Job]) -> dict[int, Prior]:
 def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: list[int] | None = None,
               methods: list[str] | None = None, out: str | Path = "results", workers: int | None = None,
               backend: str = "local", ray_address: str | None = None, torch_threads: int = 1, verbose: int = 0,
-              progress: bool = True, config_file: str | Path | None = None) -> dict[str, Any]:
+              progress: bool = True, config_file: str | Path | None = None,
+              meta_out: str | Path | None = None) -> dict[str, Any]:
     """Run (or resume) a sweep and write its summary, report and figures.
 
     :param domain: one of :data:`~sb3_metashape.experiments.domains.DOMAIN_NAMES`
@@ -138,6 +139,8 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     :param verbose: 1: a line per finished job; 2: also SB3's logs inside each job
     :param progress: show the progress bar over jobs
     :param config_file: a config file instead of the packaged one of ``domain``
+    :param meta_out: the folder of the meta-training jobs (default: ``out``); the sweeps of both cases of a domain
+        share one meta-training per method and seed when they are given the same one (run them one after the other)
     :return: the summary (as written to ``summary.json``)
     """
     set_torch_threads(torch_threads)
@@ -145,12 +148,12 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     config = load_config(domain, scale, config_file)
     seeds = list(range(5)) if seeds is None else list(seeds)
     methods = default_methods(domain, case) if methods is None else list(methods)
-    jobs, splits = plan(domain, case, config, seeds, methods)
+    jobs, splits = plan(domain, case, config, seeds, methods, meta_out)
     check_gates(config, domain, case)  # before any job runs
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run = {"domain": domain, "case": case, "scale": scale, "seeds": seeds, "methods": methods,
-           "package_version": __version__}
+           "meta_out": None if meta_out is None else str(meta_out), "package_version": __version__}
     _claim(out, {**run, "config": config,
                  "splits": {s.seed: {"train": list(s.train), "test": list(s.test)} for s in splits}})
     with make_backend(backend, workers, torch_threads, verbose, ray_address) as runner:

@@ -12,15 +12,15 @@ defaults:
     exploration_final_eps: 0.05
   rainbow: {learning_rate: 0.001, v_min: -10.0, v_max: 110.0}
   test:                       # meta-testing: the same collection per gradient step for every method
-    agent:
-      learning_rate: 0.001
-      learning_starts: 200
+    agent:                    # learning_rate, train_freq, gradient_steps, target_update_interval and
+      learning_rate: 0.001    # exploration_fraction chosen by `sb3-metashape tune --scale small` (NO SHAPING on
+      learning_starts: 200    # meta-training tasks, 10000 gradient steps): docs/results/tuning/cartpoles/TUNING.md
       train_freq: 4
       gradient_steps: 1
       batch_size: 64
       buffer_size: 50000
-      target_update_interval: 500
-      exploration_fraction: 0.3
+      target_update_interval: 1000
+      exploration_fraction: 0.3   # of the run's env-step budget: the tuned schedule at a 10000-gradient-step horizon
       exploration_final_eps: 0.05
   stats: {bootstrap_reps: 2000}
 
@@ -49,15 +49,16 @@ smoke:                        # the whole pipeline in a minute or two; numbers m
     total_gradient_steps: 40
     eval_interval: 20
 
-small:                        # all methods, 5 seeds: ~7-9 min per case on 2 quiet cores, twice that under load
+small:                        # all methods, 5 seeds: ~30 min per case on 2 cores
   distribution: {max_episode_steps: 200}
   split: {n_train: 50, n_test: 6}
   meta: {total_timesteps: 20000, steps_per_task: 100, gradient_steps: 25, batch_size: 32, buffer_size: 5000,
          target_update_interval: 1000}
-  test:
-    total_gradient_steps: 1000
-    eval_interval: 100
+  test:                       # the tuned NO SHAPING's median curve is 80% of the way at 3000 gradient steps and ~190
+    total_gradient_steps: 5000  # from 4500 on (docs/results/tuning/cartpoles/TUNING.md)
+    eval_interval: 250
     n_eval_episodes: 3
+    agent: {exploration_fraction: 0.6}   # of this horizon's env steps: the tuned schedule (0.3 of 10000 steps' budget)
   stats: {bootstrap_reps: 2000}
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
     shaping:                  # the stock agent learns the raw task within the horizon: final return >= 80% of 200

@@ -1,0 +1,303 @@
+"""Tuning the shared meta-test agent: a small grid search with NO SHAPING on meta-training tasks only.
+
+Every method meta-tests with the same ``test.agent`` settings, so they are chosen once per domain, before any
+method is compared, and never on a meta-test task. :func:`tune` is what ``sb3-metashape tune`` runs:
+
+1. the candidates are the product of the config's ``tune.grid``, each merged over ``test.agent``;
+2. each candidate learns, with NO SHAPING (the domain's stock agent on the raw task: DQN, DDPG on continuous
+   CartPoles), the first ``tune.tasks_per_seed`` meta-training tasks of each seed's split (the split the sweep
+   draws; a task that is a meta-test task of any seed 0-4 or of a tuning seed is skipped), over the tuning horizon
+   (``tune.total_gradient_steps`` and ``tune.eval_interval``, else ``test``'s);
+3. the candidates are ranked by the mean over those tasks of the AUC of the original return (the sweep's own
+   metric, :func:`~sb3_metashape.experiments.stats.auc`), ties broken by the mean final return.
+
+The jobs are the runner's (:class:`~sb3_metashape.experiments.runner.Job`, one per candidate, seed and task, under
+``candidates/<id>/``), so tuning runs on the same backends and resumes the same way. Outputs under ``out``:
+``tuning.json`` (every candidate), ``TUNING.md`` (the ranked table) and ``tuning_curves.png``. The chosen values are
+copied into the config's ``test.agent`` by hand, with a comment naming the table.
+
+The adaptation agents (:mod:`~sb3_metashape.experiments.methods`) read the same ``test.agent`` block, so one tuning
+per domain sets the agent of both cases.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import itertools
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_metashape.experiments import stats
+from sb3_metashape.experiments.config import ConfigError, load_config, merge
+from sb3_metashape.experiments.domains import get_domain
+from sb3_metashape.experiments.runner import META_TEST, Job, make_backend, run_jobs
+from sb3_metashape.common.files import atomic_write_text
+from sb3_metashape.common.threads import set_torch_threads
+from sb3_metashape.version import __version__
+
+__all__ = ["CASE", "METHOD", "SWEEP_SEEDS", "Candidate", "expand_grid", "plan_tuning", "rank", "tune",
+           "reaches_fraction", "render_tuning"]
+
+#: tuning meta-tests this method in this case: the domain's stock agent on the raw task
+METHOD = "no_shaping"
+CASE = "shaping"
+#: the seeds whose meta-test tasks tuning never uses (the sweep's default seeds), besides the tuning seeds' own
+SWEEP_SEEDS = tuple(range(5))
+#: how far from its first to its final value a curve has risen at the step TUNING.md reports (to set horizons)
+PLATEAU_FRACTION = 0.8
+TUNING_FILE = "tuning.json"
+TABLE_FILE = "TUNING.md"
+FIGURE_FILE = "tuning_curves.png"
+_HORIZON = ("total_gradient_steps", "eval_interval", "n_eval_episodes")
+_KEYS = frozenset({"grid", "seeds", "tasks_per_seed", *_HORIZON})
+
+
+class Candidate:
+    """One setting of the grid: the values it sets (``overrides``) and the config its jobs run with.
+
+    :param overrides: the grid's values of this candidate, merged over ``test.agent``
+    :param config: the resolved config (``test.agent`` and the horizon are the candidate's)
+    """
+
+    def __init__(self, overrides: dict[str, Any], config: dict[str, Any]) -> None:
+        self.overrides = overrides
+        self.config = config
+        digest = hashlib.sha256(json.dumps(config["test"], sort_keys=True).encode()).hexdigest()
+        self.id = digest[:10]  # its folder, candidates/<id>: the same settings and horizon give the same jobs
+
+    @property
+    def prefix(self) -> str:
+        return f"candidates/{self.id}"
+
+
+def _show(value: Any) -> str:
+    return json.dumps(value) if isinstance(value, (list, dict)) else str(value)
+
+
+def expand_grid(grid: dict[str, list[Any]]) -> list[dict[str, Any]]:
+    """The grid's product, the first key varying slowest. A key ``a+b`` sets ``a`` and ``b`` together: each of its
+    values is a list of one value per name, e.g. ``train_freq+gradient_steps: [[4, 1], [1, 1]]``.
+
+    :param grid: setting (or ``+``-joined settings) -> its values
+    :raises ConfigError: an empty grid, a setting without values, a ``+`` value of the wrong length
+    """
+    if not isinstance(grid, dict) or not grid:
+        raise ConfigError("tune.grid must map settings of test.agent to lists of values")
+    axes = []
+    for key, values in grid.items():
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"tune.grid.{key}: needs a non-empty list of values")
+        names = key.split("+")
+        if len(names) > 1 and any(not isinstance(v, list) or len(v) != len(names) for v in values):
+            raise ConfigError(f"tune.grid.{key}: each value must be a list of {len(names)} values, one per name")
+        axes.append([dict(zip(names, v)) if len(names) > 1 else {key: v} for v in values])
+    return [{k: v for part in combination for k, v in part.items()} for combination in itertools.product(*axes)]
+
+
+def _tune_section(config: dict[str, Any], domain: str) -> dict[str, Any]:
+    section = config.get("tune")
+    if not isinstance(section, dict) or "grid" not in section:
+        raise ConfigError(f"the {domain} config has no tune section with a grid at this scale (docs/tuning.md)")
+    unknown = set(section) - _KEYS
+    if unknown:
+        raise ConfigError(f"tune: unknown keys {sorted(unknown)}; allowed: {sorted(_KEYS)}")
+    return section
+
+
+def _check_settings(domain: str, overrides: list[dict[str, Any]]) -> None:
+    """Refuse a grid setting the stock agent does not take (before any job runs)."""
+    agent = get_domain(domain).shaping_agent
+    accepted = {name for cls in agent.__mro__ if "__init__" in vars(cls)
+                for name in inspect.signature(cls.__init__).parameters}
+    unknown = sorted({key for candidate in overrides for key in candidate} - accepted)
+    if unknown:
+        raise ConfigError(f"tune.grid: {agent.__name__} takes no {unknown}")
+
+
+def plan_tuning(domain: str, config: dict[str, Any],
+                seeds: list[int] | None = None) -> tuple[list[Candidate], list[Job], dict[int, tuple[int, ...]]]:
+    """The candidates, their jobs (candidate by candidate) and each seed's tuning tasks.
+
+    :param domain: domain name
+    :param config: the resolved config (with a ``tune`` section)
+    :param seeds: the seeds whose splits give the tasks (default: ``tune.seeds``, else 0-2)
+    :raises ConfigError: no or a bad ``tune`` section, or too few meta-training tasks to draw from
+    """
+    section = _tune_section(config, domain)
+    seeds = list(section.get("seeds", [0, 1, 2]) if seeds is None else seeds)
+    per_seed = int(section.get("tasks_per_seed", 2))
+    overrides = expand_grid(section["grid"])
+    _check_settings(domain, overrides)
+    horizon = {key: section[key] for key in _HORIZON if key in section}
+    candidates = [Candidate(o, merge(config, {"test": {"agent": o, **horizon}})) for o in overrides]
+    distribution = get_domain(domain).make_distribution(config.get("distribution"))
+    n_train, n_test = config["split"]["n_train"], config["split"]["n_test"]
+    splits = {s: distribution.split(n_train, n_test, seed=s) for s in sorted({*seeds, *SWEEP_SEEDS})}
+    forbidden = {task.index for _, test in splits.values() for task in test}
+    tasks = {}
+    for seed in seeds:
+        allowed = [task.index for task in splits[seed][0] if task.index not in forbidden]
+        if len(allowed) < per_seed:
+            raise ConfigError(f"seed {seed}: {len(allowed)} meta-training tasks that no seed meta-tests on, "
+                              f"tune.tasks_per_seed is {per_seed}")
+        tasks[seed] = tuple(allowed[:per_seed])
+    jobs = [Job(META_TEST, domain, METHOD, seed, c.config, case=CASE, task_index=index, prefix=c.prefix)
+            for c in candidates for seed in seeds for index in tasks[seed]]
+    return candidates, jobs, tasks
+
+
+def reaches_fraction(steps: list[int], curve: list[float], fraction: float = PLATEAU_FRACTION) -> int | None:
+    """The first gradient step at which ``curve`` has risen ``fraction`` of the way from its first value to its final
+    value (``None``: a curve that ends no higher than it starts, i.e. learned nothing)."""
+    if curve[-1] <= curve[0]:
+        return None
+    threshold = curve[0] + fraction * (curve[-1] - curve[0])
+    return next(step for step, value in zip(steps, curve) if value >= threshold)
+
+
+def _score(candidate: Candidate, results: dict[str, dict[str, Any]], jobs: list[Job],
+           tasks: dict[int, tuple[int, ...]]) -> dict[str, Any]:
+    """One candidate's record: per-task AUC and final return, their mean and median, counts and curves."""
+    mine = [results[job.id] for job in jobs if job.prefix == candidate.prefix]
+    curves = stats.collect_curves(mine, tasks)
+    aucs, finals = stats.auc(curves), curves.returns[..., -1]
+    steps = curves.gradient_steps.tolist()
+    median = np.median(curves.pooled, axis=0)
+    per_task = [{"seed": seed, "task_index": int(index), "auc": round(float(aucs[i, j]), 6),
+                 "final_return": round(float(finals[i, j]), 6)}
+                for i, seed in enumerate(curves.seeds) for j, index in enumerate(curves.task_indices[i])]
+    return {
+        "id": candidate.id, "overrides": candidate.overrides, "agent": candidate.config["test"]["agent"],
+        "per_task": per_task,
+        "auc": {"mean": round(float(aucs.mean()), 6), "median": round(float(np.median(aucs)), 6)},
+        "final_return": {"mean": round(float(finals.mean()), 6), "median": round(float(np.median(finals)), 6)},
+        "env_steps": sum(r["env_steps"] for r in mine), "updates": sum(r["updates"] for r in mine),
+        "wall_time_s": round(sum(r["wall_time_s"] for r in mine), 1),
+        "curve": {"gradient_steps": steps, "mean": np.round(curves.pooled.mean(axis=0), 6).tolist(),
+                  "median": np.round(median, 6).tolist()},
+        "reaches_80pct_at": reaches_fraction(steps, median.tolist()),
+    }
+
+
+def rank(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``records`` best first, by mean AUC, then mean final return (the grid's order on a full tie); each gets its
+    ``rank`` (1 = chosen)."""
+    ordered = sorted(records, key=lambda r: (-r["auc"]["mean"], -r["final_return"]["mean"]))
+    return [{**record, "rank": i + 1} for i, record in enumerate(ordered)]
+
+
+def _seeds_text(seeds: list[int]) -> str:
+    contiguous = len(seeds) > 1 and seeds == list(range(seeds[0], seeds[-1] + 1))
+    return f"{seeds[0]}-{seeds[-1]}" if contiguous else ",".join(map(str, seeds))
+
+
+def render_tuning(record: dict[str, Any]) -> str:
+    """``TUNING.md``: the ranked table of ``record`` (``tuning.json``), the chosen settings and the horizon."""
+    chosen = record["candidates"][0]
+    horizon = record["horizon"]
+    lines = [
+        f"# Tuning the meta-test agent: {record['domain']} ({record['scale']})", "",
+        f"Produced by `{record['command']}` (sb3-metashape {record['package_version']}; "
+        f"{record['wall_time_s']:.0f} s of job time, summed over jobs).", "",
+        f"NO SHAPING ({record['agent']} on the raw task) on meta-training tasks only: seeds "
+        f"{_seeds_text(record['seeds'])}, tasks {', '.join(f'{s}: {list(t)}' for s, t in record['tasks'].items())} "
+        f"(seed: task indices). Horizon: {horizon['total_gradient_steps']} gradient steps, evaluated every "
+        f"{horizon['eval_interval']} on {horizon['n_eval_episodes']} episodes. Every candidate is `test.agent` "
+        "with the values in its row. Ranked by the mean AUC over tasks (the average original return over the "
+        "horizon, the sweep's metric), ties by the mean final return. \"80% at\" is the first gradient step at which "
+        "the candidate's median curve (over tasks) has risen 80% of the way from its first to its final value (-: it "
+        "ends no higher than it starts).", "",
+        "| rank | settings | AUC mean | AUC median | final mean | final median | 80% at | env steps | job time (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in record["candidates"]:
+        mark = " **(chosen)**" if c is chosen else ""
+        lines.append(f"| {c['rank']} | {_label(c['overrides'])}{mark} | {c['auc']['mean']:.2f} | "
+                     f"{c['auc']['median']:.2f} | {c['final_return']['mean']:.2f} | {c['final_return']['median']:.2f} "
+                     f"| {c['reaches_80pct_at'] if c['reaches_80pct_at'] is not None else '-'} | {c['env_steps']} | "
+                     f"{c['wall_time_s']:.0f} |")
+    step = chosen["reaches_80pct_at"]
+    lines += [
+        "", "## Chosen", "",
+        f"Candidate `{chosen['id']}`: {_label(chosen['overrides'])}. Its median curve rises from "
+        f"{chosen['curve']['median'][0]:.2f} to {chosen['curve']['median'][-1]:.2f}; it is 80% of the way at gradient "
+        f"step {step if step is not None else '- (it ends no higher than it starts)'}. As `test.agent`:", "",
+        "```yaml", *(f"{key}: {_show(value)}" for key, value in chosen["agent"].items()), "```", "",
+        f"Curves: [{FIGURE_FILE}]({FIGURE_FILE}); every candidate's per-task numbers: [{TUNING_FILE}]({TUNING_FILE}).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _label(overrides: dict[str, Any]) -> str:
+    return ", ".join(f"{key}={_show(value)}" for key, value in overrides.items())
+
+
+def _figure(record: dict[str, Any], path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    from sb3_metashape.experiments.figures import _save
+
+    fig, ax = plt.subplots(figsize=(13.0, 5.0))
+    colors = plt.get_cmap("tab20").colors
+    for c in reversed(record["candidates"]):  # the chosen one drawn last, on top
+        chosen = c["rank"] == 1
+        ax.plot(c["curve"]["gradient_steps"], c["curve"]["mean"], linewidth=2.6 if chosen else 1.0,
+                color="black" if chosen else colors[(c["rank"] - 2) % len(colors)], alpha=1.0 if chosen else 0.8,
+                label=f"{c['rank']}. {_label(c['overrides'])}{' (chosen)' if chosen else ''}")
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("return (mean over tuning tasks)")
+    ax.set_title(f"{record['domain']} ({record['scale']}): NO SHAPING, tuning candidates by rank")
+    ax.grid(alpha=0.3)
+    handles, labels = ax.get_legend_handles_labels()
+    ax.legend(handles[::-1], labels[::-1], fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return _save(fig, path)
+
+
+def tune(domain: str, scale: str = "smoke", out: str | Path = "tune", seeds: list[int] | None = None,
+         workers: int | None = None, backend: str = "local", ray_address: str | None = None, torch_threads: int = 1,
+         verbose: int = 0, progress: bool = True, config_file: str | Path | None = None) -> dict[str, Any]:
+    """Run (or resume) the tuning of ``domain``'s meta-test agent at ``scale`` and write its table.
+
+    :param domain: domain name (its config's ``tune`` section at ``scale`` gives the grid)
+    :param scale: ``smoke``, ``small`` or ``paper``
+    :param out: output folder; finished jobs found there are not run again
+    :param seeds: the seeds whose meta-training tasks are used (default: ``tune.seeds``)
+    :param workers: parallel jobs (default: the machine's CPUs; 1 runs the jobs in this process)
+    :param backend: ``local`` or ``ray``
+    :param ray_address: Ray cluster address (implies ``backend="ray"``)
+    :param torch_threads: torch threads per job
+    :param verbose: 1: a line per finished job; 2: also SB3's logs
+    :param progress: show the progress bar over jobs
+    :param config_file: a config file instead of the packaged one
+    :return: the record written to ``tuning.json`` (candidates best first)
+    """
+    set_torch_threads(torch_threads)
+    config = load_config(domain, scale, config_file)
+    candidates, jobs, tasks = plan_tuning(domain, config, seeds)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with make_backend(backend, workers, torch_threads, verbose, ray_address) as runner:
+        results = run_jobs(jobs, out, runner, progress, verbose, f"tune {domain}")
+    seeds = sorted(tasks)
+    command = (f"sb3-metashape tune --domain {domain} --scale {scale} --out {out} --seeds {_seeds_text(seeds)}"
+               + (f" --workers {workers}" if workers else "") + (f" --config {config_file}" if config_file else ""))
+    horizon = candidates[0].config["test"]
+    record = {
+        "domain": domain, "scale": scale, "case": CASE, "method": METHOD,
+        "agent": get_domain(domain).shaping_agent.__name__, "command": command, "package_version": __version__,
+        "seeds": seeds, "tasks": {seed: list(t) for seed, t in tasks.items()},
+        "horizon": {key: horizon[key] for key in _HORIZON}, "grid": config["tune"]["grid"],
+        "base_agent": config["test"]["agent"],
+        "selection": "mean AUC over tasks, then mean final return",
+        "wall_time_s": round(sum(r["wall_time_s"] for r in results.values()), 1),
+        "candidates": rank([_score(c, results, jobs, tasks) for c in candidates]),
+    }
+    atomic_write_text(out / TUNING_FILE, json.dumps(record, indent=1) + "\n")
+    atomic_write_text(out / TABLE_FILE, render_tuning(record))
+    _figure(record, out / FIGURE_FILE)
+    return record

@@ -1,0 +1,182 @@
+"""Tuning the shared meta-test agent (``sb3-metashape tune``): the grid, the tasks it may use, the job ids, the
+selection, and a smoke run that resumes."""
+
+import json
+
+import pytest
+import yaml
+
+from sb3_metashape.experiments import runner, tuning
+from sb3_metashape.experiments.cli import main
+from sb3_metashape.experiments.config import ConfigError, config_path, load_config, merge
+from sb3_metashape.experiments.domains import get_domain
+from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, plan
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """One cartpoles smoke tuning (4 candidates x 2 tasks, in this process): its folder and record."""
+    out = tmp_path_factory.mktemp("tune")
+    return out, tuning.tune("cartpoles", "smoke", out, workers=1, progress=False)
+
+
+def test_the_grid_expands_to_its_exact_product():
+    grid = {"learning_rate": [1e-3, 5e-4], "train_freq+gradient_steps": [[4, 1], [1, 2]], "batch_size": [32]}
+    assert tuning.expand_grid(grid) == [
+        {"learning_rate": 1e-3, "train_freq": 4, "gradient_steps": 1, "batch_size": 32},
+        {"learning_rate": 1e-3, "train_freq": 1, "gradient_steps": 2, "batch_size": 32},
+        {"learning_rate": 5e-4, "train_freq": 4, "gradient_steps": 1, "batch_size": 32},
+        {"learning_rate": 5e-4, "train_freq": 1, "gradient_steps": 2, "batch_size": 32},
+    ]
+    for bad in ({}, {"learning_rate": []}, {"train_freq+gradient_steps": [[4, 1], [1]]}, {"a+b": [3]}):
+        with pytest.raises(ConfigError):
+            tuning.expand_grid(bad)
+
+
+def test_candidates_are_the_grid_merged_over_test_agent_with_the_tuning_horizon():
+    config = load_config("cartpoles", "small")
+    candidates, jobs, tasks = tuning.plan_tuning("cartpoles", config)
+    assert len(candidates) == 16 and len(jobs) == 16 * 3 * 2 and sorted(tasks) == [0, 1, 2]
+    assert candidates[0].overrides == {"learning_rate": 0.00025, "target_update_interval": 250, "train_freq": 4,
+                                       "gradient_steps": 1, "exploration_fraction": 0.1}
+    assert candidates[-1].overrides == {"learning_rate": 0.001, "target_update_interval": 1000, "train_freq": 1,
+                                        "gradient_steps": 1, "exploration_fraction": 0.3}
+    for c in candidates:
+        test = c.config["test"]
+        assert test["agent"] == {**config["test"]["agent"], **c.overrides}
+        assert (test["total_gradient_steps"], test["eval_interval"]) == (10000, 500)
+        assert test["n_eval_episodes"] == config["test"]["n_eval_episodes"]
+        assert {k: v for k, v in c.config.items() if k != "test"} == {k: v for k, v in config.items() if k != "test"}
+    assert all(job.kind == META_TEST and job.method == "no_shaping" and job.case == "shaping" for job in jobs)
+
+
+@pytest.mark.parametrize("domain", ["cartpoles", "mazes"])
+def test_jobs_use_the_seeds_meta_training_tasks_only(domain):
+    config = load_config(domain, "small")
+    _, jobs, tasks = tuning.plan_tuning(domain, config)
+    distribution = get_domain(domain).make_distribution(config.get("distribution"))
+    n_train, n_test = config["split"]["n_train"], config["split"]["n_test"]
+    splits = {s: distribution.split(n_train, n_test, seed=s) for s in range(5)}
+    every_test_task = {t.index for _, test in splits.values() for t in test}
+    for seed, chosen in tasks.items():
+        train = [t.index for t in splits[seed][0]]
+        assert len(chosen) == 2 and set(chosen) <= set(train) and not set(chosen) & every_test_task
+        assert list(chosen) == [k for k in train if k not in every_test_task][:2]  # the first of them
+    assert {(job.seed, job.task_index) for job in jobs} == {(s, k) for s, chosen in tasks.items() for k in chosen}
+
+
+def test_a_train_task_that_another_seed_meta_tests_on_is_skipped(monkeypatch):
+    config = load_config("cartpoles", "small")
+    distribution = get_domain("cartpoles").make_distribution(config.get("distribution"))
+    first = distribution.split(config["split"]["n_train"], config["split"]["n_test"], seed=0)[0][0].index
+    real = type(distribution).split
+
+    def split(self, n_train, n_test, seed):  # seed 3 meta-tests on seed 0's first meta-training task
+        train, test = real(self, n_train, n_test, seed)
+        if seed == 3:
+            test.tasks[0] = self.task(first)
+        return train, test
+
+    monkeypatch.setattr(type(distribution), "split", split)
+    _, _, tasks = tuning.plan_tuning("cartpoles", config, seeds=[0])
+    assert first not in tasks[0] and len(tasks[0]) == 2
+
+
+def test_job_ids_do_not_collide_and_the_sweeps_ids_are_unchanged():
+    config = load_config("cartpoles", "small")
+    candidates, jobs, _ = tuning.plan_tuning("cartpoles", config)
+    assert len({job.id for job in jobs}) == len(jobs) and len({c.id for c in candidates}) == len(candidates)
+    assert all(job.id.startswith(f"candidates/{job.prefix.split('/')[1]}/seed{job.seed}/test/shaping/no_shaping/")
+               for job in jobs)
+    sweep_jobs, splits = plan("cartpoles", "shaping", config, [0], ["ours", "no_shaping"])
+    assert [job.id for job in sweep_jobs] == ["seed0/meta/ours"] + [
+        f"seed0/test/shaping/{name}/task{k}" for name in ("ours", "no_shaping") for k in splits[0].test]
+    assert all(job.prefix == "" for job in sweep_jobs) and sweep_jobs[0].kind == META_TRAIN
+
+
+def test_a_setting_the_stock_agent_does_not_take_is_refused_before_any_job():
+    config = merge(load_config("cartpoles", "smoke"), {"tune": {"grid": {"learning_rat": [0.1]}}})
+    with pytest.raises(ConfigError, match="DQN takes no \\['learning_rat'\\]"):
+        tuning.plan_tuning("cartpoles", config)
+    with pytest.raises(ConfigError, match="no tune section"):
+        tuning.plan_tuning("cartpoles-continuous", load_config("cartpoles-continuous", "smoke"))
+
+
+def test_selection_takes_the_best_mean_auc_then_the_final_return(tmp_path, monkeypatch):
+    """Synthetic curves on checkpoints 0, 20, 40 for 3 tasks: the mean AUC decides, not its median or the final
+    return; on a tie of the mean AUC the higher final return wins."""
+    document = yaml.safe_load(config_path("cartpoles").read_text())
+    document["smoke"]["tune"].update(seeds=[0], tasks_per_seed=3)
+    path = tmp_path / "cartpoles.yaml"
+    path.write_text(yaml.safe_dump(document))
+    flat, rise, zero = [10, 10, 10], [0, 0, 40], [0, 0, 0]  # AUC 10, 10, 0 (trapezoids / 40); finals 10, 40, 0
+    curves = [[flat] * 3,                      # mean AUC 10, final 10
+              [rise] * 3,                      # mean AUC 10, final 40: ties candidate 0, wins on the final return
+              [rise, rise, zero],              # mean AUC 6.67, but the best median final return
+              [[36, 36, 36], zero, zero]]      # mean AUC 12 (median 0): chosen
+    candidates, jobs, tasks = tuning.plan_tuning("cartpoles", load_config("cartpoles", "smoke", path))
+
+    def fake_run_jobs(jobs, out, backend, *args):
+        results = {}
+        for job in jobs:
+            i = next(n for n, c in enumerate(candidates) if c.prefix == job.prefix)
+            returns = curves[i][tasks[job.seed].index(job.task_index)]
+            results[job.id] = {"job": job.id, "seed": job.seed, "task_index": job.task_index, "env_steps": 7,
+                               "updates": 40, "wall_time_s": 1.0,
+                               "curve": {"gradient_steps": [0, 20, 40], "returns": returns}}
+        return results
+
+    monkeypatch.setattr(tuning, "run_jobs", fake_run_jobs)
+    record = tuning.tune("cartpoles", "smoke", tmp_path / "out", workers=1, progress=False, config_file=path)
+    order = [next(n for n, c in enumerate(candidates) if c.id == r["id"]) for r in record["candidates"]]
+    assert order == [3, 1, 0, 2]
+    best = record["candidates"][0]
+    assert best["overrides"] == candidates[3].overrides and best["rank"] == 1
+    assert best["auc"] == {"mean": 12.0, "median": 0.0} and best["final_return"] == {"mean": 12.0, "median": 0.0}
+    assert [t["auc"] for t in best["per_task"]] == [36.0, 0.0, 0.0]
+    assert record["candidates"][1]["reaches_80pct_at"] == 40 and record["candidates"][2]["reaches_80pct_at"] is None
+    assert best["curve"] == {"gradient_steps": [0, 20, 40], "mean": [12.0, 12.0, 12.0], "median": [0.0, 0.0, 0.0]}
+    assert best["reaches_80pct_at"] is None  # a median curve that stays at 0 has no 80% step
+    table = (tmp_path / "out" / "TUNING.md").read_text()
+    assert table.count("**(chosen)**") == 1 and f"`{best['id']}`" in table
+
+
+def test_the_80_percent_step_is_measured_from_the_first_value():
+    assert tuning.reaches_fraction([0, 10, 20, 30], [20.0, 160.0, 170.0, 200.0]) == 20  # 20 + 0.8 * 180 = 164
+    assert tuning.reaches_fraction([0, 10, 20], [-10.0, -1.0, 0.0]) == 10  # -10 + 0.8 * 10 = -2
+    assert tuning.reaches_fraction([0, 10], [16.0, 16.0]) is None and tuning.reaches_fraction([0, 10], [5, 1]) is None
+
+
+def test_smoke_tuning_writes_its_table_and_resumes(smoke, monkeypatch):
+    out, record = smoke
+    candidates, jobs, tasks = tuning.plan_tuning("cartpoles", load_config("cartpoles", "smoke"))
+    assert [c["id"] for c in sorted(record["candidates"], key=lambda c: [x.id for x in candidates].index(c["id"]))] \
+        == [c.id for c in candidates]
+    on_disk = json.loads((out / "tuning.json").read_text())
+    assert on_disk["candidates"] == record["candidates"] and on_disk["command"].startswith("sb3-metashape tune")
+    for c in record["candidates"]:
+        assert [(t["seed"], t["task_index"]) for t in c["per_task"]] == [(s, k) for s in tasks for k in tasks[s]]
+        assert len(c["curve"]["mean"]) == len(c["curve"]["gradient_steps"]) == 3 and c["env_steps"] > 0
+    table = (out / "TUNING.md").read_text()
+    assert table.count("**(chosen)**") == 1 and table.count("\n| ") == 1 + len(candidates)
+    assert (out / "tuning_curves.png").stat().st_size > 1000
+    assert all(job.result_path(out).exists() for job in jobs)
+
+    monkeypatch.setattr(runner, "execute_job", lambda *args: pytest.fail("a finished job ran again"))
+    again = tuning.tune("cartpoles", "smoke", out, workers=1, progress=False)
+    assert again["candidates"] == record["candidates"]
+
+    monkeypatch.undo()
+    ran, real = [], runner.execute_job
+    monkeypatch.setattr(runner, "execute_job", lambda job, *args: ran.append(job.id) or real(job, *args))
+    jobs[3].result_path(out).unlink()
+    tuning.tune("cartpoles", "smoke", out, workers=1, progress=False)
+    assert ran == [jobs[3].id]
+
+
+def test_command_line(smoke, tmp_path, capsys):
+    out, _ = smoke
+    assert main(["tune", "--domain", "cartpoles", "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    assert "see" in capsys.readouterr().err
+    assert main(["tune", "--domain", "cartpoles-continuous", "--out", str(tmp_path), "--no-progress"]) == 1
+    assert "no tune section" in capsys.readouterr().err
