@@ -1,74 +1,122 @@
 """Meta-train a shaping prior on CartPoles, save it, and train stock SB3 DQN on unseen tasks with and without it.
 
-    python examples/meta_train_cartpoles.py                  # small default: a few minutes on 2 CPU cores
-    python examples/meta_train_cartpoles.py --meta-timesteps 200000 --test-timesteps 50000
+    python examples/meta_train_cartpoles.py                  # small default: about 5 minutes on 2 CPU cores
+    python examples/meta_train_cartpoles.py --meta-timesteps 200000 --n-test-tasks 10 --workers 4
 
-Prints the original (unshaped) evaluation return of DQN with and without the prior on each unseen task, and writes
-``prior.pt``, ``meta_dqn.zip`` and ``results.json`` under ``--out``.
+DQN uses the tuned settings of the `small` CartPoles sweep (``test.agent`` of the packaged cartpoles.yaml, chosen by
+``sb3-metashape tune``: docs/results/tuning/cartpoles/TUNING.md) and its horizon. Every ``--eval-freq`` env steps the
+greedy policy plays ``--eval-episodes`` episodes of the unshaped task; the script prints each run's AUC (the mean of
+that curve) and final return, their mean and spread over the unseen tasks, and writes ``prior.pt``,
+``meta_dqn.zip``, ``results.json`` and ``learning_curves.png`` under ``--out``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 from stable_baselines3 import DQN
-from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_metashape import MetaDQN, PotentialShapingWrapper, Prior
-from sb3_metashape.tasks import CartPoles, Task
+from sb3_metashape import MetaDQN, PotentialShapingWrapper
 from sb3_metashape.common.threads import set_torch_threads
+from sb3_metashape.experiments.config import load_config
+from sb3_metashape.tasks import CartPoles
 
-DQN_KWARGS = dict(learning_rate=1e-3, buffer_size=20_000, learning_starts=1_000, batch_size=64, train_freq=4,
-                  target_update_interval=500, exploration_fraction=0.2, exploration_final_eps=0.02,
-                  policy_kwargs={"net_arch": [32, 32]})
+VARIANTS = ("DQN", "DQN + prior")
 
 
-def train_dqn(task: Task, prior: Prior | None, timesteps: int, seed: int) -> float:
-    """Stock DQN on ``task`` (shaped by ``prior`` if given); mean original return of the greedy policy."""
-    env = task.make_env() if prior is None else PotentialShapingWrapper(task.make_env(), prior)
-    model = DQN("MlpPolicy", env, seed=seed, device="cpu", **DQN_KWARGS).learn(timesteps)
-    eval_env = Monitor(task.make_env())
-    eval_env.reset(seed=seed + 1000)  # the same evaluation episodes with and without the prior
-    mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True)
-    return float(mean)
+def train_dqn(task_index: int, prior_path: str | None, args: argparse.Namespace) -> np.ndarray:
+    """Stock DQN on unseen task ``task_index`` (shaped by the prior file if given): its learning curve, the mean
+    original return of the greedy policy at each evaluation."""
+    set_torch_threads(1)
+    config = load_config("cartpoles", "small")
+    task = CartPoles(**config["distribution"]).task(task_index)
+    env = task.make_env() if prior_path is None else PotentialShapingWrapper(task.make_env(), prior_path)
+    folder = args.out / "evaluations" / f"task{task_index}_{'prior' if prior_path else 'plain'}"
+    evaluation = EvalCallback(Monitor(task.make_env()), eval_freq=args.eval_freq, n_eval_episodes=args.eval_episodes,
+                              log_path=str(folder), verbose=0)
+    evaluation.eval_env.seed(args.seed + 1000)  # the same evaluation episodes with and without the prior
+    agent = {**config["test"]["agent"], "policy_kwargs": {"net_arch": [32, 32]}}
+    DQN("MlpPolicy", env, seed=args.seed, device="cpu", **agent).learn(args.test_timesteps, callback=evaluation)
+    return np.load(folder / "evaluations.npz")["results"].mean(axis=1)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--meta-timesteps", type=int, default=50_000, help="env steps of meta-training")
-    parser.add_argument("--test-timesteps", type=int, default=15_000, help="env steps of each DQN run")
-    parser.add_argument("--n-test-tasks", type=int, default=2)
+    parser.add_argument("--test-timesteps", type=int, default=20_000,
+                        help="env steps of each DQN run (the small sweep's 5000 gradient steps x 4)")
+    parser.add_argument("--n-test-tasks", type=int, default=5)
+    parser.add_argument("--eval-freq", type=int, default=2_000, help="env steps between evaluations")
+    parser.add_argument("--eval-episodes", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=2, help="DQN runs side by side")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs/cartpoles_example"))
     args = parser.parse_args()
-    set_torch_threads()
+    set_torch_threads(1)
 
-    train, test = CartPoles().split(n_train=100, n_test=args.n_test_tasks, seed=args.seed)
+    distribution = CartPoles(**load_config("cartpoles", "small")["distribution"])  # 200-step episodes
+    train, test = distribution.split(n_train=100, n_test=args.n_test_tasks, seed=args.seed)
     meta = MetaDQN("MlpPolicy", train, seed=args.seed, verbose=0, meta_batch_size=10, steps_per_task=50,
                    gradient_steps=10, learning_rate=1e-3, inner_learning_rate=0.01)
     meta.learn(args.meta_timesteps, progress_bar=True)
     args.out.mkdir(parents=True, exist_ok=True)
     meta.save(args.out / "meta_dqn.zip")
-    prior = meta.save_prior(args.out / "prior.pt")
+    meta.save_prior(args.out / "prior.pt")
     print(f"meta-trained on {len(train)} CartPoles tasks: {meta.meta_iterations} meta-iterations, "
           f"prior saved to {args.out / 'prior.pt'}")
 
-    rows = []
-    print(f"\n{'unseen task':<22}{'pole length':>12}{'DQN':>10}{'DQN + prior':>14}")
-    for task in test:
-        plain = train_dqn(task, None, args.test_timesteps, args.seed)
-        shaped = train_dqn(task, prior, args.test_timesteps, args.seed)
-        rows.append({"task": task.task_id, "pole_length": task.params["pole_length"], "no_shaping": plain,
-                     "ours": shaped})
-        print(f"{task.task_id:<22}{task.params['pole_length']:>12.2f}{plain:>10.1f}{shaped:>14.1f}")
-    means = {key: float(np.mean([row[key] for row in rows])) for key in ("no_shaping", "ours")}
-    print(f"{'mean':<34}{means['no_shaping']:>10.1f}{means['ours']:>14.1f}")
-    (args.out / "results.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
-                                                       "tasks": rows, "mean": means}, indent=2))
+    prior_path = str(args.out / "prior.pt")
+    runs = [(task.index, path) for task in test for path in (None, prior_path)]
+    with ProcessPoolExecutor(args.workers) as pool:
+        curves = list(pool.map(train_dqn, *zip(*runs), [args] * len(runs)))
+    curves = np.array(curves).reshape(len(test), len(VARIANTS), -1)  # task, variant, evaluation
+    auc, final = curves.mean(axis=2), curves[:, :, -1]
+
+    header = f"{'unseen task':<22}{'pole length':>12}" + "".join(f"{v + ' AUC':>18}{v + ' final':>20}" for v in VARIANTS)
+    print("\n" + header)
+    for k, task in enumerate(test):
+        print(f"{task.task_id:<22}{task.params['pole_length']:>12.2f}"
+              + "".join(f"{auc[k, v]:>18.1f}{final[k, v]:>20.1f}" for v in range(len(VARIANTS))))
+    print(f"{'mean +- std':<34}" + "".join(f"{auc[:, v].mean():>11.1f} +- {auc[:, v].std():<4.0f}"
+                                           f"{final[:, v].mean():>13.1f} +- {final[:, v].std():<4.0f}"
+                                           for v in range(len(VARIANTS))))
+    steps = (np.arange(curves.shape[2]) + 1) * args.eval_freq
+    plot_curves(steps, curves, args.out / "learning_curves.png")
+    rows = [{"task": task.task_id, "pole_length": task.params["pole_length"],
+             **{variant: {"curve": curves[k, v].tolist(), "auc": float(auc[k, v]), "final": float(final[k, v])}
+                for v, variant in enumerate(VARIANTS)}} for k, task in enumerate(test)]
+    (args.out / "results.json").write_text(json.dumps(
+        {"args": {k: str(v) for k, v in vars(args).items()}, "eval_steps": steps.tolist(), "tasks": rows,
+         "mean": {variant: {"auc": float(auc[:, v].mean()), "final": float(final[:, v].mean())}
+                  for v, variant in enumerate(VARIANTS)}}, indent=2))
+    print(f"\ncurves: {args.out / 'learning_curves.png'}; numbers: {args.out / 'results.json'}")
+
+
+def plot_curves(steps: np.ndarray, curves: np.ndarray, path: Path) -> None:
+    """Median and interquartile band over tasks of each variant's learning curve."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(5, 3.5))
+    for v, variant in enumerate(VARIANTS):
+        q25, median, q75 = np.percentile(curves[:, v], [25, 50, 75], axis=0)
+        axis.plot(steps, median, label=variant)
+        axis.fill_between(steps, q25, q75, alpha=0.2)
+    axis.set_xlabel("env steps")
+    axis.set_ylabel("greedy return (unshaped)")
+    axis.set_title(f"CartPoles, {curves.shape[0]} unseen tasks: median and IQR")
+    axis.legend()
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
 
 
 if __name__ == "__main__":

@@ -11,17 +11,22 @@ from pathlib import Path
 
 import pytest
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "meta_overhead.py"
+_BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-@pytest.fixture(scope="module")
-def meta_overhead():
-    spec = importlib.util.spec_from_file_location("meta_overhead", _PATH)
+def _load(name: str):
+    """The script ``benchmarks/<name>.py`` as a module, registered while the tests of a module use it."""
+    spec = importlib.util.spec_from_file_location(name, _BENCHMARKS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     yield module
     del sys.modules[spec.name]
+
+
+@pytest.fixture(scope="module")
+def meta_overhead():
+    yield from _load("meta_overhead")
 
 
 def _result(meta_overhead, **changes):
@@ -114,12 +119,7 @@ def test_sweep_counts_and_resume(meta_overhead, tmp_path, monkeypatch, capsys):
 # --- benchmarks/shaping_overhead.py ------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def shaping_overhead():
-    spec = importlib.util.spec_from_file_location("shaping_overhead", _PATH.with_name("shaping_overhead.py"))
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    yield module
-    del sys.modules[spec.name]
+    yield from _load("shaping_overhead")
 
 
 def test_shaping_overhead_summary_is_the_median_of_the_pairs(shaping_overhead):
@@ -141,3 +141,175 @@ def test_shaping_overhead_runs_and_prints_its_table(shaping_overhead, monkeypatc
     assert exit_info.value.code in (0, 1)  # 1: a target missed, which a run this short may well do
     [row] = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| mlp |")]
     assert row.startswith("| mlp | 150 | 1 | ") and "<= 1.10x" in row and " us | " in row
+
+
+# --- benchmarks/prior_budget.py ----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def prior_budget():
+    yield from _load("prior_budget")
+
+
+def test_prior_budget_saves_each_budget_and_resumes(prior_budget, tmp_path, monkeypatch):
+    import json
+
+    from sb3_metashape import Prior
+
+    out, report = tmp_path / "out", tmp_path / "report"
+    argv = ["prior_budget.py", "--methods", "ours", "--seeds", "0", "--budgets", "600,300", "--scale", "smoke",
+            "--n-tasks", "2", "--out", str(out), "--report", str(report)]
+    monkeypatch.setattr(sys, "argv", argv)
+    prior_budget.main()
+    saved = json.loads((out / "ours/seed0/budgets.json").read_text())
+    assert [entry["budget"] for entry in saved] == [300, 600]  # sorted, each saved once its env steps are reached
+    assert 0 < saved[0]["updates"] < saved[1]["updates"]
+    assert Prior.load(out / "ours/seed0/prior_300.pt").metadata["num_timesteps"] >= 300
+    record = json.loads((out / "results.json").read_text())
+    assert [(row["method"], row["budget"]) for row in record["rows"]] == [("random_network", 0), ("ours", 300),
+                                                                         ("ours", 600)]
+    assert record["meta"]["total_timesteps"] == 600 and all(row["n_tasks"] == 2 for row in record["rows"])
+    assert (report / "prior_budget.png").stat().st_size > 1000 and "| ours | 600 |" in (report / "README.md").read_text()
+    monkeypatch.setattr(prior_budget, "meta_train", lambda *args: pytest.fail("a finished run was trained again"))
+    prior_budget.main()
+    assert json.loads((out / "results.json").read_text())["rows"] == record["rows"]
+
+
+# --- benchmarks/adaptation_dynamics.py ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def adaptation_dynamics():
+    yield from _load("adaptation_dynamics")
+
+
+def _variant_and_batch(cls):
+    import gymnasium as gym
+    import numpy as np
+
+    model = cls("MlpPolicy", gym.make("CartPole-v1"), learning_starts=10_000, seed=0)
+    model.learn(200)  # random data only
+    np.random.seed(0)
+    return model, model._sample_batch(32)
+
+
+def _parameters(module):
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def _changed(before, module):
+    import torch as th
+
+    return [not th.equal(b, p) for b, p in zip(before, module.parameters())]
+
+
+def test_no_value_update_leaves_the_value_head_alone(adaptation_dynamics):
+    model, batch = _variant_and_batch(adaptation_dynamics.NoValueUpdate)
+    head, trunk = _parameters(model.q_net.value_head), _parameters(model.q_net.trunk)
+    model.adaptation_step(batch)
+    assert not any(_changed(head, model.q_net.value_head)) and all(_changed(trunk, model.q_net.trunk))
+
+
+def test_value_head_only_keeps_eq11_out_of_the_trunk(adaptation_dynamics):
+    model, batch = _variant_and_batch(adaptation_dynamics.ValueHeadOnly)
+    model.value_loss(batch).backward()
+    assert all(p.grad is None for p in model.q_net.trunk.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.q_net.value_head.parameters())
+    from sb3_metashape import AdaptiveShapingDQN
+
+    paper, _ = _variant_and_batch(AdaptiveShapingDQN)  # the same seed and data: the same loss value
+    assert model.value_loss(batch).item() == pytest.approx(paper.value_loss(batch).item())
+
+
+def test_two_optimizers_keep_separate_adam_moments(adaptation_dynamics):
+    model, batch = _variant_and_batch(adaptation_dynamics.TwoOptimizers)
+    model.adaptation_step(batch)
+    first = model.policy.optimizer.state[next(model.q_net.trunk.parameters())]["exp_avg"]
+    second = model.value_optimizer.state[next(model.q_net.trunk.parameters())]["exp_avg"]
+    assert model.policy.optimizer is not model.value_optimizer and not first.equal(second)
+
+
+def test_target_value_shaping_reads_the_target_network(adaptation_dynamics):
+    import torch as th
+
+    model, batch = _variant_and_batch(adaptation_dynamics.TargetValueShaping)
+    with th.no_grad():
+        for p in model.q_net.value_head.parameters():
+            p.add_(1.0)  # online V moves, target V does not
+    value, next_value = model.shaping_potentials(batch)
+    with th.no_grad():
+        assert th.allclose(value, model.q_net_target.value(batch.observations))
+        assert not th.allclose(value, model.q_net.value(batch.observations))
+
+
+def test_probe_reads_the_heads_on_the_reference_states(adaptation_dynamics):
+    import numpy as np
+    import torch as th
+
+    from sb3_metashape import AdaptiveShapingDQN
+    from sb3_metashape.experiments.prior_quality import ReferenceValues
+
+    model, batch = _variant_and_batch(AdaptiveShapingDQN)
+    states = batch.observations.numpy()
+    reference = ReferenceValues(0, states, np.arange(len(states), dtype=float), states[:3], np.ones(3))
+    row = adaptation_dynamics.probe(model, reference)
+    with th.no_grad():
+        value, advantage = model.q_net.value_and_advantage(batch.observations)
+    assert row["mean_value"] == pytest.approx(value.mean().item(), rel=1e-6)
+    assert row["mean_max_advantage"] == pytest.approx(advantage.max(dim=-1).values.mean().item(), rel=1e-6)
+    assert row["mae"] == pytest.approx(np.abs(value.numpy() - reference.values).mean(), rel=1e-5)
+
+
+# --- benchmarks/cartpoles_shaping_ablation.py --------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def shaping_ablation():
+    yield from _load("cartpoles_shaping_ablation")
+
+
+class _LinearPotential:
+    gamma = 0.9
+
+    def __call__(self, observations):
+        return observations @ [1.0, 2.0, 3.0, 4.0] + 10.0
+
+
+def test_next_potentials_match_gymnasium_steps(shaping_ablation):
+    import copy
+
+    import numpy as np
+
+    task = shaping_ablation.distribution().task(7)
+    env = task.make_env()
+    env.reset(seed=0)
+    states, expected = [], []
+    for step in range(40):  # a random walk, far enough to fall: terminal next states count 0
+        states.append(np.array(env.unwrapped.state, dtype=np.float64))
+        row = []
+        for action in (0, 1):
+            probe = copy.deepcopy(env)
+            observation, _, terminated, _, _ = probe.step(action)
+            row.append(0.0 if terminated else 0.9 * _LinearPotential()(observation[None].astype(np.float64))[0])
+        expected.append(row)
+        _, _, terminated, truncated, _ = env.step(step % 3 == 0)
+        if terminated or truncated:
+            break
+    got = shaping_ablation.next_potentials(_LinearPotential(), np.array(states), task.params["pole_length"])
+    assert np.allclose(got, expected, atol=1e-4) and (np.array(expected) == 0).any()
+
+
+def test_policy_probe_shares_of_a_one_action_policy(shaping_ablation):
+    import gymnasium as gym
+    import numpy as np
+    import torch as th
+    from stable_baselines3 import DQN
+
+    from sb3_metashape.experiments.prior_quality import ReferenceValues, controller_actions
+
+    states = np.random.default_rng(0).normal(size=(50, 4)).astype(np.float32) * 0.1
+    reference = ReferenceValues(0, states, np.zeros(50), states[:0], np.zeros(0))
+    potential_next = np.stack([np.zeros(50), np.arange(50) % 2], axis=1)  # action 1 is "myopic" on odd states
+    model = DQN("MlpPolicy", gym.make("CartPole-v1"), learning_starts=10_000, seed=0)
+    with th.no_grad():
+        model.q_net.q_net[-1].bias.copy_(th.tensor([0.0, 1e3]))  # action 1 everywhere
+    probe = shaping_ablation.PolicyProbe(gym.make("CartPole-v1"), reference, potential_next, every=1)
+    probe.init_callback(model)
+    row = probe.probe()
+    assert row["one_action_share"] == 1.0
+    assert row["myopic_share"] == pytest.approx(0.5)
+    assert row["controller_agreement"] == pytest.approx(controller_actions(states).mean())

@@ -213,6 +213,14 @@ def test_cartpoles_smoke_end_to_end(cartpoles):
         assert entry["iqm_auc"]["ci_low"] <= entry["iqm_auc"]["point"] <= entry["iqm_auc"]["ci_high"]
     meta = [json.loads(p.read_text()) for p in out.glob("seed0/meta/*/result.json")]
     assert len({(r["env_steps"], r["updates"]) for r in meta}) == 1 and len(meta) == 4
+    quality = on_disk["prior_quality"]  # every meta-learned potential against the controller's returns
+    assert quality["domain"] == "cartpoles"
+    assert set(quality["methods"]) == {"ours", "naive_averaging", "mddqn", "rainbow_naive_averaging"}
+    n_test = load_config("cartpoles", "smoke")["split"]["n_test"]
+    for name, entry in quality["methods"].items():
+        assert entry["summary"]["n_tasks"] == len(entry["tasks"]) == n_test
+        assert entry["summary"]["mae"]["median"] > 0 and entry["summary"]["near_termination_reference"]["median"] == 1
+        assert f"| {name.upper().replace('_', ' ')} | {n_test} | " in (out / "REPORT.md").read_text()
 
 
 def test_rerun_skips_every_finished_job(cartpoles, monkeypatch):
@@ -391,6 +399,10 @@ def test_smoke_sweep(domain, case, tmp_path):
         assert (tmp_path / path).stat().st_size > 1000
     if domain == "mazes":
         assert "figure2" in summary and -1.0 <= summary["figure2"]["median"] <= 1.0
+        quality = summary["prior_quality"]["methods"]  # Figure 2's Spearman is OURS' prior quality
+        assert set(quality) == {"ours", "naive_averaging", "mddqn", "rainbow_naive_averaging"}
+        assert summary["figure2"]["median"] == quality["ours"]["summary"]["spearman"]["median"]
+        assert "## Prior quality" in (tmp_path / "REPORT.md").read_text()
         assert {"oracle", "manhattan", "random_network"} <= set(summary["methods"]) or case == "adaptation"
     if domain == "cartpoles-continuous":
         assert "figures/figure4b_cartpoles_continuous_ddpg.png" in summary["figures"]

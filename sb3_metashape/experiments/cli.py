@@ -1,9 +1,11 @@
-"""The command line: ``sb3-metashape reproduce --domain mazes --case shaping --scale small --out results/mazes``, and
-``sb3-metashape tune --domain mazes --scale small --out tune/mazes`` (the meta-test agent's settings)."""
+"""The command line: ``sb3-metashape reproduce --domain mazes --case shaping --scale small --out results/mazes``,
+``sb3-metashape tune --domain mazes --scale small --out tune/mazes`` (the meta-test agent's settings) and
+``sb3-metashape prior-quality runs/mazes/seed0/meta/ours/prior.pt --domain mazes`` (what a prior has learned)."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 import traceback
@@ -11,7 +13,10 @@ import traceback
 from sb3_metashape.experiments.config import SCALES
 from sb3_metashape.experiments.domains import CASES, DOMAIN_NAMES
 
-__all__ = ["build_parser", "main", "parse_seeds"]
+__all__ = ["PRIOR_QUALITY_DOMAINS", "build_parser", "main", "parse_seeds"]
+
+#: the domains ``prior-quality`` takes: those of ``prior_quality.REFERENCES`` (not imported here: it loads torch)
+PRIOR_QUALITY_DOMAINS = ("mazes", "cartpoles")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -79,7 +84,40 @@ def build_parser() -> argparse.ArgumentParser:
                       "(default: the config's tune.seeds)")
     tune.add_argument("--out", required=True, help="output folder, one per domain and scale")
     _job_options(tune)
+    quality = commands.add_parser(
+        "prior-quality", help="how close prior files come to the reference values (V* on mazes) on a seed's test "
+        "tasks: rank, scale and near termination",
+        description="Evaluate each prior file on the seed's meta-test tasks (the split a sweep at --scale draws) "
+        "against the domain's reference values (mazes: V* in closed form; cartpoles: Monte-Carlo returns of a "
+        "reference controller) and print one row per prior: the median over tasks of Spearman, Pearson, MAE and, "
+        "one step before termination, the mean prior value, the mean reference and their MAE "
+        "(docs/prior_quality.md).")
+    quality.add_argument("priors", nargs="+", metavar="PRIOR", help="prior files (prior.pt)")
+    quality.add_argument("--domain", required=True, choices=PRIOR_QUALITY_DOMAINS)
+    quality.add_argument("--scale", default="small", choices=SCALES, help="the config block whose distribution and "
+                         "split give the tasks (default: small)")
+    quality.add_argument("--seed", type=int, default=0, help="the seed whose split gives the test tasks (default: 0)")
+    quality.add_argument("--n-tasks", type=int, default=40, metavar="N", help="the first N test tasks; above the "
+                         "config's n_test, the split is drawn with n_test = N, whose first tasks are the sweep's "
+                         "(default: 40)")
+    quality.add_argument("--config", dest="config_file", help="a config file instead of the packaged one")
+    quality.add_argument("--out", metavar="FILE.json", help="also write the per-task rows and summaries there")
     return parser
+
+
+def _prior_quality(args: argparse.Namespace) -> str:
+    """Run ``prior-quality``: print the table (and write the JSON); return the closing line."""
+    from sb3_metashape.common.files import atomic_write_text
+    from sb3_metashape.experiments.prior_quality import format_table, prior_file_quality
+
+    record = prior_file_quality(args.priors, args.domain, args.scale, args.seed, args.n_tasks, args.config_file)
+    print(format_table([entry["path"] for entry in record["priors"]], [entry["summary"] for entry in record["priors"]]))
+    if args.out:
+        atomic_write_text(args.out, json.dumps(record, indent=1) + "\n")
+    n_priors = len(record["priors"])
+    return (f"{args.domain} ({args.scale}, seed {args.seed}): {n_priors} prior{'s' * (n_priors > 1)} on "
+            f"{len(record['task_indices'])} test tasks against {record['reference']}"
+            f"{f'; wrote {args.out}' if args.out else ''}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,11 +127,13 @@ def main(argv: list[str] | None = None) -> int:
     :return: the exit status
     """
     args = build_parser().parse_args(argv)
-    if args.workers is not None and args.workers < 1:
+    if getattr(args, "workers", None) is not None and args.workers < 1:
         build_parser().error("--workers must be >= 1")
     start = time.perf_counter()
     try:  # the heavy imports only once the arguments are fine
-        if args.command == "tune":
+        if args.command == "prior-quality":
+            done = _prior_quality(args)
+        elif args.command == "tune":
             from sb3_metashape.experiments.tuning import tune
 
             record = tune(args.domain, args.scale, args.out, args.seeds, args.workers, args.backend,
@@ -109,8 +149,9 @@ def main(argv: list[str] | None = None) -> int:
                                 args.config_file, args.meta_out)
             done = (f"{args.domain}/{args.case} ({args.scale}): {len(summary['methods'])} methods; "
                     f"see {args.out}/REPORT.md")
-    except (ValueError, RuntimeError) as exc:  # bad config or folder, stale results, counts mismatch, failed job
-        if args.verbose:
+    except (ValueError, RuntimeError, FileNotFoundError) as exc:
+        # bad config, folder or prior file, stale results, counts mismatch, failed job
+        if getattr(args, "verbose", 0):
             traceback.print_exc()
         print(f"sb3-metashape: error: {exc}", file=sys.stderr)
         return 1

@@ -33,7 +33,8 @@ from sb3_metashape.shaping.wrappers import Potential
 from sb3_metashape.tasks import GridMazes, Task, TaskSet
 from sb3_metashape.tasks.meta_batch import MetaBatchVecEnv
 
-__all__ = ["Method", "MetaTrained", "METHODS", "get_method", "OraclePotential"]
+__all__ = ["Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "OraclePotential", "get_method",
+           "meta_test_agent_kwargs", "policy_kwargs"]
 
 MODEL_FILE = "model.zip"
 PRIOR_FILE = "prior.pt"
@@ -88,20 +89,33 @@ class Method:
 
 
 # --- meta-training -----------------------------------------------------------------------------------------
-def _multitask(cls: type[MultiTaskDQN], **policy_kwargs: Any) -> MetaTrainFn:
-    def meta_train(ctx: Context, train: TaskSet, folder: Path) -> MetaTrained:
+@dataclass(frozen=True)
+class MultiTaskMetaTraining:
+    """Meta-training by a :class:`~sb3_metashape.meta_dqn.multitask_dqn.MultiTaskDQN` subclass with the config's
+    ``meta`` section (``total_timesteps`` env steps); the model and its prior are saved in the job's folder.
+
+    :param cls: the algorithm (``MetaDQN``, ``NaiveAveragingDQN``)
+    :param policy_kwargs: policy arguments of this method (MDDQN: ``dueling=False``)
+    """
+
+    cls: type[MultiTaskDQN]
+    policy_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def model(self, ctx: Context, train: TaskSet) -> MultiTaskDQN:
+        """The untrained model of ``ctx``'s seed on the meta-training tasks ``train``."""
         config = dict(ctx.config["meta"])
-        total = config.pop("total_timesteps")
-        if cls is not MetaDQN:
+        config.pop("total_timesteps")
+        if self.cls is not MetaDQN:
             for key in ("inner_learning_rate", "first_order", "meta_gradient"):
                 config.pop(key, None)
-        kwargs = {**config, "policy_kwargs": {**config.get("policy_kwargs", {}), **policy_kwargs}}
-        model = cls(ctx.domain.policy, train, seed=ctx.seed, device="cpu", **kwargs).learn(total)
+        kwargs = {**config, "policy_kwargs": {**config.get("policy_kwargs", {}), **self.policy_kwargs}}
+        return self.cls(ctx.domain.policy, train, seed=ctx.seed, device="cpu", **kwargs)
+
+    def __call__(self, ctx: Context, train: TaskSet, folder: Path) -> MetaTrained:
+        model = self.model(ctx, train).learn(ctx.config["meta"]["total_timesteps"])
         model.save(folder / MODEL_FILE)
         model.save_prior(folder / PRIOR_FILE)
         return MetaTrained(folder, model.num_timesteps, model._n_updates)
-
-    return meta_train
 
 
 def _rainbow_meta_train(ctx: Context, train: TaskSet, folder: Path) -> MetaTrained:
@@ -166,7 +180,7 @@ class OraclePotential:
 
 
 # --- adaptation agents ----------------------------------------------------------------------------------------
-def _test_agent_kwargs(ctx: Context) -> dict[str, Any]:
+def meta_test_agent_kwargs(ctx: Context) -> dict[str, Any]:
     """The meta-test agent settings shared by every method (``policy_kwargs`` excepted: see :func:`policy_kwargs`)."""
     agent = {k: v for k, v in ctx.config["test"]["agent"].items() if k != "policy_kwargs"}
     return {**agent, "seed": ctx.seed, "device": "cpu"}
@@ -180,7 +194,7 @@ def policy_kwargs(ctx: Context) -> dict[str, Any]:
 def _from_theta(cls: type[AdaptiveShapingDQN] | type[VanillaMAMLDQN]) -> AdaptFn:
     def adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicyAlgorithm:
         assert folder is not None
-        return cls.from_meta(folder / MODEL_FILE, env, **_test_agent_kwargs(ctx))
+        return cls.from_meta(folder / MODEL_FILE, env, **meta_test_agent_kwargs(ctx))
 
     return adapt
 
@@ -189,7 +203,7 @@ def _from_random_init(**kwargs: Any) -> AdaptFn:
     def adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicyAlgorithm:
         return AdaptiveShapingDQN(ctx.domain.policy, env, gamma=ctx.distribution.gamma,
                                   policy_kwargs=policy_kwargs(ctx), **kwargs,
-                                  **_test_agent_kwargs(ctx))
+                                  **meta_test_agent_kwargs(ctx))
 
     return adapt
 
@@ -197,7 +211,7 @@ def _from_random_init(**kwargs: Any) -> AdaptFn:
 def _rainbow_adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicyAlgorithm:
     """Rainbow keeps learning the new task from its naive-averaging weights, with the shared collection settings."""
     assert folder is not None
-    agent = {k: v for k, v in _test_agent_kwargs(ctx).items()
+    agent = {k: v for k, v in meta_test_agent_kwargs(ctx).items()
              if k in ("learning_starts", "train_freq", "gradient_steps", "batch_size", "buffer_size", "seed")}
     if isinstance(agent.get("train_freq"), int):
         agent["train_freq"] = (agent["train_freq"], "step")
@@ -210,14 +224,16 @@ def _rainbow_adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicy
 MAZES = frozenset({"mazes"})
 
 METHODS: dict[str, Method] = {m.name: m for m in [
-    Method("ours", _multitask(MetaDQN), _prior_potential, _from_theta(AdaptiveShapingDQN), CASES,
+    Method("ours", MultiTaskMetaTraining(MetaDQN), _prior_potential, _from_theta(AdaptiveShapingDQN), CASES,
            description="MetaDQN (Alg. 1); shaping by V_theta or adaptation by Alg. 2"),
     Method("no_shaping", None, None, None, ("shaping",), description="the stock agent on the raw task"),
-    Method("naive_averaging", _multitask(NaiveAveragingDQN), _prior_potential, _from_theta(AdaptiveShapingDQN), CASES,
+    Method("naive_averaging", MultiTaskMetaTraining(NaiveAveragingDQN), _prior_potential,
+           _from_theta(AdaptiveShapingDQN), CASES,
            description="one replay buffer for all tasks, plain Q-learning (Konidaris & Barto; Snel & Whiteson)"),
     Method("rainbow_naive_averaging", _rainbow_meta_train, _rainbow_potential, _rainbow_adapt, CASES,
            description="naive averaging with a Rainbow agent"),
-    Method("mddqn", _multitask(MetaDQN, dueling=False), _prior_potential, _from_theta(AdaptiveShapingDQN), CASES,
+    Method("mddqn", MultiTaskMetaTraining(MetaDQN, {"dueling": False}), _prior_potential,
+           _from_theta(AdaptiveShapingDQN), CASES,
            description="MetaDQN without the dueling head: V = max_a Q, A = Q - V"),
     Method("vanilla_maml", None, None, _from_theta(VanillaMAMLDQN), ("adaptation",), meta_train_as="ours",
            description="Q-learning from OURS' theta without shaping"),

@@ -1,10 +1,11 @@
-"""``REPORT.md``: whether the scale can rank methods (its reference gates), the summary as a table, and a plain
-statement of where OURS does not beat a baseline."""
+"""``REPORT.md``: whether the scale can rank methods (its reference gates), the summary as a table, a plain
+statement of where OURS does not beat a baseline, and what the meta-learned priors learned (their prior quality)."""
 
 from __future__ import annotations
 
 from typing import Any
 
+from sb3_metashape.experiments.prior_quality import METRICS
 from sb3_metashape.experiments.stats import REFERENCE, describe_interval, ours_beats
 
 __all__ = ["LIMITS", "method_label", "render_report"]
@@ -113,6 +114,21 @@ def _gates_text(summary: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
+def _prior_quality_text(quality: dict[str, Any]) -> list[str]:
+    """The table of the meta-learned priors' quality (:mod:`~sb3_metashape.experiments.prior_quality`)."""
+    lines = ["", "## Prior quality: what the meta-learned priors learned", "",
+             f"Each seed's meta-learned V_theta on its seed's test tasks against the reference "
+             f"({quality['reference']}): Spearman (ranks), Pearson and MAE (scale) over the reference states, and at "
+             "the states one step before termination (near end) the mean V_theta, the mean reference and their MAE. "
+             "Median [IQR] over the test tasks of all seeds (docs/prior_quality.md).", "",
+             f"| method | tasks | {' | '.join(METRICS.values())} |", "|---|---|" + "---|" * len(METRICS)]
+    for name, entry in quality["methods"].items():
+        summary = entry["summary"]
+        cells = ["-" if summary[metric] is None else _quartile_text(summary[metric]) for metric in METRICS]
+        lines.append(f"| {method_label(name)} | {summary['n_tasks']} | {' | '.join(cells)} |")
+    return lines
+
+
 def render_report(summary: dict[str, Any]) -> str:
     """The Markdown report of a sweep: its first line says whether the scale can rank methods (the gates).
 
@@ -171,6 +187,8 @@ def render_report(summary: dict[str, Any]) -> str:
                   f"Spearman correlation of the meta-learned V_theta (OURS) with the true V* over the cells of each "
                   f"test maze: median {correlation['median']:.3f}, mean {correlation['mean']:.3f} over "
                   f"{correlation['n_maps']} test mazes of all seeds."]
+    if "prior_quality" in summary:
+        lines += _prior_quality_text(summary["prior_quality"])
     lines += ["", "## Figures", "", *[f"- `{path}`" for path in summary["figures"]]]
     if run["scale"] == "smoke":
         lines += ["", "*Smoke scale checks the pipeline; its numbers say nothing about the methods.*"]

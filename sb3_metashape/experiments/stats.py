@@ -25,14 +25,12 @@ from typing import Any
 
 import numpy as np
 from scipy import integrate
-from scipy.stats import spearmanr
 
 from sb3_metashape.experiments.config import ConfigError
 from sb3_metashape.experiments.domains import CASES
-from sb3_metashape.tasks import GridMazes, Task
 
-__all__ = ["Curves", "collect_curves", "auc", "final_return", "summarize", "describe_interval", "separates",
-           "ours_beats", "case_gates", "validate_gates", "evaluate_gates", "can_rank", "value_correlations",
+__all__ = ["Curves", "collect_curves", "auc", "final_return", "quartiles", "summarize", "describe_interval",
+           "separates", "ours_beats", "case_gates", "validate_gates", "evaluate_gates", "can_rank",
            "value_map_statistics", "REFERENCE", "GATE_METRICS"]
 
 #: the method whose improvement over the others is measured
@@ -100,7 +98,8 @@ def final_return(curves: Curves) -> np.ndarray:
 GATE_METRICS = {"auc": auc, "final_return": final_return}
 
 
-def _quartiles(values: np.ndarray, axis: int | None = None) -> dict[str, Any]:
+def quartiles(values: np.ndarray, axis: int | None = None) -> dict[str, Any]:
+    """``median``, ``q25`` and ``q75`` of ``values`` (along ``axis``; all: ``None``), rounded to 6 decimals."""
     q25, median, q75 = np.percentile(values, [25, 50, 75], axis=axis)
     return {"median": _list(median), "q25": _list(q25), "q75": _list(q75)}
 
@@ -171,10 +170,10 @@ def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], conf
     methods = {}
     for name, c in curves.items():
         entry: dict[str, Any] = {
-            "curve": _quartiles(c.pooled, axis=0),
+            "curve": quartiles(c.pooled, axis=0),
             "mean_curve": {"mean": _list(c.pooled.mean(axis=0)), "std": _list(c.pooled.std(axis=0))},
-            "auc": {**_quartiles(aucs[name]), "mean": _list(aucs[name].mean())},
-            "final_return": {**_quartiles(finals[name]), "mean": _list(finals[name].mean())},
+            "auc": {**quartiles(aucs[name]), "mean": _list(aucs[name].mean())},
+            "final_return": {**quartiles(finals[name]), "mean": _list(finals[name].mean())},
             "iqm_auc": iqm_auc[name],
             "iqm_final_return": iqm_final[name],
             "probability_of_improvement": improvement.get(name),
@@ -327,41 +326,18 @@ def describe_interval(estimate: dict[str, float] | None, digits: int = 2) -> str
     return f"{estimate['point']:.{digits}f} [{estimate['ci_low']:.{digits}f}, {estimate['ci_high']:.{digits}f}]"
 
 
-def value_correlations(prior: Any, tasks: list[Task]) -> list[float]:
-    """Spearman correlation of a prior with the true V* over the cells of each maze that can reach the goal.
+def value_map_statistics(quality: dict[str, Any]) -> dict[str, Any] | None:
+    """Figure 2's numbers: the Spearman correlation of OURS' ``V_theta`` with ``V*`` over the test mazes of every
+    seed, each with its own seed's prior, pooled over seeds.
 
-    The goal (terminal, ``V* = 0``), walls and cells cut off from the goal are left out; a maze with fewer than three
-    such cells, or whose prior is constant on them, gives no value.
-
-    :param prior: a potential ``prior(observations) -> values`` (a :class:`~sb3_metashape.Prior`)
-    :param tasks: GridMazes tasks
-    :return: one correlation per maze that has one
-    """
-    correlations = []
-    for task in tasks:
-        cells, observations = GridMazes.free_cell_observations(task)
-        true = GridMazes.optimal_values(task)[cells[:, 0], cells[:, 1]]
-        keep = true > 0
-        if keep.sum() < 3:
-            continue
-        predicted = np.asarray(prior(observations[keep]))
-        if np.ptp(predicted) == 0 or np.ptp(true[keep]) == 0:
-            continue
-        correlations.append(float(spearmanr(predicted, true[keep]).statistic))
-    return correlations
-
-
-def value_map_statistics(priors: dict[int, Any], test_tasks: dict[int, list[Task]]) -> dict[str, Any] | None:
-    """Figure 2's numbers: the Spearman correlation of ``V_theta`` with ``V*`` over the test mazes of every seed, each
-    with its own seed's prior (:func:`value_correlations`), pooled over seeds.
-
-    :param priors: each seed's meta-learned prior
-    :param test_tasks: each seed's meta-test mazes (GridMazes tasks), in the seeds' order
+    :param quality: OURS' entry of the sweep's prior quality
+        (:func:`~sb3_metashape.experiments.prior_quality.sweep_prior_quality`: ``tasks``, each with its ``seed``, and
+        ``summary``)
     :return: ``median``, ``mean``, ``n_maps`` and ``prior_seed`` (the first seed: the figure draws its prior on its
         first test maze); ``None`` where no maze gives a correlation
     """
-    correlations = [c for seed, tasks in test_tasks.items() for c in value_correlations(priors[seed], tasks)]
-    if not correlations:
+    spearman = quality["summary"]["spearman"]
+    if spearman is None:
         return None
-    return {"median": round(float(np.median(correlations)), 6), "mean": round(float(np.mean(correlations)), 6),
-            "n_maps": len(correlations), "prior_seed": next(iter(test_tasks))}
+    return {"median": spearman["median"], "mean": spearman["mean"], "n_maps": spearman["n"],
+            "prior_seed": quality["tasks"][0]["seed"]}

@@ -3,7 +3,9 @@
 :func:`reproduce` is what ``sb3-metashape reproduce`` runs. Its outputs under ``out``: the per-job result files
 (:mod:`~sb3_metashape.experiments.runner`), ``run.json`` (what the folder holds: domain, case, scale, seeds, splits),
 ``summary.json``, ``REPORT.md`` and ``figures/*.png``. ``summary.json`` also holds the reference gates of the sweep's
-case (``gates``, :func:`~sb3_metashape.experiments.stats.evaluate_gates`) and ``can_rank``: whether they all passed.
+case (``gates``, :func:`~sb3_metashape.experiments.stats.evaluate_gates`) and ``can_rank``: whether they all passed;
+on mazes and CartPoles, the prior quality of every meta-learned prior on its seed's test tasks (``prior_quality``,
+:func:`~sb3_metashape.experiments.prior_quality.sweep_prior_quality`).
 """
 
 from __future__ import annotations
@@ -13,15 +15,15 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from sb3_metashape.experiments import figures, stats
+from sb3_metashape.experiments import figures, prior_quality, stats
 from sb3_metashape.experiments.config import ConfigError, load_config
 from sb3_metashape.experiments.domains import get_domain
-from sb3_metashape.experiments.methods import METHODS, PRIOR_FILE
+from sb3_metashape.experiments.methods import METHODS
 from sb3_metashape.experiments.report import render_report
 from sb3_metashape.experiments.results import check_counts
 from sb3_metashape.experiments.runner import META_TRAIN, Job, Split, make_backend, plan, run_jobs
 from sb3_metashape.common.files import atomic_write_text
-from sb3_metashape.shaping.prior import Prior
+from sb3_metashape.shaping.wrappers import Potential
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
 
@@ -113,10 +115,15 @@ def _by_method(results: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]
     return grouped
 
 
-def _reference_priors(out: Path, jobs: list[Job]) -> dict[int, Prior]:
-    """OURS' meta-learned prior of each seed (none where OURS did not meta-train)."""
-    return {job.seed: Prior.load(job.folder(out) / PRIOR_FILE) for job in jobs
-            if job.kind == META_TRAIN and job.method == stats.REFERENCE}
+def _meta_learned_priors(out: Path, jobs: list[Job]) -> dict[str, dict[int, Potential]]:
+    """The meta-learned potential of each seed of every meta-trained method (its shaping-only potential: ``V_theta``
+    from ``prior.pt``, Rainbow's from its model)."""
+    priors: dict[str, dict[int, Potential]] = defaultdict(dict)
+    for job in jobs:
+        potential_fn = METHODS[job.method].potential
+        if job.kind == META_TRAIN and potential_fn is not None:
+            priors[job.method][job.seed] = potential_fn(job.context(), job.folder(out), None)[0]
+    return dict(priors)
 
 
 def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: list[int] | None = None,
@@ -161,15 +168,17 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     summary = summarize_sweep(jobs, results, splits, config)
     summary["run"] = run
     paths = figures.domain_figures(summary, domain, case, out / "figures")
-    priors = _reference_priors(out, jobs) if spec.has_optimal_values else {}
-    if priors:  # Figure 2: V_theta beside V* on the test mazes
+    priors = _meta_learned_priors(out, jobs) if domain in prior_quality.REFERENCES else {}
+    if priors:
         distribution = spec.make_distribution(config.get("distribution"))
         test_tasks = {split.seed: [distribution.task(k) for k in split.test] for split in splits}
-        record = stats.value_map_statistics(priors, test_tasks)
-        if record is not None:
+        summary["prior_quality"] = prior_quality.sweep_prior_quality(priors, test_tasks, domain)
+        ours = summary["prior_quality"]["methods"].get(stats.REFERENCE)
+        record = stats.value_map_statistics(ours) if spec.has_optimal_values and ours else None
+        if record is not None:  # Figure 2: V_theta beside V* on the test mazes
             summary["figure2"] = record
             seed = record["prior_seed"]
-            paths.append(figures.value_map(priors[seed], test_tasks[seed][0], record,
+            paths.append(figures.value_map(priors[stats.REFERENCE][seed], test_tasks[seed][0], record,
                                            out / "figures" / figures.FIGURE2_FILE))
     summary["figures"] = [str(path.relative_to(out)) for path in paths]
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")

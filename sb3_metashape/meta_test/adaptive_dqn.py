@@ -53,15 +53,21 @@ class AdaptiveShapingDQN(MetaTestDQN):
         self.potential_noise = potential_noise
         super().__init__(policy, env, **kwargs)
 
+    def shaping_potentials(self, samples: ReplayBufferSamples) -> tuple[th.Tensor, th.Tensor]:
+        """The potentials ``(V(s_0), V(s_m))`` that shape a batch: the current V head's (or noise), no gradient."""
+        with th.no_grad():
+            value = self.q_net.value(samples.observations)
+            next_value = self.q_net.value(samples.next_observations)
+        if self.potential_noise is not None:
+            return th.randn_like(value) * self.potential_noise, th.randn_like(next_value) * self.potential_noise
+        return value, next_value
+
     def advantage_loss(self, samples: ReplayBufferSamples) -> th.Tensor:
         """Eq. 10 on a batch: TD loss of the A head on the shaped reward of the current V head."""
+        value, next_value = self.shaping_potentials(samples)
         with th.no_grad():
-            value, _ = self.q_net.value_and_advantage(samples.observations)
-            next_value, next_adv_online = self.q_net.value_and_advantage(samples.next_observations)
+            _, next_adv_online = self.q_net.value_and_advantage(samples.next_observations)
             _, next_adv_target = self.q_net_target.value_and_advantage(samples.next_observations)
-            if self.potential_noise is not None:
-                value = th.randn_like(value) * self.potential_noise
-                next_value = th.randn_like(next_value) * self.potential_noise
             shaped = shaped_n_step_reward(samples.rewards, value, next_value, samples.dones, samples.discounts)
             target = double_dqn_targets(next_adv_online, next_adv_target, shaped, samples.dones, samples.discounts)
         _, advantage = self.q_net.value_and_advantage(samples.observations)
@@ -73,18 +79,22 @@ class AdaptiveShapingDQN(MetaTestDQN):
         y = (advantage.max(dim=-1).values + value).detach()
         return F.mse_loss(value, y)
 
+    def adaptation_step(self, samples: ReplayBufferSamples) -> tuple[float, float]:
+        """One gradient step of Algorithm 2 on a batch: eq. 10, then eq. 11 on the updated network; the two losses."""
+        a_loss = self.advantage_loss(samples)
+        self._gradient_step(a_loss)
+        v_loss = self.value_loss(samples)
+        self._gradient_step(v_loss)
+        return a_loss.item(), v_loss.item()
+
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         a_losses, v_losses = [], []
         for _ in range(gradient_steps):
-            samples = self._sample_batch(batch_size)
-            a_loss = self.advantage_loss(samples)
-            self._gradient_step(a_loss)
-            v_loss = self.value_loss(samples)
-            self._gradient_step(v_loss)
-            a_losses.append(a_loss.item())
-            v_losses.append(v_loss.item())
+            a_loss, v_loss = self.adaptation_step(self._sample_batch(batch_size))
+            a_losses.append(a_loss)
+            v_losses.append(v_loss)
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/advantage_loss", float(np.mean(a_losses)))

@@ -3,13 +3,13 @@
 defaults:
   distribution: {size: 8, wall_prob: 0.3, max_episode_steps: 100, random_start: true}  # random starts: every part of a map is seen
   meta:
-    learning_rate: 0.0005
+    learning_rate: 0.001      # the outer step size beta: 1e-3 ranks V* sooner than 5e-4 (docs/results/prior_budget/)
     inner_learning_rate: 0.01
     meta_batch_size: 10       # paper: 10 tasks per meta-iteration
     n_steps: 3
     exploration_fraction: 0.5
     exploration_final_eps: 0.1
-  rainbow: {learning_rate: 0.0005, v_min: -1.0, v_max: 2.0}
+  rainbow: {learning_rate: 0.001, v_min: -1.0, v_max: 2.0}   # the meta step size
   test:
     agent:
       learning_rate: 0.0005
@@ -50,23 +50,24 @@ smoke:                        # 5x5 mazes: the whole pipeline in a minute or two
     total_gradient_steps: 20
     eval_interval: 10
 
-small:                        # all methods, 5 seeds: ~10-20 min per case on 2 cores (depends on the load)
-  split: {n_train: 100, n_test: 4}
-  meta: {total_timesteps: 10000, steps_per_task: 50, gradient_steps: 20, batch_size: 32, buffer_size: 2000,
-         target_update_interval: 500}   # 20 meta-iterations of 10 mazes, 400 meta-updates
+small:                        # all methods, seeds 0-4, 3 unseen maps per seed (docs/results/small/mazes-*)
+  split: {n_train: 1000, n_test: 3}
+  meta: {total_timesteps: 200000, steps_per_task: 50, gradient_steps: 10, batch_size: 32, buffer_size: 5000,
+         target_update_interval: 2000}   # the paper's meta block for 400 of its 1000 iterations (4000 meta-updates):
+                                         # OURS' V_theta reaches a median Spearman of 0.84 with V* (docs/results/prior_budget/)
   test:
-    total_gradient_steps: 400
-    eval_interval: 40
+    total_gradient_steps: 5000  # 20k env steps per map: ORACLE solves the maps (gate below)
+    eval_interval: 500
     n_eval_episodes: 3        # random starts: average a few episodes
-  tune:                       # sb3-metashape tune (docs/tuning.md): NO SHAPING (stock DQN, MazeCNN) on meta-training
-    grid:                     # mazes only; 2 x 2 x 2 x 2 = 16 candidates over test.agent (not run yet)
-      learning_rate: [0.00025, 0.001]
+    shaping_network: {policy: MlpPolicy}   # shaping only: stock DQN with SB3's MLP on the flattened frame; V_theta stays the CNN
+  tune:                       # sb3-metashape tune (docs/tuning.md): NO SHAPING (stock DQN, MLP) on meta-training mazes only
+    grid:                     # 2 x 2 x 2 = 8 candidates over test.agent
+      learning_rate: [0.0005, 0.001]
       target_update_interval: [250, 1000]
-      train_freq+gradient_steps: [[4, 1], [1, 1]]   # env steps per gradient step: 4 or 1
       exploration_fraction: [0.1, 0.3]               # of each run's env-step budget (so: of the horizon)
     seeds: [0, 1, 2]
     tasks_per_seed: 2
-    total_gradient_steps: 10000   # the paper's meta-test horizon on mazes
+    total_gradient_steps: 5000  # the small horizon
     eval_interval: 500
 
 paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tasks, 40 test maps

@@ -1,0 +1,31 @@
+"""The README's main example, ``examples/meta_train_cartpoles.py``, on a tiny budget: its table, its numbers and its
+figure."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "meta_train_cartpoles.py"
+
+
+def test_readme_example_reports_auc_and_final_return_of_each_run(tmp_path):
+    out = tmp_path / "example"
+    run = subprocess.run([sys.executable, str(_EXAMPLE), "--meta-timesteps", "1000", "--test-timesteps", "600",
+                          "--eval-freq", "200", "--n-test-tasks", "2", "--out", str(out)],
+                         capture_output=True, text=True, timeout=600, check=True)
+    results = json.loads((out / "results.json").read_text())
+    assert results["eval_steps"] == [200, 400, 600] and len(results["tasks"]) == 2
+    for variant in ("DQN", "DQN + prior"):
+        runs = [task[variant] for task in results["tasks"]]
+        for entry in runs:  # AUC is the mean of the greedy curve, the final return its last point
+            assert len(entry["curve"]) == 3
+            assert entry["auc"] == pytest.approx(np.mean(entry["curve"])) and entry["final"] == entry["curve"][-1]
+        assert results["mean"][variant]["auc"] == pytest.approx(np.mean([entry["auc"] for entry in runs]))
+    assert "mean +- std" in run.stdout and "DQN + prior AUC" in run.stdout
+    assert (out / "learning_curves.png").stat().st_size > 1000 and (out / "prior.pt").is_file()
