@@ -18,7 +18,9 @@ The variants (each changes one thing of Algorithm 2 as :class:`~sb3_metashape.Ad
 - ``no_value_update``: eq. 10 only; ``V`` moves only through the shared trunk;
 - ``target_value_shaping``: eq. 10 shaped by the target network's ``V`` (held between target updates);
 - ``two_optimizers``: eq. 10 and eq. 11 each with its own Adam state;
-- ``value_head_only``: eq. 11 moves the V head only, not the trunk that the A head shares.
+- ``value_head_only``: eq. 11 moves the V head only, not the trunk that the A head shares
+  (``AdaptiveShapingDQN(value_update="value_head")``);
+- ``target_network_y``: eq. 11's target ``y`` from the target network instead of the online one.
 
 One job is (variant, seed, task); a finished job (``<variant>/seed<s>_task<k>.json``) is not run again. With
 ``--report DIR``: ``DIR/README.md`` (the table) and ``DIR/adaptation_dynamics.png`` (return and mean ``V`` over
@@ -90,20 +92,22 @@ class TwoOptimizers(AdaptiveShapingDQN):
         return a_loss.item(), v_loss.item()
 
 
-class ValueHeadOnly(AdaptiveShapingDQN):
-    """Eq. 11 on the V head's weights only: the trunk that the A head shares gets eq. 10's gradient alone."""
+class TargetNetworkY(AdaptiveShapingDQN):
+    """Eq. 11 toward ``y = max_a A(s, a) + V(s)`` of the target network, as DQN targets are."""
 
     def value_loss(self, samples: ReplayBufferSamples) -> th.Tensor:
-        q_net = self.q_net
         with th.no_grad():
-            latent = q_net.trunk(q_net.extract_features(samples.observations, q_net.features_extractor))
-            y = q_net.advantage_head(latent).max(dim=-1).values + q_net.value_head(latent).squeeze(-1)
-        return F.mse_loss(q_net.value_head(latent).squeeze(-1), y)
+            value, advantage = self.q_net_target.value_and_advantage(samples.observations)
+            y = advantage.max(dim=-1).values + value
+        return F.mse_loss(self.q_net.value(samples.observations), y)
 
 
-VARIANTS: dict[str, type] = {"alg2": AdaptiveShapingDQN, "vanilla_maml": VanillaMAMLDQN,
-                             "no_value_update": NoValueUpdate, "target_value_shaping": TargetValueShaping,
-                             "two_optimizers": TwoOptimizers, "value_head_only": ValueHeadOnly}
+#: each variant's class and its arguments
+VARIANTS: dict[str, tuple[type, dict[str, Any]]] = {
+    "alg2": (AdaptiveShapingDQN, {}), "vanilla_maml": (VanillaMAMLDQN, {}), "no_value_update": (NoValueUpdate, {}),
+    "target_value_shaping": (TargetValueShaping, {}), "two_optimizers": (TwoOptimizers, {}),
+    "value_head_only": (AdaptiveShapingDQN, {"value_update": "value_head"}), "target_network_y": (TargetNetworkY, {}),
+}
 
 
 def probed(cls: type, reference: ReferenceValues, every: int) -> type:
@@ -141,12 +145,13 @@ def run_job(variant: str, seed: int, task_index: int, scale: str, meta: str, out
     config = load_config(DOMAIN, scale)
     ctx = get_domain(DOMAIN).context(config, seed)
     [reference] = reference_values([ctx.distribution.task(task_index)], DOMAIN)
-    cls = probed(VARIANTS[variant], reference, config["test"]["eval_interval"])
+    variant_class, variant_kwargs = VARIANTS[variant]
+    cls = probed(variant_class, reference, config["test"]["eval_interval"])
     agents = []
 
     def adapt(ctx_: Any, folder: Path | None, env: Any) -> Any:
         agents.append(cls.from_meta(Path(meta) / f"seed{seed}" / "meta" / "ours" / MODEL_FILE, env,
-                                    **meta_test_agent_kwargs(ctx_)))
+                                    **variant_kwargs, **meta_test_agent_kwargs(ctx_)))
         return agents[-1]
 
     result = meta_test(Method(variant, None, None, adapt, ("adaptation",)), ctx, "adaptation", task_index, None)

@@ -180,3 +180,27 @@ def test_from_meta_loads_the_class_that_was_saved(tmp_path):
     (tmp_path / "junk.zip").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="junk.zip is not a saved Stable-Baselines3 model"):
         AdaptiveShapingDQN.from_meta(tmp_path / "junk.zip", test[0].make_env())
+
+
+def test_value_head_update_keeps_eq11_out_of_the_trunk():
+    model, batch = filled_model(value_update="value_head")
+    paper, _ = filled_model()  # the same seed and data
+    loss = model.value_loss(batch)
+    assert loss.item() == pytest.approx(paper.value_loss(batch).item(), rel=1e-6)  # the same eq. 11 value
+    loss.backward()
+    assert all(p.grad is None for p in model.q_net.trunk.parameters())
+    assert all(p.grad is None for p in model.q_net.advantage_head.parameters())
+    assert all(p.grad.abs().sum() > 0 for p in model.q_net.value_head.parameters())
+    paper.value_loss(batch).backward()  # eq. 11 as written reaches the trunk
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in paper.q_net.trunk.parameters())
+
+
+def test_value_update_is_checked_and_saved(tmp_path):
+    with pytest.raises(ValueError, match="value_update"):
+        AdaptiveShapingDQN("MlpPolicy", gym.make("CartPole-v1"), value_update="trunk")
+    with pytest.raises(ValueError, match="dueling"):
+        AdaptiveShapingDQN("MlpPolicy", gym.make("CartPole-v1"), value_update="value_head",
+                           policy_kwargs={"dueling": False})
+    model = AdaptiveShapingDQN("MlpPolicy", gym.make("CartPole-v1"), value_update="value_head")
+    model.save(tmp_path / "model.zip")
+    assert AdaptiveShapingDQN.load(tmp_path / "model.zip").value_update == "value_head"

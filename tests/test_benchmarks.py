@@ -206,17 +206,6 @@ def test_no_value_update_leaves_the_value_head_alone(adaptation_dynamics):
     assert not any(_changed(head, model.q_net.value_head)) and all(_changed(trunk, model.q_net.trunk))
 
 
-def test_value_head_only_keeps_eq11_out_of_the_trunk(adaptation_dynamics):
-    model, batch = _variant_and_batch(adaptation_dynamics.ValueHeadOnly)
-    model.value_loss(batch).backward()
-    assert all(p.grad is None for p in model.q_net.trunk.parameters())
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.q_net.value_head.parameters())
-    from sb3_metashape import AdaptiveShapingDQN
-
-    paper, _ = _variant_and_batch(AdaptiveShapingDQN)  # the same seed and data: the same loss value
-    assert model.value_loss(batch).item() == pytest.approx(paper.value_loss(batch).item())
-
-
 def test_two_optimizers_keep_separate_adam_moments(adaptation_dynamics):
     model, batch = _variant_and_batch(adaptation_dynamics.TwoOptimizers)
     model.adaptation_step(batch)
@@ -313,3 +302,19 @@ def test_policy_probe_shares_of_a_one_action_policy(shaping_ablation):
     assert row["one_action_share"] == 1.0
     assert row["myopic_share"] == pytest.approx(0.5)
     assert row["controller_agreement"] == pytest.approx(controller_actions(states).mean())
+
+
+def test_target_network_y_regresses_on_the_target_network(adaptation_dynamics):
+    import torch as th
+    import torch.nn.functional as F
+
+    model, batch = _variant_and_batch(adaptation_dynamics.TargetNetworkY)
+    with th.no_grad():
+        for p in model.q_net.advantage_head.parameters():
+            p.add_(1.0)  # online A moves, target A does not
+        value, advantage = model.q_net_target.value_and_advantage(batch.observations)
+        expected = F.mse_loss(model.q_net.value(batch.observations), advantage.max(dim=-1).values + value)
+    assert model.value_loss(batch).item() == pytest.approx(expected.item())
+    online_value, online_advantage = model.q_net.value_and_advantage(batch.observations)
+    online = F.mse_loss(online_value, (online_advantage.max(dim=-1).values + online_value).detach())
+    assert model.value_loss(batch).item() != pytest.approx(online.item())

@@ -13,7 +13,10 @@ from sb3_metashape.meta_dqn.maml import double_dqn_targets, td_loss
 from sb3_metashape.meta_dqn.policies import MD3QNPolicy
 from sb3_metashape.meta_test.base import MetaTestDQN
 
-__all__ = ["AdaptiveShapingDQN", "shaped_n_step_reward"]
+__all__ = ["AdaptiveShapingDQN", "VALUE_UPDATES", "shaped_n_step_reward"]
+
+#: what eq. 11 may move: the whole network (eq. 11 as written) or the V head only
+VALUE_UPDATES = ("network", "value_head")
 
 
 def shaped_n_step_reward(n_step_reward: th.Tensor, value: th.Tensor, next_value: th.Tensor, dones: th.Tensor,
@@ -45,13 +48,25 @@ class AdaptiveShapingDQN(MetaTestDQN):
 
     :param potential_noise: if set, replace ``V`` in ``R'`` by Gaussian noise of this scale (the RANDOM NOISE
         SHAPING ablation of section 5.2); ``None`` (default) is Algorithm 2
+    :param value_update: what eq. 11 moves: ``"network"`` (default, eq. 11 as written: every parameter of
+        ``phi_j``, the trunk that the A head shares included) or ``"value_head"`` (the V head's own weights only, so
+        the trunk learns from eq. 10 alone; dueling networks only). docs/meta_testing.md says what each does.
     :param kwargs: the arguments of SB3's ``DQN``
+    :raises ValueError: an unknown ``value_update``, or ``"value_head"`` on a network without a V head (MDDQN)
     """
 
     def __init__(self, policy: str | type[MD3QNPolicy], env: GymEnv | str | None,
-                 potential_noise: float | None = None, **kwargs: Any) -> None:
+                 potential_noise: float | None = None, value_update: str = "network", **kwargs: Any) -> None:
+        if value_update not in VALUE_UPDATES:
+            raise ValueError(f"value_update must be one of {VALUE_UPDATES}, got {value_update!r}")
         self.potential_noise = potential_noise
+        self.value_update = value_update
         super().__init__(policy, env, **kwargs)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if self.value_update == "value_head" and not self.q_net.dueling:
+            raise ValueError("value_update='value_head' needs a dueling network (a V head); this one has none")
 
     def shaping_potentials(self, samples: ReplayBufferSamples) -> tuple[th.Tensor, th.Tensor]:
         """The potentials ``(V(s_0), V(s_m))`` that shape a batch: the current V head's (or noise), no gradient."""
@@ -74,8 +89,16 @@ class AdaptiveShapingDQN(MetaTestDQN):
         return td_loss(advantage, samples.actions, target, huber=False)
 
     def value_loss(self, samples: ReplayBufferSamples) -> th.Tensor:
-        """Eq. 11 on a batch: ``|| V(s) - y ||^2`` with ``y = max_a A(s, a) + V(s)`` held fixed."""
-        value, advantage = self.q_net.value_and_advantage(samples.observations)
+        """Eq. 11 on a batch: ``|| V(s) - y ||^2`` with ``y = max_a A(s, a) + V(s)`` held fixed; with
+        ``value_update="value_head"`` its gradient reaches the V head's weights only."""
+        if self.value_update == "network":
+            value, advantage = self.q_net.value_and_advantage(samples.observations)
+        else:
+            q_net = self.q_net
+            with th.no_grad():
+                latent = q_net.trunk(q_net.extract_features(samples.observations, q_net.features_extractor))
+                advantage = q_net.advantage_head(latent)
+            value = q_net.value_head(latent).squeeze(-1)
         y = (advantage.max(dim=-1).values + value).detach()
         return F.mse_loss(value, y)
 

@@ -11,15 +11,15 @@ defaults:
     exploration_final_eps: 0.1
   rainbow: {learning_rate: 0.001, v_min: -1.0, v_max: 2.0}   # the meta step size
   test:
-    agent:
-      learning_rate: 0.0005
-      learning_starts: 200
-      train_freq: 4
+    agent:                    # learning_rate, target_update_interval and exploration_fraction chosen by
+      learning_rate: 0.0005   # `sb3-metashape tune --domain mazes --scale small` (NO SHAPING, stock DQN with an MLP,
+      learning_starts: 200    # on meta-training maps, 5000 gradient steps): docs/results/tuning/mazes/TUNING.md;
+      train_freq: 4           # no candidate solves the maps without shaping at that horizon (mean AUC <= 0.14)
       gradient_steps: 1
       batch_size: 32
       buffer_size: 50000
-      target_update_interval: 500
-      exploration_fraction: 0.3
+      target_update_interval: 1000
+      exploration_fraction: 0.1   # of the run's env-step budget
       exploration_final_eps: 0.05
   random_noise_scale: 1.0
   stats: {bootstrap_reps: 2000}
