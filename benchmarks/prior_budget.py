@@ -31,7 +31,7 @@ from sb3_metashape.experiments.cli import parse_seeds
 from sb3_metashape.experiments.config import load_config
 from sb3_metashape.experiments.domains import get_domain
 from sb3_metashape.experiments.methods import MultiTaskMetaTraining, get_method
-from sb3_metashape.experiments.prior_quality import prior_quality, reference_values
+from sb3_metashape.experiments.prior_quality import meta_test_tasks, prior_quality, reference_values
 from sb3_metashape.shaping.potentials import RandomNetworkPotential
 from sb3_metashape.shaping.prior import Prior
 
@@ -97,9 +97,7 @@ def main() -> None:
     distribution = get_domain(DOMAIN).make_distribution(config["distribution"])
     rows = []
     for seed in seeds:
-        _, test = distribution.split(config["split"]["n_train"], max(config["split"]["n_test"], args.n_tasks),
-                                     seed=seed)
-        tasks = list(test)[:args.n_tasks]
+        tasks = meta_test_tasks(DOMAIN, args.scale, seed, args.n_tasks)
         references = reference_values(tasks, DOMAIN)
         floor = RandomNetworkPotential(distribution.observation_space, seed=seed, **distribution.policy_kwargs)
         rows.append({"method": RANDOM, "seed": seed, "budget": 0, **score(floor, tasks, references)["summary"]})
