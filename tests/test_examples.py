@@ -29,3 +29,13 @@ def test_readme_example_reports_auc_and_final_return_of_each_run(tmp_path):
         assert results["mean"][variant]["auc"] == pytest.approx(np.mean([entry["auc"] for entry in runs]))
     assert "mean +- std" in run.stdout and "DQN + prior AUC" in run.stdout
     assert (out / "learning_curves.png").stat().st_size > 1000 and (out / "prior.pt").is_file()
+
+
+def test_policy_maml_example_prints_each_agent_before_and_after(tmp_path):
+    example = _EXAMPLE.with_name("policy_maml_cartpoles.py")
+    run = subprocess.run([sys.executable, str(example), "--meta-timesteps", "1000", "--test-timesteps", "300",
+                          "--n-test-tasks", "1", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=600, check=True)
+    row = run.stdout.strip().splitlines()[-1]
+    assert row.startswith("cartpoles/") and row.count("->") == 2
+    assert (tmp_path / "policy_maml.zip").is_file()

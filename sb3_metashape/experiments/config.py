@@ -31,7 +31,8 @@ import yaml
 __all__ = ["ConfigError", "SCALES", "config_path", "load_config", "merge"]
 
 SCALES = ("smoke", "small", "paper")
-SECTIONS = frozenset({"distribution", "split", "meta", "rainbow", "test", "random_noise_scale", "stats", "tune",
+SECTIONS = frozenset({"distribution", "split", "meta", "rainbow", "policy_maml", "test", "random_noise_scale", "stats",
+                      "tune",
                       "gates"})
 REQUIRED = {
     "split": ("n_train", "n_test"),

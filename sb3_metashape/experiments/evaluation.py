@@ -10,7 +10,8 @@ import gymnasium as gym
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 
 from sb3_metashape.experiments.domains import Context
 from sb3_metashape.experiments.methods import Method, policy_kwargs
@@ -57,7 +58,7 @@ class GradientStepEvaluation(BaseCallback):
         return len(self.returns) < len(self.checkpoints)
 
 
-def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder: Path | None) -> OffPolicyAlgorithm:
+def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder: Path | None) -> BaseAlgorithm:
     """The agent that ``method`` meta-tests with on task ``task_index`` in ``case``.
 
     In the shaping case it is the domain's stock agent with the arguments of ``test.agent``, and the meta-trained
@@ -100,7 +101,10 @@ def meta_test(method: Method, ctx: Context, case: str, task_index: int, folder: 
     eval_env = Monitor(ctx.domain.make_test_env(task_index, ctx.config.get("distribution")))
     eval_env.reset(seed=ctx.seed + 10_000)
     callback = GradientStepEvaluation(eval_env, steps, test["n_eval_episodes"])
-    per_update = agent.train_freq.frequency / max(agent.gradient_steps, 1)
+    if isinstance(agent, OnPolicyAlgorithm):  # a policy-gradient step per rollout of n_steps
+        per_update = agent.n_steps
+    else:
+        per_update = agent.train_freq.frequency / max(agent.gradient_steps, 1)
     budget = int(agent.learning_starts + (test["total_gradient_steps"] + 1) * per_update * agent.n_envs + 1)
     agent.learn(budget, callback=callback)
     return {

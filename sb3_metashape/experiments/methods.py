@@ -14,9 +14,10 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from sb3_metashape.meta_test import AdaptiveShapingDQN, VanillaMAMLDQN
+from sb3_metashape.meta_test import AdaptiveShapingDQN, PolicyGradient, VanillaMAMLDQN
 from sb3_metashape.experiments.domains import CASES, Context
 from sb3_metashape.meta_dqn.meta_dqn import MetaDQN
 from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
@@ -27,6 +28,7 @@ from sb3_metashape.shaping.potentials import (
     euclidean_potential,
     manhattan_potential,
 )
+from sb3_metashape.policy_maml import PolicyMAML
 from sb3_metashape.shaping.prior import Prior
 from sb3_metashape.rainbow import Rainbow
 from sb3_metashape.shaping.wrappers import Potential
@@ -51,7 +53,7 @@ class MetaTrained:
 
 MetaTrainFn = Callable[[Context, TaskSet, Path], MetaTrained]
 PotentialFn = Callable[[Context, Path | None, Task], tuple[Potential, float]]
-AdaptFn = Callable[[Context, Path | None, gym.Env], OffPolicyAlgorithm]
+AdaptFn = Callable[[Context, Path | None, gym.Env], BaseAlgorithm]
 
 
 @dataclass(frozen=True)
@@ -66,6 +68,8 @@ class Method:
     :param cases: the meta-testing cases it takes part in
     :param domains: the domains it applies to (``None``: all)
     :param meta_train_as: reuse another method's meta-training (VANILLA MAML meta-tests OURS' theta)
+    :param config_section: the section of the domain's config with this method's own settings (a part of its jobs'
+        keys), e.g. ``"policy_maml"``; ``None``: none
     """
 
     name: str
@@ -75,6 +79,7 @@ class Method:
     cases: tuple[str, ...]
     domains: frozenset[str] | None = None
     meta_train_as: str | None = None
+    config_section: str | None = None
     description: str = field(default="", compare=False)
 
     @property
@@ -130,6 +135,17 @@ def _rainbow_meta_train(ctx: Context, train: TaskSet, folder: Path) -> MetaTrain
         buffer_size=meta["buffer_size"] * max(1, len(train) // k), n_steps=meta.get("n_steps", 3),
         policy_kwargs=dict(train.policy_kwargs), **ctx.config.get("rainbow", {}),
     ).learn(meta["total_timesteps"])
+    model.save(folder / MODEL_FILE)
+    return MetaTrained(folder, model.num_timesteps, model._n_updates)
+
+
+def _policy_maml_meta_train(ctx: Context, train: TaskSet, folder: Path) -> MetaTrained:
+    """POLICY-BASED MAML with the shared collection schedule and update count of the config's ``meta`` section
+    (one TRPO step per update) and its own settings from the ``policy_maml`` section."""
+    meta = ctx.config["meta"]
+    shared = {key: meta[key] for key in ("meta_batch_size", "steps_per_task", "gradient_steps")}
+    model = PolicyMAML(ctx.domain.policy, train, seed=ctx.seed, device="cpu", **shared,
+                       **ctx.config.get("policy_maml", {})).learn(meta["total_timesteps"])
     model.save(folder / MODEL_FILE)
     return MetaTrained(folder, model.num_timesteps, model._n_updates)
 
@@ -220,8 +236,23 @@ def _rainbow_adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicy
     return model
 
 
+def _policy_gradient_adapt(ctx: Context, folder: Path | None, env: gym.Env) -> BaseAlgorithm:
+    """Policy-gradient steps from POLICY-BASED MAML's theta, one per ``train_freq / gradient_steps`` env steps of
+    the shared agent settings, after the same ``learning_starts``."""
+    assert folder is not None
+    agent = meta_test_agent_kwargs(ctx)
+    train_freq, gradient_steps = agent["train_freq"], agent.get("gradient_steps", 1)
+    if not isinstance(train_freq, int) or gradient_steps < 1 or train_freq % gradient_steps:
+        raise ValueError(f"policy-gradient meta-testing needs a whole number of env steps per update; test.agent has "
+                         f"train_freq {train_freq!r} and gradient_steps {gradient_steps!r}")
+    return PolicyGradient.from_meta(folder / MODEL_FILE, env, n_steps=train_freq // gradient_steps,
+                                    learning_starts=agent["learning_starts"], seed=agent["seed"],
+                                    device=agent["device"])
+
+
 # --- the registry -------------------------------------------------------------------------------------------------
 MAZES = frozenset({"mazes"})
+DISCRETE = frozenset({"cartpoles", "mazes", "coinrun"})
 
 METHODS: dict[str, Method] = {m.name: m for m in [
     Method("ours", MultiTaskMetaTraining(MetaDQN), _prior_potential, _from_theta(AdaptiveShapingDQN), CASES,
@@ -237,6 +268,9 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            description="MetaDQN without the dueling head: V = max_a Q, A = Q - V"),
     Method("vanilla_maml", None, None, _from_theta(VanillaMAMLDQN), ("adaptation",), meta_train_as="ours",
            description="Q-learning from OURS' theta without shaping"),
+    Method("policy_maml", _policy_maml_meta_train, None, _policy_gradient_adapt, ("adaptation",), DISCRETE,
+           config_section="policy_maml",
+           description="MAML-RL: REINFORCE inner step, TRPO outer step through it (Finn, Abbeel and Levine 2017)"),
     Method("manhattan", None, _fixed(manhattan_potential), None, ("shaping",), MAZES,
            description="negative Manhattan distance to the goal"),
     Method("euclidean", None, _fixed(euclidean_potential), None, ("shaping",), MAZES,

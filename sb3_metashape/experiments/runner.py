@@ -110,6 +110,9 @@ class Job:
         config = self.config
         inputs: dict[str, Any] = {"kind": self.kind, "domain": self.domain, "method": self.method, "seed": self.seed,
                                   "distribution": config.get("distribution")}
+        section = get_method(self.method).config_section
+        if section is not None:  # a method's own settings (not part of the other methods' keys)
+            inputs[section] = config.get(section)
         if self.kind == META_TRAIN:
             inputs.update(meta=config["meta"], rainbow=config.get("rainbow"), train=list(self.train_indices))
         else:

@@ -11,6 +11,8 @@ defaults:
     exploration_fraction: 0.5
     exploration_final_eps: 0.05
   rainbow: {learning_rate: 0.001, v_min: -10.0, v_max: 110.0}
+  policy_maml:                # POLICY-BASED MAML: MAML-RL's fast lr and max KL; learning_rate: its value head (baseline)
+    {inner_learning_rate: 0.1, target_kl: 0.01, gae_lambda: 1.0, learning_rate: 0.001}
   test:                       # meta-testing: the same collection per gradient step for every method
     agent:                    # learning_rate, train_freq, gradient_steps, target_update_interval and
       learning_rate: 0.001    # exploration_fraction chosen by `sb3-metashape tune --scale small` (NO SHAPING on

@@ -1,0 +1,186 @@
+"""MAML-RL (Finn, Abbeel and Levine 2017) as pure functions of a parameter dict: the policy-gradient inner step,
+the outer surrogate through it, and the TRPO step that the outer loop takes.
+
+The network is any module that maps observations to the logits of a categorical policy
+(:class:`~sb3_metashape.policy_maml.policies.PolicyLogits`); its parameters are passed explicitly, so the outer
+objective can differentiate through the inner step (``torch.func.functional_call``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch as th
+import torch.nn.functional as F
+from sb3_contrib.common.utils import conjugate_gradient_solver
+from torch import nn
+from torch.func import functional_call, vmap
+
+__all__ = ["PGBatch", "log_probs", "reinforce_loss", "inner_step", "adapted_params", "surrogate_loss", "categorical_kl",
+           "MetaObjective", "TRPOStats", "trpo_step"]
+
+Params = dict[str, th.Tensor]
+
+
+class PGBatch(NamedTuple):
+    """On-policy data of one task: observations, actions and their advantages (fixed, no gradient)."""
+
+    observations: th.Tensor
+    actions: th.Tensor  # (T,) long
+    advantages: th.Tensor  # (T,)
+
+
+def log_probs(logits: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    """``log pi(a|s)`` of a categorical policy with these logits."""
+    return F.log_softmax(logits, dim=-1).gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+
+
+def reinforce_loss(logits: th.Tensor, actions: th.Tensor, advantages: th.Tensor) -> th.Tensor:
+    """The inner loss of MAML-RL, REINFORCE with a baseline: ``-mean_t log pi(a_t|s_t) A_t``."""
+    return -(log_probs(logits, actions) * advantages).mean()
+
+
+def inner_step(net: nn.Module, params: Params, batch: PGBatch, alpha: float, first_order: bool = False) -> Params:
+    """The inner step ``phi_i = theta - alpha grad_theta L_i^PG(theta)``: one vanilla policy-gradient step on task
+    ``i``'s trajectories sampled with theta (``torch.func``, so it runs under ``vmap`` over tasks).
+
+    :return: ``phi_i``, differentiable in ``theta`` unless ``first_order``
+    """
+
+    def loss(p: Params) -> th.Tensor:
+        return reinforce_loss(functional_call(net, p, (batch.observations,)), batch.actions, batch.advantages)
+
+    grads = th.func.grad(loss)(params)
+    if first_order:
+        grads = {name: g.detach() for name, g in grads.items()}
+    return {name: params[name] - alpha * grads[name] for name in params}
+
+
+def adapted_params(net: nn.Module, params: Params, batches: PGBatch, alpha: float) -> Params:
+    """Every task's ``phi_i`` (no gradient), stacked along a leading task dim, from batches stacked the same way."""
+    with th.no_grad():
+        return vmap(lambda batch: inner_step(net, params, PGBatch(*batch), alpha, first_order=True),
+                    randomness="same")(tuple(batches))
+
+
+def surrogate_loss(logits: th.Tensor, old_log_probs: th.Tensor, actions: th.Tensor,
+                   advantages: th.Tensor) -> th.Tensor:
+    """TRPO's surrogate ``-mean_t pi(a_t|s_t) / pi_old(a_t|s_t) A_t`` on data sampled with ``pi_old``."""
+    return -(th.exp(log_probs(logits, actions) - old_log_probs) * advantages).mean()
+
+
+def categorical_kl(old_logits: th.Tensor, logits: th.Tensor) -> th.Tensor:
+    """``mean_s KL(pi_old(.|s) || pi(.|s))`` of two categorical policies."""
+    old = F.log_softmax(old_logits, dim=-1)
+    return (old.exp() * (old - F.log_softmax(logits, dim=-1))).sum(-1).mean()
+
+
+class MetaObjective:
+    """The outer objective of MAML-RL, with the KL that bounds its step, for the tasks of one iteration.
+
+    For each task ``i``: ``phi_i(theta)`` is the inner step on its pre-update batch, and its post-update batch was
+    sampled with ``phi_i(theta_0)``, theta_0 being the parameters of the first call. The loss is
+    ``mean_i surrogate(phi_i(theta))`` on the post-update batches (ratios to the policies that sampled them), the
+    constraint ``mean_i KL(pi_{phi_i(anchor)} || pi_{phi_i(theta)})`` on their observations, with the anchor set
+    by :meth:`set_anchor` (at first: theta_0). Tasks are batched with ``torch.func.vmap``.
+
+    :param net: observations -> logits
+    :param pre: the pre-update batches stacked over tasks (leading dim K): advantages of the inner step
+    :param post: the post-update batches stacked the same way: advantages of the outer step
+    :param alpha: the inner step size
+    :param first_order: no gradient through the inner step
+    """
+
+    def __init__(self, net: nn.Module, pre: PGBatch, post: PGBatch, alpha: float, first_order: bool = False) -> None:
+        self.net, self.pre, self.post, self.alpha, self.first_order = net, pre, post, alpha, first_order
+        self.data_log_probs: th.Tensor | None = None
+        self.anchor_logits: th.Tensor | None = None
+
+    def post_logits(self, params: Params) -> th.Tensor:
+        """The logits of ``pi_{phi_i(params)}`` on each task's post-update observations, ``(K, T, n_actions)``."""
+
+        def one_task(p: Params, pre: tuple[th.Tensor, ...], post_obs: th.Tensor) -> th.Tensor:
+            phi = inner_step(self.net, p, PGBatch(*pre), self.alpha, self.first_order)
+            return functional_call(self.net, phi, (post_obs,))
+
+        return vmap(one_task, in_dims=(None, 0, 0), randomness="same")(params, tuple(self.pre),
+                                                                       self.post.observations)
+
+    def set_anchor(self, params: Params) -> None:
+        """Measure the KL from the adapted policies at ``params`` from now on."""
+        with th.no_grad():
+            self.anchor_logits = self.post_logits(params).detach()
+
+    def __call__(self, params: Params) -> tuple[th.Tensor, th.Tensor]:
+        """``(outer loss, KL)`` at ``params``."""
+        logits = self.post_logits(params)
+        if self.data_log_probs is None:
+            self.data_log_probs = log_probs(logits, self.post.actions).detach()
+            self.anchor_logits = logits.detach()
+        loss = surrogate_loss(logits, self.data_log_probs, self.post.actions, self.post.advantages)
+        return loss, categorical_kl(self.anchor_logits, logits)
+
+
+class TRPOStats(NamedTuple):
+    """What one TRPO step did."""
+
+    loss_before: float
+    loss_after: float
+    kl: float
+    accepted: bool
+
+
+def _flat(tensors: tuple[th.Tensor, ...]) -> th.Tensor:
+    return th.cat([t.reshape(-1) for t in tensors])
+
+
+def _unflat(vector: th.Tensor, like: Params) -> Params:
+    out, start = {}, 0
+    for name, p in like.items():
+        out[name] = vector[start:start + p.numel()].view_as(p)
+        start += p.numel()
+    return out
+
+
+def trpo_step(objective: Callable[[Params], tuple[th.Tensor, th.Tensor]], params: Params, max_kl: float,
+              damping: float = 1e-5, cg_max_steps: int = 10, backtrack_ratio: float = 0.8,
+              max_backtracks: int = 15) -> tuple[Params, TRPOStats]:
+    """One TRPO step (Schulman et al. 2015) on ``objective``: natural-gradient direction by conjugate gradient on
+    Fisher-vector products (Hessian-vector products of the KL), scaled to the trust region's boundary, then a
+    backtracking line search that accepts the first point that lowers the loss and keeps ``KL <= max_kl``.
+
+    :param objective: ``params -> (loss, KL to the data's policy)``; the KL must be 0 at ``params``
+    :param params: the current parameters (leaf tensors that require grad)
+    :param max_kl: the trust region's bound
+    :param damping: added to the Fisher matrix (``F + damping I``)
+    :param cg_max_steps: conjugate-gradient iterations
+    :param backtrack_ratio: step shrink factor of the line search
+    :param max_backtracks: line-search tries
+    :return: the new parameters (``params`` themselves when no point was accepted) and the step's statistics
+    """
+    names = list(params)
+    values = [params[n] for n in names]
+    loss, kl = objective(params)
+    gradient = _flat(th.autograd.grad(loss, values, retain_graph=True))
+    kl_gradient = _flat(th.autograd.grad(kl, values, create_graph=True))
+
+    def fisher_vector(vector: th.Tensor) -> th.Tensor:
+        return _flat(th.autograd.grad(kl_gradient @ vector, values, retain_graph=True)) + damping * vector
+
+    direction = conjugate_gradient_solver(fisher_vector, -gradient.detach(), max_iter=cg_max_steps)
+    curvature = float(direction @ fisher_vector(direction))
+    theta = _flat(tuple(v.detach() for v in values))
+    stats = TRPOStats(loss.item(), loss.item(), 0.0, False)
+    if not math.isfinite(curvature) or curvature <= 0:
+        return params, stats
+    full_step = direction * math.sqrt(2 * max_kl / curvature)
+    for k in range(max_backtracks):
+        candidate = {n: p.clone().requires_grad_(True) for n, p in
+                     _unflat(theta + backtrack_ratio**k * full_step, params).items()}
+        new_loss, new_kl = objective(candidate)
+        if new_kl.item() <= max_kl and new_loss.item() < loss.item():
+            return ({n: p.detach() for n, p in candidate.items()},
+                    TRPOStats(loss.item(), new_loss.item(), new_kl.item(), True))
+    return params, stats

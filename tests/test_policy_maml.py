@@ -1,0 +1,190 @@
+"""POLICY-BASED MAML: the inner step against an explicit REINFORCE sum, the meta-gradient against finite differences,
+TRPO's KL bound, and meta-learning on two-armed bandits; its meta-testing agent and its registry entry."""
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from torch import nn
+
+from sb3_metashape.experiments.config import load_config, merge
+from sb3_metashape.experiments.runner import META_TRAIN, Job
+from sb3_metashape.meta_test import PolicyGradient
+from sb3_metashape.policy_maml import PolicyMAML
+from sb3_metashape.policy_maml.maml_rl import (
+    MetaObjective,
+    PGBatch,
+    adapted_params,
+    categorical_kl,
+    inner_step,
+    trpo_step,
+)
+from sb3_metashape.tasks import CartPoles, TaskSampler
+
+
+def _batch(generator: th.Generator, k: int | None, t: int, obs_dim: int = 3) -> PGBatch:
+    shape = (t,) if k is None else (k, t)
+    return PGBatch(th.randn(*shape, obs_dim, generator=generator, dtype=th.float64),
+                   th.randint(0, 2, shape, generator=generator),
+                   th.randn(*shape, generator=generator, dtype=th.float64))
+
+
+def _tiny_policy(seed: int = 0) -> nn.Module:
+    th.manual_seed(seed)
+    return nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.Linear(4, 2)).double()
+
+
+def test_inner_step_is_one_reinforce_step_on_the_trajectory():
+    generator = th.Generator().manual_seed(0)
+    net = nn.Linear(3, 2, bias=False).double()
+    batch = _batch(generator, None, 5)
+    alpha = 0.3
+    phi = inner_step(net, dict(net.named_parameters()), batch, alpha)
+    # REINFORCE by hand: grad_W log softmax(W s)_a = (e_a - pi(s)) s^T, averaged over the steps with weights A_t
+    w = net.weight.detach()
+    expected = w.clone()
+    for s, a, advantage in zip(*batch):
+        pi = th.softmax(w @ s, dim=0)
+        expected += alpha / 5 * advantage * th.outer(th.eye(2, dtype=th.float64)[a] - pi, s)
+    th.testing.assert_close(phi["weight"], expected)
+
+
+def test_meta_gradient_through_the_inner_step_matches_finite_differences():
+    generator = th.Generator().manual_seed(1)
+    net = _tiny_policy()
+    pre, post = _batch(generator, 2, 6), _batch(generator, 2, 6)
+    params = dict(net.named_parameters())
+    objective = MetaObjective(net, pre, post, alpha=0.5)
+    loss, _ = objective(params)
+    grads = th.autograd.grad(loss, list(params.values()))
+    first_order = th.autograd.grad(MetaObjective(net, pre, post, 0.5, first_order=True)(params)[0],
+                                   list(params.values()))
+    eps = 1e-6
+    for (name, p), g, g_first in zip(params.items(), grads, first_order):
+        numeric = th.zeros_like(p)
+        for index in np.ndindex(*p.shape):
+            values = {}
+            for sign in (1, -1):
+                shifted = {n: q.detach().clone().requires_grad_(True) for n, q in params.items()}
+                with th.no_grad():
+                    shifted[name][index] += sign * eps
+                values[sign] = objective(shifted)[0].item()
+            numeric[index] = (values[1] - values[-1]) / (2 * eps)
+        th.testing.assert_close(g, numeric, atol=1e-7, rtol=1e-5)
+        if name == "0.weight":  # the second-order term matters: the first-order gradient is another one
+            assert (g - g_first).abs().max() > 1e-3
+
+
+def test_a_trpo_step_stays_inside_its_trust_region_and_lowers_the_surrogate():
+    generator = th.Generator().manual_seed(2)
+    net = _tiny_policy(1)
+    pre, post = _batch(generator, 3, 8), _batch(generator, 3, 8)
+    params = dict(net.named_parameters())
+    objective = MetaObjective(net, pre, post, alpha=0.5)
+    before_logits = objective.post_logits(params).detach()
+    loss_before = objective(params)[0].item()
+    new, stats = trpo_step(objective, params, max_kl=0.01)
+    assert stats.accepted
+    after = {n: p.clone().requires_grad_(True) for n, p in new.items()}
+    measured = categorical_kl(before_logits, objective.post_logits(after)).item()  # computed again, not the stats
+    assert 0.001 < measured <= 0.01
+    assert objective(after)[0].item() < loss_before
+
+
+class TwoArmedBandits(TaskSampler):
+    """One-step tasks: pull arm 0 or 1; the good arm (reward 1, else 0) is ``index % 2``."""
+
+    def __init__(self) -> None:
+        super().__init__("bandits", gamma=0.99)
+
+    def _params(self, index: int) -> dict[str, Any]:
+        return {"good": index % 2}
+
+    def _param_key(self, params: dict[str, Any]) -> Any:
+        return params["good"]
+
+    def _max_distinct_tasks(self) -> int:
+        return 2
+
+    def make_env(self, task: Any) -> gym.Env:
+        return _Bandit(task.params["good"])
+
+    @property
+    def observation_space(self) -> gym.spaces.Space:
+        return gym.spaces.Box(0.0, 1.0, (1,), np.float32)
+
+    @property
+    def action_space(self) -> gym.spaces.Space:
+        return gym.spaces.Discrete(2)
+
+
+class _Bandit(gym.Env):
+    observation_space = gym.spaces.Box(0.0, 1.0, (1,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def __init__(self, good: int) -> None:
+        self.good = good
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        return np.ones(1, np.float32), {}
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
+        return np.ones(1, np.float32), float(action == self.good), True, False, {}
+
+
+def _good_arm_after_one_step(model: PolicyMAML, sampler: TaskSampler, seed: int) -> float:
+    """P(good arm) after one inner step on 20 pulls, averaged over both tasks and 10 draws of the pulls."""
+    th.manual_seed(seed)
+    theta = dict(model.actor.named_parameters())
+    obs = th.ones(20, 1)
+    probabilities = []
+    for good in (0, 1):
+        for _ in range(10):
+            with th.no_grad():
+                actions = th.distributions.Categorical(logits=model.actor(obs)).sample()
+                advantages = (actions == good).float() - model.policy.predict_values(obs).flatten()
+                advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)  # as in meta-training
+            phi = adapted_params(model.actor, theta, PGBatch(obs[None], actions[None], advantages[None]),
+                                 model.inner_learning_rate)
+            phi = {name: p[0] for name, p in phi.items()}
+            logits = th.func.functional_call(model.actor, phi, (obs[:1],))
+            probabilities.append(th.softmax(logits, -1)[0, good].item())
+    return float(np.mean(probabilities))
+
+
+def test_on_bandits_one_step_from_the_meta_learned_theta_beats_one_from_a_random_init():
+    sampler = TwoArmedBandits()
+    kwargs = dict(meta_batch_size=2, steps_per_task=40, seed=0,
+                  device="cpu", policy_kwargs={"net_arch": [16]})
+    random_init = PolicyMAML("MlpPolicy", sampler, **kwargs)
+    meta = PolicyMAML("MlpPolicy", sampler, **kwargs).learn(2 * 40 * 40)
+    before, after = _good_arm_after_one_step(random_init, sampler, 0), _good_arm_after_one_step(meta, sampler, 0)
+    assert after > before + 0.2, (before, after)  # seeds 0-2: 0.56 against 0.83-0.99
+
+
+def test_meta_training_counts_and_the_policy_gradient_agent_from_its_theta(tmp_path):
+    train, test = CartPoles(max_episode_steps=50).split(6, 1, seed=0)
+    model = PolicyMAML("MlpPolicy", train, meta_batch_size=3, steps_per_task=20, gradient_steps=2, seed=0,
+                       device="cpu").learn(300)
+    assert (model.num_timesteps, model._n_updates) == (300, 10)  # as MetaDQN: 5 iterations x 2 updates
+    model.save(tmp_path / "policy_maml.zip")
+    agent = PolicyGradient.from_meta(tmp_path / "policy_maml.zip", test[0].make_env(), n_steps=4,
+                                     learning_starts=20, seed=0, device="cpu")
+    assert agent.learning_rate == model.inner_learning_rate
+    for name, value in model.policy.state_dict().items():
+        th.testing.assert_close(agent.policy.state_dict()[name], value)
+    agent.learn(100)
+    assert agent._n_updates == (100 - 20) // 4  # no update before learning_starts, then one per 4 env steps
+    with pytest.raises(ValueError, match="meta-trained on observations"):
+        PolicyGradient.from_meta(tmp_path / "policy_maml.zip", TwoArmedBandits().task(0).make_env(), device="cpu")
+
+
+def test_the_policy_maml_section_is_part_of_only_its_own_jobs_keys():
+    config = load_config("cartpoles", "smoke")
+    other = merge(config, {"policy_maml": {"inner_learning_rate": 0.2}})
+    for method, changes in (("policy_maml", True), ("ours", False)):
+        jobs = [Job(META_TRAIN, "cartpoles", method, 0, c, train_indices=(1, 2)) for c in (config, other)]
+        assert (jobs[0].key != jobs[1].key) == changes, method
