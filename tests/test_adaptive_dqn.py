@@ -162,15 +162,17 @@ def test_from_meta_loads_the_class_that_was_saved(tmp_path):
     from stable_baselines3 import DQN
 
     from sb3_metashape import NaiveAveragingDQN
-    from sb3_metashape.meta_dqn.multitask_dqn import saved_algorithm
+    from sb3_metashape.common.saved import saved_algorithm, subclasses
+    from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
 
     train, test = CartPoles().split(4, 1, seed=0)
     naive = NaiveAveragingDQN("MlpPolicy", train, meta_batch_size=2, steps_per_task=10, batch_size=8, seed=0)
     meta = MetaDQN("MlpPolicy", train, meta_batch_size=2, steps_per_task=10, batch_size=8, seed=0)
     for model in (naive, meta):
         model.save(tmp_path / f"{type(model).__name__}.zip")
-        assert saved_algorithm(tmp_path / f"{type(model).__name__}.zip") is type(model)
-    assert saved_algorithm(tmp_path / "NaiveAveragingDQN") is NaiveAveragingDQN  # without the suffix, as SB3's load
+        assert saved_algorithm(tmp_path / f"{type(model).__name__}.zip", subclasses(MultiTaskDQN)) is type(model)
+    # without the suffix, as SB3's load
+    assert saved_algorithm(tmp_path / "NaiveAveragingDQN", subclasses(MultiTaskDQN)) is NaiveAveragingDQN
     adapted = AdaptiveShapingDQN.from_meta(tmp_path / "NaiveAveragingDQN.zip", test[0].make_env(), seed=0)
     for (name, a), b in zip(naive.policy.state_dict().items(), adapted.policy.state_dict().values()):
         assert th.equal(a, b), name

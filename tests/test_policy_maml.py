@@ -1,5 +1,6 @@
-"""POLICY-BASED MAML: the inner step against an explicit REINFORCE sum, the meta-gradient against finite differences,
-TRPO's KL bound, and meta-learning on two-armed bandits; its meta-testing agent and its registry entry."""
+"""POLICY-BASED MAML and NORML: the inner step against an explicit REINFORCE sum, meta-gradients against finite
+differences, TRPO's KL bound, meta-learning on two-armed bandits, NORML's learned advantage in place of the rewards,
+the meta-testing agent and the registry entry."""
 
 from typing import Any
 
@@ -188,3 +189,84 @@ def test_the_policy_maml_section_is_part_of_only_its_own_jobs_keys():
     for method, changes in (("policy_maml", True), ("ours", False)):
         jobs = [Job(META_TRAIN, "cartpoles", method, 0, c, train_indices=(1, 2)) for c in (config, other)]
         assert (jobs[0].key != jobs[1].key) == changes, method
+
+
+def test_norml_meta_gradient_reaches_its_learned_advantage_and_matches_finite_differences():
+    generator = th.Generator().manual_seed(3)
+    net = _tiny_policy(2)
+    th.manual_seed(3)
+    advantage = nn.Linear(3 + 2 + 3, 1).double()  # A_psi(s, a, s') on [s, onehot(a), s']
+
+    def inner_advantages(params, batch, next_obs):
+        inputs = th.cat([batch.observations, nn.functional.one_hot(batch.actions, 2).double(), next_obs], -1)
+        psi = {name[len("advantage."):]: p for name, p in params.items() if name.startswith("advantage.")}
+        return th.func.functional_call(advantage, psi, (inputs,)).squeeze(-1)
+
+    pre, post = _batch(generator, 2, 6), _batch(generator, 2, 6)
+    pre_next = th.randn(2, 6, 3, generator=generator, dtype=th.float64)
+    params = {**dict(net.named_parameters()), **{"advantage." + n: p for n, p in advantage.named_parameters()}}
+    objective = MetaObjective(net, pre, post, 0.5, inner_advantages=inner_advantages, pre_next_observations=pre_next)
+    loss, _ = objective(params)
+    grad = th.autograd.grad(loss, [params["advantage.weight"]])[0]
+    assert grad.abs().max() > 1e-4  # psi is meta-learned through the inner step
+    eps = 1e-6
+    for index in np.ndindex(*grad.shape):
+        values = {}
+        for sign in (1, -1):
+            shifted = {n: q.detach().clone().requires_grad_(True) for n, q in params.items()}
+            with th.no_grad():
+                shifted["advantage.weight"][index] += sign * eps
+            values[sign] = objective(shifted)[0].item()
+        assert grad[index].item() == pytest.approx((values[1] - values[-1]) / (2 * eps), abs=1e-7, rel=1e-5)
+    rewards_changed = pre._replace(advantages=pre.advantages * -3)  # the rewards' advantages do not enter
+    other = MetaObjective(net, rewards_changed, post, 0.5, inner_advantages=inner_advantages,
+                          pre_next_observations=pre_next)
+    th.testing.assert_close(other.post_logits(params), objective.post_logits(params))
+
+
+class _Recorder(nn.Module):
+    """A 'learned advantage' that keeps what it was asked about and answers s'[0] - s[0]."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def forward(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        self.seen.append((obs.numpy().reshape(-1, obs.shape[-1]), next_obs.numpy().reshape(-1, obs.shape[-1])))
+        return next_obs[..., 0] - obs[..., 0]
+
+
+class _Transitions(gym.Wrapper):
+    """Keeps every (s, s') the env produced, the terminal s' at an episode's end; rewards scaled by ``scale``."""
+
+    def __init__(self, env: gym.Env, scale: float = 1.0) -> None:
+        super().__init__(env)
+        self.scale, self.pairs, self.last = scale, [], None
+
+    def reset(self, **kwargs):
+        self.last, info = self.env.reset(**kwargs)
+        return self.last, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.pairs.append((self.last, obs))
+        self.last = obs
+        return obs, self.scale * reward, terminated, truncated, info
+
+
+def test_norml_meta_testing_reads_s_next_and_never_the_rewards():
+    task = CartPoles(max_episode_steps=7).split(2, 1, seed=0)[1][0]
+    final = {}
+    for scale in (1.0, -5.0):
+        for learned in (True, False):
+            env = _Transitions(task.make_env(), scale)
+            recorder = _Recorder() if learned else None
+            agent = PolicyGradient("MlpPolicy", env, n_steps=4, learned_advantage=recorder, seed=0, device="cpu")
+            agent.learn(40)
+            final[scale, learned] = th.nn.utils.parameters_to_vector(agent.policy.parameters()).detach()
+            if learned:  # every (s, s') asked about is a real transition, terminal ones included (7-step episodes)
+                asked = np.concatenate([np.concatenate(pair, axis=1) for pair in recorder.seen])
+                real = np.array([np.concatenate(pair) for pair in env.pairs[: len(asked)]])
+                np.testing.assert_allclose(asked, real, rtol=1e-6)
+    th.testing.assert_close(final[1.0, True], final[-5.0, True])  # NORML: the rewards change nothing
+    assert not th.allclose(final[1.0, False], final[-5.0, False])  # from the rewards: they do

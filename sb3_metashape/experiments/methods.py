@@ -28,15 +28,15 @@ from sb3_metashape.shaping.potentials import (
     euclidean_potential,
     manhattan_potential,
 )
-from sb3_metashape.policy_maml import PolicyMAML
+from sb3_metashape.policy_maml import NoRML, PolicyMAML
 from sb3_metashape.shaping.prior import Prior
 from sb3_metashape.rainbow import Rainbow
 from sb3_metashape.shaping.wrappers import Potential
 from sb3_metashape.tasks import GridMazes, Task, TaskSet
 from sb3_metashape.tasks.meta_batch import MetaBatchVecEnv
 
-__all__ = ["Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "OraclePotential", "get_method",
-           "meta_test_agent_kwargs", "policy_kwargs"]
+__all__ = ["Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "OraclePotential", "PolicyGradientMetaTraining",
+           "get_method", "meta_test_agent_kwargs", "policy_kwargs"]
 
 MODEL_FILE = "model.zip"
 PRIOR_FILE = "prior.pt"
@@ -139,15 +139,23 @@ def _rainbow_meta_train(ctx: Context, train: TaskSet, folder: Path) -> MetaTrain
     return MetaTrained(folder, model.num_timesteps, model._n_updates)
 
 
-def _policy_maml_meta_train(ctx: Context, train: TaskSet, folder: Path) -> MetaTrained:
-    """POLICY-BASED MAML with the shared collection schedule and update count of the config's ``meta`` section
-    (one TRPO step per update) and its own settings from the ``policy_maml`` section."""
-    meta = ctx.config["meta"]
-    shared = {key: meta[key] for key in ("meta_batch_size", "steps_per_task", "gradient_steps")}
-    model = PolicyMAML(ctx.domain.policy, train, seed=ctx.seed, device="cpu", **shared,
-                       **ctx.config.get("policy_maml", {})).learn(meta["total_timesteps"])
-    model.save(folder / MODEL_FILE)
-    return MetaTrained(folder, model.num_timesteps, model._n_updates)
+@dataclass(frozen=True)
+class PolicyGradientMetaTraining:
+    """Meta-training of POLICY-BASED MAML or NORML with the shared collection schedule and update count of the
+    config's ``meta`` section (one TRPO step per update) and their own settings from its ``policy_maml`` section.
+
+    :param cls: ``PolicyMAML`` or ``NoRML``
+    """
+
+    cls: type[PolicyMAML]
+
+    def __call__(self, ctx: Context, train: TaskSet, folder: Path) -> MetaTrained:
+        meta = ctx.config["meta"]
+        shared = {key: meta[key] for key in ("meta_batch_size", "steps_per_task", "gradient_steps")}
+        model = self.cls(ctx.domain.policy, train, seed=ctx.seed, device="cpu", **shared,
+                         **ctx.config.get("policy_maml", {})).learn(meta["total_timesteps"])
+        model.save(folder / MODEL_FILE)
+        return MetaTrained(folder, model.num_timesteps, model._n_updates)
 
 
 # --- shaping-only potentials ---------------------------------------------------------------------------------
@@ -237,8 +245,8 @@ def _rainbow_adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicy
 
 
 def _policy_gradient_adapt(ctx: Context, folder: Path | None, env: gym.Env) -> BaseAlgorithm:
-    """Policy-gradient steps from POLICY-BASED MAML's theta, one per ``train_freq / gradient_steps`` env steps of
-    the shared agent settings, after the same ``learning_starts``."""
+    """Policy-gradient steps from POLICY-BASED MAML's or NORML's theta, one per ``train_freq / gradient_steps`` env
+    steps of the shared agent settings, after the same ``learning_starts``."""
     assert folder is not None
     agent = meta_test_agent_kwargs(ctx)
     train_freq, gradient_steps = agent["train_freq"], agent.get("gradient_steps", 1)
@@ -268,9 +276,12 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            description="MetaDQN without the dueling head: V = max_a Q, A = Q - V"),
     Method("vanilla_maml", None, None, _from_theta(VanillaMAMLDQN), ("adaptation",), meta_train_as="ours",
            description="Q-learning from OURS' theta without shaping"),
-    Method("policy_maml", _policy_maml_meta_train, None, _policy_gradient_adapt, ("adaptation",), DISCRETE,
-           config_section="policy_maml",
+    Method("policy_maml", PolicyGradientMetaTraining(PolicyMAML), None, _policy_gradient_adapt, ("adaptation",),
+           DISCRETE, config_section="policy_maml",
            description="MAML-RL: REINFORCE inner step, TRPO outer step through it (Finn, Abbeel and Levine 2017)"),
+    Method("norml", PolicyGradientMetaTraining(NoRML), None, _policy_gradient_adapt, ("adaptation",), DISCRETE,
+           config_section="policy_maml",
+           description="POLICY-BASED MAML with a learned advantage A(s, a, s') in the inner step (Yang et al. 2019)"),
     Method("manhattan", None, _fixed(manhattan_potential), None, ("shaping",), MAZES,
            description="negative Manhattan distance to the goal"),
     Method("euclidean", None, _fixed(euclidean_potential), None, ("shaping",), MAZES,

@@ -10,10 +10,8 @@ the update differs.
 from __future__ import annotations
 
 import io
-import json
 import pickle
 import random
-import zipfile
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -31,7 +29,7 @@ from sb3_metashape.shaping.prior import Prior
 from sb3_metashape.meta_dqn.buffers import TaskReplayBuffers
 from sb3_metashape.tasks.base import Task, TaskSampler, TaskSet
 
-__all__ = ["MultiTaskDQN", "CheckpointError", "saved_algorithm"]
+__all__ = ["MultiTaskDQN", "CheckpointError"]
 
 SelfMultiTaskDQN = TypeVar("SelfMultiTaskDQN", bound="MultiTaskDQN")
 _CHECKPOINT_FORMAT = "sb3_metashape.checkpoint/1"
@@ -119,7 +117,7 @@ class MultiTaskDQN(DQN):
         self.steps_per_task = steps_per_task
         self.huber = huber
         self.meta_iterations = 0
-        self.algorithm = type(self).__name__  # saved in the zip: what saved_algorithm() reads
+        self.algorithm = type(self).__name__  # saved in the zip: what common.saved.saved_algorithm() reads
         self._task_rng = np.random.default_rng(seed)
         self._meta_batch: list[Task] = []
         super().__init__(
@@ -333,28 +331,3 @@ class MultiTaskDQN(DQN):
         random.setstate(py_state)
         return model
 
-
-def saved_algorithm(path: str | Path) -> type[MultiTaskDQN]:
-    """The :class:`MultiTaskDQN` subclass that saved the zip at ``path`` (its ``algorithm`` attribute).
-
-    :param path: a zip written by ``save`` (``.zip`` may be left out, as with SB3's ``load``)
-    :raises ValueError: not an SB3 zip, or the zip of an algorithm that is not a ``MultiTaskDQN``
-    """
-    path = Path(path)
-    if not path.exists() and path.with_suffix(".zip").exists():
-        path = path.with_suffix(".zip")
-    try:
-        with zipfile.ZipFile(path) as archive:
-            data = json.loads(archive.read("data"))
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"{path} is not a saved Stable-Baselines3 model: {exc}") from exc
-    name = data.get("algorithm") if isinstance(data, dict) else None
-    classes = {cls.__name__: cls for cls in _subclasses(MultiTaskDQN)}
-    if name not in classes:
-        raise ValueError(f"{path} is not a saved {' or '.join(sorted(classes))}: meta-testing starts from a "
-                         "meta-trained MultiTaskDQN")
-    return classes[name]
-
-
-def _subclasses(cls: type) -> list[type]:
-    return [sub for direct in cls.__subclasses__() for sub in (direct, *_subclasses(direct))]

@@ -14,7 +14,8 @@ from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecTransposeImage
 from stable_baselines3.dqn import DQN
 
-from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN, saved_algorithm
+from sb3_metashape.common.saved import saved_algorithm, subclasses
+from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
 from sb3_metashape.meta_dqn.policies import CnnPolicy, MD3QNPolicy, MlpPolicy
 from sb3_metashape.shaping.prior import describe_space_mismatch
 
@@ -51,7 +52,8 @@ class MetaTestDQN(DQN):
         :raises ValueError: the env's spaces differ from the meta model's, or the zip is not a saved ``MultiTaskDQN``
         """
         if isinstance(meta, (str, Path)):
-            meta = saved_algorithm(meta).load(meta, device="cpu")
+            meta = saved_algorithm(meta, subclasses(MultiTaskDQN),
+                                   "meta-testing starts from a meta-trained MultiTaskDQN").load(meta, device="cpu")
         if isinstance(env, str):
             env = gym.make(env)
         _check_spaces(meta, env.observation_space, env.action_space)

@@ -132,6 +132,7 @@ class PolicyMAML(OnPolicyAlgorithm):
         self.line_search_max_iter = line_search_max_iter
         self.first_order = first_order
         self.meta_iterations = 0
+        self.algorithm = type(self).__name__  # saved in the zip: what common.saved.saved_algorithm() reads
         self._task_rng = np.random.default_rng(seed)
         super().__init__(
             policy,
@@ -163,14 +164,16 @@ class PolicyMAML(OnPolicyAlgorithm):
 
     # --- collection ---------------------------------------------------------------------------------------------
     def _rollout(self, env: VecEnv, n_steps: int, logits_fn: Callable[[th.Tensor], th.Tensor],
-                 callback: BaseCallback) -> RolloutBuffer | None:
+                 callback: BaseCallback) -> tuple[RolloutBuffer, np.ndarray] | None:
         """``n_steps`` steps of every env from a reset, actions sampled from ``logits_fn``, into a fresh
-        :class:`RolloutBuffer` with GAE advantages (``None`` when a callback stopped training)."""
+        :class:`RolloutBuffer` with GAE advantages, and the next observation of every step (the terminal one where an
+        episode ended), shaped like the buffer's; ``None`` when a callback stopped training."""
         buffer = RolloutBuffer(n_steps, self.observation_space, self.action_space, device=self.device,
                                gamma=self.gamma, gae_lambda=self.gae_lambda, n_envs=env.num_envs)
+        next_observations = np.zeros_like(buffer.observations)
         obs = env.reset()
         starts = np.ones(env.num_envs, dtype=bool)
-        for _ in range(n_steps):
+        for step in range(n_steps):
             with th.no_grad():
                 obs_tensor = self.policy.obs_to_tensor(obs)[0]
                 distribution = th.distributions.Categorical(logits=logits_fn(obs_tensor))
@@ -182,8 +185,12 @@ class PolicyMAML(OnPolicyAlgorithm):
             if not callback.on_step():
                 return None
             self._update_info_buffer(infos, dones)
-            for idx, done in enumerate(dones):  # a time limit is not a termination: bootstrap (as SB3 does)
+            next_observations[step] = new_obs
+            for idx, done in enumerate(dones):
+                if done and "terminal_observation" in infos[idx]:
+                    next_observations[step, idx] = infos[idx]["terminal_observation"]
                 if done and infos[idx].get("TimeLimit.truncated", False) and "terminal_observation" in infos[idx]:
+                    # a time limit is not a termination: bootstrap (as SB3 does)
                     with th.no_grad():
                         terminal = self.policy.obs_to_tensor(infos[idx]["terminal_observation"])[0]
                         rewards[idx] += self.gamma * float(self.policy.predict_values(terminal)[0])
@@ -192,19 +199,20 @@ class PolicyMAML(OnPolicyAlgorithm):
             obs, starts = new_obs, dones
         with th.no_grad():
             buffer.compute_returns_and_advantage(self.policy.predict_values(self.policy.obs_to_tensor(obs)[0]), starts)
-        return buffer
+        return buffer, next_observations
+
+    def _by_task(self, x: np.ndarray) -> th.Tensor:
+        """A rollout array ``(steps, envs, ...)`` as a tensor by env (task): ``(envs, steps, ...)``."""
+        return th.as_tensor(x.swapaxes(0, 1), device=self.device)
 
     def _task_batches(self, buffer: RolloutBuffer) -> PGBatch:
         """The trajectories in ``buffer`` stacked by env (task), leading dim K, with their GAE advantages normalised
         per task (zero mean, unit standard deviation, as MAML-RL does)."""
-        def by_task(x: np.ndarray) -> th.Tensor:
-            return th.as_tensor(x.swapaxes(0, 1), device=self.device)
-
-        advantages = by_task(buffer.advantages)
+        advantages = self._by_task(buffer.advantages)
         advantages = (advantages - advantages.mean(1, keepdim=True)) / (advantages.std(1, keepdim=True) + 1e-8)
-        return PGBatch(by_task(buffer.observations), by_task(buffer.actions[..., 0]).long(), advantages)
+        return PGBatch(self._by_task(buffer.observations), self._by_task(buffer.actions[..., 0]).long(), advantages)
 
-    def _inner_batches(self, buffer: RolloutBuffer) -> PGBatch:
+    def _inner_batches(self, buffer: RolloutBuffer, next_observations: th.Tensor) -> PGBatch:
         """The data of each task's inner step: its pre-update trajectories, advantages from its rewards."""
         return self._task_batches(buffer)
 
@@ -250,30 +258,37 @@ class PolicyMAML(OnPolicyAlgorithm):
             self.env.close()
         self.env = self._wrap_env(self.task_sampler.make_vec_env(tasks), verbose=0)  # type: ignore[union-attr]
         self.env.seed(int(self._task_rng.integers(2**31 - 1)))
-        theta = dict(self.actor.named_parameters())
         pre = self._rollout(self.env, self.n_steps, self.actor, callback)
         if pre is None:
             return False
-        inner = self._inner_batches(pre)
-        adapted = adapted_params(self.actor, theta, inner, self.inner_learning_rate)
+        pre_next = self._by_task(pre[1])
+        inner = self._inner_batches(pre[0], pre_next)
+        adapted = adapted_params(self.actor, dict(self.actor.named_parameters()), inner, self.inner_learning_rate)
         post = self._rollout(self.env, self.steps_per_task - self.n_steps, self._adapted_logits(adapted), callback)
         if post is None:
             return False
-        self._train(inner, self._task_batches(post), [pre, post])
+        self._train(self._objective(inner, self._task_batches(post[0]), pre_next), [pre[0], post[0]])
         return True
 
-    def _train(self, inner: PGBatch, outer: PGBatch, buffers: list[RolloutBuffer]) -> None:
-        """``gradient_steps`` TRPO steps of the actor through the inner step, each with an Adam step of the value
-        head on the sampled returns."""
+    def _objective(self, inner: PGBatch, outer: PGBatch, pre_next_observations: th.Tensor) -> MetaObjective:
+        """The outer objective of this iteration (the inner step's advantages are the batch's own)."""
+        return MetaObjective(self.actor, inner, outer, self.inner_learning_rate, self.first_order)
+
+    def _meta_parameters(self) -> dict[str, th.nn.Parameter]:
+        """What the TRPO step moves: the actor's parameters."""
+        return dict(self.actor.named_parameters())
+
+    def _train(self, objective: MetaObjective, buffers: list[RolloutBuffer]) -> None:
+        """``gradient_steps`` TRPO steps on ``objective``, each with an Adam step of the value head on the sampled
+        returns."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        objective = MetaObjective(self.actor, inner, outer, self.inner_learning_rate, self.first_order)
         observations = th.cat([th.as_tensor(b.observations.reshape(-1, *self.observation_space.shape),
                                             device=self.device) for b in buffers])
         returns = th.cat([th.as_tensor(b.returns.reshape(-1), device=self.device) for b in buffers])
         stats, value_losses = [], []
         for _ in range(self.gradient_steps):
-            params = dict(self.actor.named_parameters())
+            params = self._meta_parameters()
             objective.set_anchor(params)
             new, step = trpo_step(objective, params, self.target_kl, self.cg_damping, self.cg_max_steps,
                                   self.line_search_shrinking_factor, self.line_search_max_iter)
