@@ -205,7 +205,7 @@ def test_norml_meta_gradient_reaches_its_learned_advantage_and_matches_finite_di
     pre, post = _batch(generator, 2, 6), _batch(generator, 2, 6)
     pre_next = th.randn(2, 6, 3, generator=generator, dtype=th.float64)
     params = {**dict(net.named_parameters()), **{"advantage." + n: p for n, p in advantage.named_parameters()}}
-    objective = MetaObjective(net, pre, post, 0.5, inner_advantages=inner_advantages, pre_next_observations=pre_next)
+    objective = MetaObjective(net, pre, post, 0.5, inner_advantages=inner_advantages, inner_inputs=(pre_next,))
     loss, _ = objective(params)
     grad = th.autograd.grad(loss, [params["advantage.weight"]])[0]
     assert grad.abs().max() > 1e-4  # psi is meta-learned through the inner step
@@ -220,7 +220,7 @@ def test_norml_meta_gradient_reaches_its_learned_advantage_and_matches_finite_di
         assert grad[index].item() == pytest.approx((values[1] - values[-1]) / (2 * eps), abs=1e-7, rel=1e-5)
     rewards_changed = pre._replace(advantages=pre.advantages * -3)  # the rewards' advantages do not enter
     other = MetaObjective(net, rewards_changed, post, 0.5, inner_advantages=inner_advantages,
-                          pre_next_observations=pre_next)
+                          inner_inputs=(pre_next,))
     th.testing.assert_close(other.post_logits(params), objective.post_logits(params))
 
 

@@ -15,6 +15,7 @@ from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 
 from sb3_metashape.experiments.domains import Context
 from sb3_metashape.experiments.methods import Method, policy_kwargs
+from sb3_metashape.lirpg import IntrinsicRewardWrapper
 from sb3_metashape.shaping.wrappers import PotentialShapingWrapper
 
 __all__ = ["GradientStepEvaluation", "make_agent", "meta_test"]
@@ -72,6 +73,8 @@ def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder:
     if method.potential is not None:
         potential, gamma = method.potential(ctx, folder, ctx.distribution.task(task_index))
         env = PotentialShapingWrapper(env, potential, gamma)
+    if method.reward is not None:  # a learned reward in place of the task's (LIRPG-META)
+        env = IntrinsicRewardWrapper(env, method.reward(ctx, folder, ctx.distribution.task(task_index)))
     kwargs: dict[str, Any] = dict(ctx.config["test"]["agent"])
     network = ctx.config["test"].get("shaping_network")  # the stock agent's own network, e.g. an MLP on maze frames
     if network is not None:

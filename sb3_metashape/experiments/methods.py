@@ -28,6 +28,7 @@ from sb3_metashape.shaping.potentials import (
     euclidean_potential,
     manhattan_potential,
 )
+from sb3_metashape.lirpg import IntrinsicReward, LIRPGMeta
 from sb3_metashape.policy_maml import NoRML, PolicyMAML
 from sb3_metashape.shaping.prior import Prior
 from sb3_metashape.rainbow import Rainbow
@@ -53,6 +54,7 @@ class MetaTrained:
 
 MetaTrainFn = Callable[[Context, TaskSet, Path], MetaTrained]
 PotentialFn = Callable[[Context, Path | None, Task], tuple[Potential, float]]
+RewardFn = Callable[[Context, Path | None, Task], IntrinsicReward]
 AdaptFn = Callable[[Context, Path | None, gym.Env], BaseAlgorithm]
 
 
@@ -65,6 +67,8 @@ class Method:
     :param potential: shaping-only case: the potential for the stock agent (``None`` with ``"shaping"`` in
         ``cases``: no shaping)
     :param adapt: adaptation case: the agent that learns the new task from the meta-trained network
+    :param reward: shaping-only case: a learned reward that replaces the task's for the stock agent (LIRPG-META);
+        ``None``: the task's reward (shaped by ``potential`` where there is one)
     :param cases: the meta-testing cases it takes part in
     :param domains: the domains it applies to (``None``: all)
     :param meta_train_as: reuse another method's meta-training (VANILLA MAML meta-tests OURS' theta)
@@ -80,6 +84,7 @@ class Method:
     domains: frozenset[str] | None = None
     meta_train_as: str | None = None
     config_section: str | None = None
+    reward: RewardFn | None = None
     description: str = field(default="", compare=False)
 
     @property
@@ -141,10 +146,11 @@ def _rainbow_meta_train(ctx: Context, train: TaskSet, folder: Path) -> MetaTrain
 
 @dataclass(frozen=True)
 class PolicyGradientMetaTraining:
-    """Meta-training of POLICY-BASED MAML or NORML with the shared collection schedule and update count of the
-    config's ``meta`` section (one TRPO step per update) and their own settings from its ``policy_maml`` section.
+    """Meta-training of POLICY-BASED MAML, NORML or LIRPG-META with the shared collection schedule and update count
+    of the config's ``meta`` section (one TRPO step per update) and their own settings from its ``policy_maml``
+    section.
 
-    :param cls: ``PolicyMAML`` or ``NoRML``
+    :param cls: ``PolicyMAML``, ``NoRML`` or ``LIRPGMeta``
     """
 
     cls: type[PolicyMAML]
@@ -201,6 +207,11 @@ class OraclePotential:
         agent = np.asarray(observations)[..., 2] > 0  # channel 2 marks the agent
         flat = agent.reshape(len(agent), -1).argmax(axis=1)
         return self.values.reshape(-1)[flat]
+
+
+def _intrinsic_reward(ctx: Context, folder: Path | None, task: Task) -> IntrinsicReward:
+    assert folder is not None
+    return LIRPGMeta.load(folder / MODEL_FILE, device="cpu").intrinsic_reward()
 
 
 # --- adaptation agents ----------------------------------------------------------------------------------------
@@ -282,6 +293,9 @@ METHODS: dict[str, Method] = {m.name: m for m in [
     Method("norml", PolicyGradientMetaTraining(NoRML), None, _policy_gradient_adapt, ("adaptation",), DISCRETE,
            config_section="policy_maml",
            description="POLICY-BASED MAML with a learned advantage A(s, a, s') in the inner step (Yang et al. 2019)"),
+    Method("lirpg_meta", PolicyGradientMetaTraining(LIRPGMeta), None, None, ("shaping",), DISCRETE,
+           config_section="policy_maml", reward=_intrinsic_reward,
+           description="a meta-learned intrinsic reward that replaces the task's (Zheng et al. 2020)"),
     Method("manhattan", None, _fixed(manhattan_potential), None, ("shaping",), MAZES,
            description="negative Manhattan distance to the goal"),
     Method("euclidean", None, _fixed(euclidean_potential), None, ("shaping",), MAZES,

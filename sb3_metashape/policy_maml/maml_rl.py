@@ -86,28 +86,27 @@ class MetaObjective:
     constraint ``mean_i KL(pi_{phi_i(anchor)} || pi_{phi_i(theta)})`` on their observations, with the anchor set
     by :meth:`set_anchor` (at first: theta_0). Tasks are batched with ``torch.func.vmap``.
 
-    The parameters may hold more than the actor's (NORML's learned advantage): the inner step adapts the actor's
-    only, and ``inner_advantages`` computes the inner step's advantages from all of them.
+    The parameters may hold more than the actor's (NORML's learned advantage, LIRPG-META's intrinsic reward): the
+    inner step adapts the actor's only, and ``inner_advantages`` computes the inner step's advantages from all of
+    them. Actor parameters missing from them are the net's own, held fixed (LIRPG-META meta-learns no policy).
 
     :param net: observations -> logits
     :param pre: the pre-update batches stacked over tasks (leading dim K): advantages of the inner step
     :param post: the post-update batches stacked the same way: advantages of the outer step
     :param alpha: the inner step size
     :param first_order: no gradient through the inner step
-    :param inner_advantages: ``(params, one task's pre-update batch, its next observations) -> advantages`` that
+    :param inner_advantages: ``(params, one task's pre-update batch, *its inner_inputs) -> advantages`` that
         replace the batch's own in the inner step; ``None``: the batch's own
-    :param pre_next_observations: the next observation of every pre-update step, stacked like ``pre`` (what
-        ``inner_advantages`` reads)
+    :param inner_inputs: more data of every pre-update step that ``inner_advantages`` reads (e.g. the next
+        observations), each stacked like ``pre``
     """
 
     def __init__(self, net: nn.Module, pre: PGBatch, post: PGBatch, alpha: float, first_order: bool = False,
-                 inner_advantages: Callable[[Params, PGBatch, th.Tensor], th.Tensor] | None = None,
-                 pre_next_observations: th.Tensor | None = None) -> None:
-        if (inner_advantages is None) != (pre_next_observations is None):
-            raise ValueError("inner_advantages and pre_next_observations go together")
+                 inner_advantages: Callable[..., th.Tensor] | None = None,
+                 inner_inputs: tuple[th.Tensor, ...] = ()) -> None:
         self.net, self.pre, self.post, self.alpha, self.first_order = net, pre, post, alpha, first_order
-        self.inner_advantages, self.pre_next_observations = inner_advantages, pre_next_observations
-        self.actor_names = [name for name, _ in net.named_parameters()]
+        self.inner_advantages, self.inner_inputs = inner_advantages, inner_inputs
+        self.fixed_actor = {name: p.detach() for name, p in net.named_parameters()}
         self.data_log_probs: th.Tensor | None = None
         self.anchor_logits: th.Tensor | None = None
 
@@ -115,17 +114,16 @@ class MetaObjective:
         """The logits of ``pi_{phi_i(params)}`` on each task's post-update observations, ``(K, T, n_actions)``."""
 
         def one_task(p: Params, pre: tuple[th.Tensor, ...], post_obs: th.Tensor,
-                     next_obs: th.Tensor | None) -> th.Tensor:
+                     inputs: tuple[th.Tensor, ...]) -> th.Tensor:
             batch = PGBatch(*pre)
             if self.inner_advantages is not None:
-                batch = batch._replace(advantages=self.inner_advantages(p, batch, next_obs))
-            actor = {name: p[name] for name in self.actor_names}
+                batch = batch._replace(advantages=self.inner_advantages(p, batch, *inputs))
+            actor = {name: p.get(name, fixed) for name, fixed in self.fixed_actor.items()}
             return functional_call(self.net, inner_step(self.net, actor, batch, self.alpha, self.first_order),
                                    (post_obs,))
 
-        next_dim = None if self.pre_next_observations is None else 0
-        return vmap(one_task, in_dims=(None, 0, 0, next_dim), randomness="same")(
-            params, tuple(self.pre), self.post.observations, self.pre_next_observations)
+        return vmap(one_task, in_dims=(None, 0, 0, 0), randomness="same")(
+            params, tuple(self.pre), self.post.observations, self.inner_inputs)
 
     def set_anchor(self, params: Params) -> None:
         """Measure the KL from the adapted policies at ``params`` from now on."""

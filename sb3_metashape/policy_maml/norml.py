@@ -5,50 +5,19 @@ from __future__ import annotations
 
 from typing import Any
 
+from typing import ClassVar
+
 import torch as th
-import torch.nn.functional as F
-from gymnasium import spaces
 from stable_baselines3.common.buffers import RolloutBuffer
-from stable_baselines3.common.preprocessing import preprocess_obs
-from torch import nn
 from torch.func import functional_call
 
-from sb3_metashape.policy_maml.maml_rl import MetaObjective, PGBatch
+from sb3_metashape.policy_maml.maml_rl import PGBatch
+from sb3_metashape.policy_maml.policies import TransitionMLP
 from sb3_metashape.policy_maml.policy_maml import PolicyMAML
 
-__all__ = ["LearnedAdvantage", "NoRML"]
+__all__ = ["NoRML"]
 
 ADVANTAGE = "advantage."  # prefix of the learned advantage's parameters among the meta-parameters
-
-
-class LearnedAdvantage(nn.Module):
-    """NORML's advantage ``A_psi(s, a, s')``: an MLP on the flattened (preprocessed) ``s`` and ``s'`` and a one-hot
-    ``a``. Seeing ``s'`` lets it tell tasks apart by their dynamics without rewards.
-
-    :param observation_space: the (algorithm's) observation space
-    :param n_actions: number of discrete actions
-    :param net_arch: hidden layer sizes
-    :param normalize_images: scale image observations to [0, 1] first, as the policy does
-    """
-
-    def __init__(self, observation_space: spaces.Space, n_actions: int, net_arch: tuple[int, ...] = (64, 64),
-                 normalize_images: bool = True) -> None:
-        super().__init__()
-        self.observation_space, self.n_actions, self.normalize_images = observation_space, n_actions, normalize_images
-        sizes = [2 * spaces.flatdim(observation_space) + n_actions, *net_arch]
-        layers: list[nn.Module] = []
-        for n_in, n_out in zip(sizes, sizes[1:]):
-            layers += [nn.Linear(n_in, n_out), nn.Tanh()]
-        self.net = nn.Sequential(*layers, nn.Linear(sizes[-1], 1))
-
-    def _flat(self, observations: th.Tensor) -> th.Tensor:
-        flat = preprocess_obs(observations, self.observation_space, normalize_images=self.normalize_images)
-        return flat.reshape(*observations.shape[: observations.dim() - len(self.observation_space.shape)], -1)
-
-    def forward(self, observations: th.Tensor, actions: th.Tensor, next_observations: th.Tensor) -> th.Tensor:
-        inputs = [self._flat(observations), F.one_hot(actions.long(), self.n_actions).float(),
-                  self._flat(next_observations)]
-        return self.net(th.cat(inputs, dim=-1)).squeeze(-1)
 
 
 class NoRML(PolicyMAML):
@@ -67,9 +36,11 @@ class NoRML(PolicyMAML):
         train, test = CartPoles().split(50, 5, seed=0)
         model = NoRML("MlpPolicy", train, seed=0).learn(20_000)
 
-    :param advantage_net_arch: hidden layer sizes of ``A_psi``
+    :param advantage_net_arch: hidden layer sizes of ``A_psi`` (a :class:`~sb3_metashape.policy_maml.TransitionMLP`)
     :param kwargs: the arguments of :class:`~sb3_metashape.policy_maml.PolicyMAML`
     """
+
+    learns_inner_advantages: ClassVar[bool] = True
 
     def __init__(self, policy: Any, task_sampler: Any = None, advantage_net_arch: tuple[int, ...] = (64, 64),
                  **kwargs: Any) -> None:
@@ -78,24 +49,16 @@ class NoRML(PolicyMAML):
 
     def _setup_model(self) -> None:  # on construction and on ``load``
         super()._setup_model()
-        self.advantage_net = LearnedAdvantage(self.observation_space, int(self.action_space.n),
+        self.advantage_net = TransitionMLP(self.observation_space, int(self.action_space.n),
                                               self.advantage_net_arch, self.policy.normalize_images).to(self.device)
 
-    def learned_advantages(self, params: dict[str, th.Tensor], batch: PGBatch,
-                           next_observations: th.Tensor) -> th.Tensor:
-        """``A_psi(s, a, s')`` on ``batch`` with ``psi`` read from ``params`` (the meta-parameters)."""
+    def _inner_inputs(self, buffer: RolloutBuffer, next_observations: th.Tensor) -> tuple[th.Tensor, ...]:
+        return (next_observations,)
+
+    def inner_advantages(self, params: dict[str, th.Tensor], batch: PGBatch, *inputs: th.Tensor) -> th.Tensor:
+        """``A_psi(s, a, s')`` on one task's batch, ``psi`` read from ``params`` (the meta-parameters)."""
         psi = {name[len(ADVANTAGE):]: p for name, p in params.items() if name.startswith(ADVANTAGE)}
-        return functional_call(self.advantage_net, psi, (batch.observations, batch.actions, next_observations))
-
-    def _inner_batches(self, buffer: RolloutBuffer, next_observations: th.Tensor) -> PGBatch:
-        """The pre-update trajectories with ``A_psi`` in place of their rewards' advantages."""
-        batch = self._task_batches(buffer)
-        with th.no_grad():
-            return batch._replace(advantages=self.advantage_net(batch.observations, batch.actions, next_observations))
-
-    def _objective(self, inner: PGBatch, outer: PGBatch, pre_next_observations: th.Tensor) -> MetaObjective:
-        return MetaObjective(self.actor, inner, outer, self.inner_learning_rate, self.first_order,
-                             inner_advantages=self.learned_advantages, pre_next_observations=pre_next_observations)
+        return functional_call(self.advantage_net, psi, (batch.observations, batch.actions, inputs[0]))
 
     def _meta_parameters(self) -> dict[str, th.nn.Parameter]:
         """The actor's parameters and the learned advantage's (prefixed ``advantage.``)."""

@@ -46,8 +46,8 @@ class PolicyMAML(OnPolicyAlgorithm):
 
     The advantages are GAE with ``gae_lambda`` (1: Monte-Carlo returns minus the baseline), normalised per task and
     batch as in MAML-RL. Their baseline is the policy's value head, fitted to the returns of all sampled
-    trajectories by one Adam step (``learning_rate``) per update; MAML-RL fits a linear baseline per task instead. Meta-testing takes the same policy-gradient step on the
-    new task (:class:`~sb3_metashape.meta_test.PolicyGradient`).
+    trajectories by one Adam step (``learning_rate``) per update; MAML-RL fits a linear baseline per task instead.
+    Meta-testing takes the same policy-gradient step on the new task (:class:`~sb3_metashape.meta_test.PolicyGradient`).
 
     .. code-block:: python
 
@@ -86,6 +86,8 @@ class PolicyMAML(OnPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "CnnPolicy": CnnPolicy}
     policy: ActorCriticPolicy
+    #: the inner step's advantages come from :meth:`inner_advantages` of the meta-parameters, not from the rewards
+    learns_inner_advantages: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -212,9 +214,14 @@ class PolicyMAML(OnPolicyAlgorithm):
         advantages = (advantages - advantages.mean(1, keepdim=True)) / (advantages.std(1, keepdim=True) + 1e-8)
         return PGBatch(self._by_task(buffer.observations), self._by_task(buffer.actions[..., 0]).long(), advantages)
 
-    def _inner_batches(self, buffer: RolloutBuffer, next_observations: th.Tensor) -> PGBatch:
-        """The data of each task's inner step: its pre-update trajectories, advantages from its rewards."""
-        return self._task_batches(buffer)
+    def _inner_inputs(self, buffer: RolloutBuffer, next_observations: th.Tensor) -> tuple[th.Tensor, ...]:
+        """What :meth:`inner_advantages` reads besides the batch, stacked by task (here: nothing)."""
+        return ()
+
+    def inner_advantages(self, params: Params, batch: PGBatch, *inputs: th.Tensor) -> th.Tensor:
+        """The advantages of one task's inner step from the meta-parameters ``params`` (here: the batch's own,
+        from the task's rewards)."""
+        return batch.advantages
 
     def _adapted_logits(self, adapted: Params) -> Callable[[th.Tensor], th.Tensor]:
         """Logits of env ``i``'s observation under its own adapted parameters (``adapted`` stacked by env)."""
@@ -262,17 +269,22 @@ class PolicyMAML(OnPolicyAlgorithm):
         if pre is None:
             return False
         pre_next = self._by_task(pre[1])
-        inner = self._inner_batches(pre[0], pre_next)
+        inner, inputs = self._task_batches(pre[0]), self._inner_inputs(pre[0], pre_next)
+        learned = self.learns_inner_advantages
+        if learned:  # the inner step of collection reads the same advantages as the objective's
+            params = self._meta_parameters()
+            with th.no_grad():
+                advantages = vmap(lambda batch, extra: self.inner_advantages(params, PGBatch(*batch), *extra),
+                                  randomness="same")(tuple(inner), inputs)
+            inner = inner._replace(advantages=advantages)
         adapted = adapted_params(self.actor, dict(self.actor.named_parameters()), inner, self.inner_learning_rate)
         post = self._rollout(self.env, self.steps_per_task - self.n_steps, self._adapted_logits(adapted), callback)
         if post is None:
             return False
-        self._train(self._objective(inner, self._task_batches(post[0]), pre_next), [pre[0], post[0]])
+        objective = MetaObjective(self.actor, inner, self._task_batches(post[0]), self.inner_learning_rate,
+                                  self.first_order, self.inner_advantages if learned else None, inputs)
+        self._train(objective, [pre[0], post[0]])
         return True
-
-    def _objective(self, inner: PGBatch, outer: PGBatch, pre_next_observations: th.Tensor) -> MetaObjective:
-        """The outer objective of this iteration (the inner step's advantages are the batch's own)."""
-        return MetaObjective(self.actor, inner, outer, self.inner_learning_rate, self.first_order)
 
     def _meta_parameters(self) -> dict[str, th.nn.Parameter]:
         """What the TRPO step moves: the actor's parameters."""

@@ -11,7 +11,7 @@ defaults:
     exploration_fraction: 0.5
     exploration_final_eps: 0.05
   rainbow: {learning_rate: 0.001, v_min: -10.0, v_max: 110.0}
-  policy_maml:                # POLICY-BASED MAML: MAML-RL's fast lr and max KL; learning_rate: its value head (baseline)
+  policy_maml:                # policy_maml, norml, lirpg_meta: MAML-RL's fast lr and max KL; lr: the value head (baseline)
     {inner_learning_rate: 0.1, target_kl: 0.01, gae_lambda: 1.0, learning_rate: 0.001}
   test:                       # meta-testing: the same collection per gradient step for every method
     agent:                    # learning_rate, train_freq, gradient_steps, target_update_interval and

@@ -10,7 +10,7 @@ defaults:
     exploration_fraction: 0.5
     exploration_final_eps: 0.1
   rainbow: {learning_rate: 0.001, v_min: -1.0, v_max: 2.0}   # the meta step size
-  policy_maml:                # POLICY-BASED MAML: MAML-RL's fast lr and max KL; learning_rate: its value head (baseline)
+  policy_maml:                # policy_maml, norml, lirpg_meta: MAML-RL's fast lr and max KL; lr: the value head (baseline)
     {inner_learning_rate: 0.1, target_kl: 0.01, gae_lambda: 1.0, learning_rate: 0.001}
   test:
     agent:                    # learning_rate, target_update_interval and exploration_fraction chosen by
