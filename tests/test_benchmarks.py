@@ -318,3 +318,32 @@ def test_target_network_y_regresses_on_the_target_network(adaptation_dynamics):
     online_value, online_advantage = model.q_net.value_and_advantage(batch.observations)
     online = F.mse_loss(online_value, (online_advantage.max(dim=-1).values + online_value).detach())
     assert model.value_loss(batch).item() != pytest.approx(online.item())
+
+
+# --- benchmarks/onpolicy_budget.py -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def onpolicy_budget():
+    yield from _load("onpolicy_budget")
+
+
+def test_onpolicy_budget_saves_each_multiple_and_resumes(onpolicy_budget, tmp_path, monkeypatch):
+    import json
+
+    out, report = tmp_path / "out", tmp_path / "report"
+    argv = ["onpolicy_budget.py", "--methods", "policy_maml", "--seeds", "0", "--multiples", "2,1", "--scale", "smoke",
+            "--n-tasks", "1", "--out", str(out), "--report", str(report)]
+    monkeypatch.setattr(sys, "argv", argv)
+    onpolicy_budget.main()
+    saved = json.loads((out / "meta/policy_maml/seed0/budgets.json").read_text())
+    assert saved == [{"multiple": 1, "env_steps": 600, "updates": 20}, {"multiple": 2, "env_steps": 1200, "updates": 40}]
+    assert (out / "meta/policy_maml/seed0/2x/model.zip").is_file()
+    record = json.loads((out / "results.json").read_text())
+    assert sorted((row["method"], row["case"], row["multiple"]) for row in record["rows"]) == [
+        ("ours", "adaptation", 1), ("policy_maml", "adaptation", 1), ("policy_maml", "adaptation", 2)]
+    assert len({(row["env_steps"], row["updates"]) for row in record["rows"]}) == 1  # the same meta-test counts
+    assert (report / "onpolicy_budget.png").stat().st_size > 1000 and "| policy_maml | adaptation | 2x |" in (
+        report / "README.md").read_text()
+    monkeypatch.setattr(onpolicy_budget, "meta_train", lambda *args: pytest.fail("a finished run was trained again"))
+    monkeypatch.setattr(onpolicy_budget, "meta_test_job", lambda *args: pytest.fail("a finished job ran again"))
+    onpolicy_budget.main()
+    assert json.loads((out / "results.json").read_text())["rows"] == record["rows"]

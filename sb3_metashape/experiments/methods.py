@@ -155,11 +155,15 @@ class PolicyGradientMetaTraining:
 
     cls: type[PolicyMAML]
 
-    def __call__(self, ctx: Context, train: TaskSet, folder: Path) -> MetaTrained:
+    def model(self, ctx: Context, train: TaskSet) -> PolicyMAML:
+        """The untrained model of ``ctx``'s seed on the meta-training tasks ``train``."""
         meta = ctx.config["meta"]
         shared = {key: meta[key] for key in ("meta_batch_size", "steps_per_task", "gradient_steps")}
-        model = self.cls(ctx.domain.policy, train, seed=ctx.seed, device="cpu", **shared,
-                         **ctx.config.get("policy_maml", {})).learn(meta["total_timesteps"])
+        return self.cls(ctx.domain.policy, train, seed=ctx.seed, device="cpu", **shared,
+                        **ctx.config.get("policy_maml", {}))
+
+    def __call__(self, ctx: Context, train: TaskSet, folder: Path) -> MetaTrained:
+        model = self.model(ctx, train).learn(ctx.config["meta"]["total_timesteps"])
         model.save(folder / MODEL_FILE)
         return MetaTrained(folder, model.num_timesteps, model._n_updates)
 
