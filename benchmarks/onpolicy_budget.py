@@ -41,16 +41,23 @@ REFERENCES = {"ours": ("adaptation", "shaping"), "no_shaping": ("shaping",)}
 
 class SaveAtBudgets(BaseCallback):
     """Save the model as ``<m>x/model.zip`` in ``folder`` once it has finished the iteration that reached each
-    ``m x base`` env steps (at the next iteration's first step; the last one after ``learn``)."""
+    ``m x base`` env steps (at the next iteration's first step; the last one after ``learn``), with its counts.
+    ``base`` must be a whole number of iterations, so that each multiple ends one."""
 
     def __init__(self, base: int, multiples: list[int], folder: Path) -> None:
         super().__init__()
         self.base, self.pending, self.folder = base, sorted(multiples), folder
         self.saved: list[dict[str, Any]] = []
 
+    def _on_training_start(self) -> None:
+        iteration = self.model.meta_batch_size * self.model.steps_per_task
+        if self.base % iteration:
+            raise ValueError(f"the budget {self.base} is not a whole number of iterations of {iteration} env steps")
+
     def save(self, multiple: int) -> None:
         self.model.save(_mkdir(self.folder / f"{multiple}x") / MODEL_FILE)
-        self.saved.append({"multiple": multiple, "env_steps": multiple * self.base, "updates": self.model._n_updates})
+        finished = self.model.meta_iterations * self.model.meta_batch_size * self.model.steps_per_task
+        self.saved.append({"multiple": multiple, "env_steps": finished, "updates": self.model._n_updates})
         self.pending.remove(multiple)
 
     def _on_step(self) -> bool:
@@ -97,7 +104,8 @@ def meta_test_job(method: str, case: str, seed: int, multiple: int, task_index: 
     ctx, _, _ = _context(seed, scale)
     curve = meta_test(get_method(method), ctx, case, task_index, None if meta is None else meta / f"{multiple}x")
     row = {"method": method, "case": case, "seed": seed, "multiple": multiple, "task": task_index,
-           "env_steps": curve["env_steps"], "updates": curve["updates"], "final_return": curve["returns"][-1],
+           "env_steps": curve["env_steps"], "updates": curve["updates"], "start_return": curve["returns"][0],
+           "final_return": curve["returns"][-1],
            "auc": float(auc(Curves(np.asarray(curve["gradient_steps"]), np.asarray(curve["returns"])[None, None],
                                    (seed,), np.asarray([[task_index]])))[0, 0])}
     atomic_write_text(path, json.dumps(row))
@@ -185,10 +193,12 @@ def write_report(record: dict[str, Any], folder: Path) -> None:
              f"Median [IQR] over seeds {record['seeds']} x the first {record['n_tasks']} meta-test tasks of each seed. "
              f"Multiples of the `{record['scale']}` meta budget `{json.dumps(record['meta'])}`; OURS and NO SHAPING at "
              "1x (NO SHAPING does not meta-train). Meta-testing: the runner's, the same counts for every method.", "",
-             "| method | case | meta budget | meta env steps | final return | AUC |", "|---|---|---|---|---|---|"]
+             "Start: the return before the first meta-test update.", "",
+             "| method | case | meta budget | meta env steps | start | final return | AUC |", "|---|---|---|---|---|---|---|"]
     for (method, case, multiple), rows in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0], kv[0][2])):
         lines.append(f"| {method} | {case} | {multiple}x | {multiple * record['meta']['total_timesteps']} | "
-                     f"{cell([r['final_return'] for r in rows])} | {cell([r['auc'] for r in rows])} |")
+                     f"{cell([r['start_return'] for r in rows])} | {cell([r['final_return'] for r in rows])} | "
+                     f"{cell([r['auc'] for r in rows])} |")
     (folder / "README.md").write_text("\n".join(lines) + "\n")
 
     cases = sorted({case for _, case, _ in groups})

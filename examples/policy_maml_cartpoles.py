@@ -1,7 +1,7 @@
 """POLICY-BASED MAML (MAML-RL) on CartPoles: meta-train, then policy-gradient steps on unseen tasks from theta and
 from a random init, with the data collection of the runner's CartPoles agent (one update per 4 env steps).
 
-    python examples/policy_maml_cartpoles.py                     # ~2 min on 2 CPU cores
+    python examples/policy_maml_cartpoles.py                     # a few minutes on 2 CPU cores
     python examples/policy_maml_cartpoles.py --meta-timesteps 400000
 
 Prints the greedy return of each agent on each unseen task before and after meta-testing.

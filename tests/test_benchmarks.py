@@ -341,6 +341,7 @@ def test_onpolicy_budget_saves_each_multiple_and_resumes(onpolicy_budget, tmp_pa
     assert sorted((row["method"], row["case"], row["multiple"]) for row in record["rows"]) == [
         ("ours", "adaptation", 1), ("policy_maml", "adaptation", 1), ("policy_maml", "adaptation", 2)]
     assert len({(row["env_steps"], row["updates"]) for row in record["rows"]}) == 1  # the same meta-test counts
+    assert all(row["start_return"] > 0 for row in record["rows"])
     assert (report / "onpolicy_budget.png").stat().st_size > 1000 and "| policy_maml | adaptation | 2x |" in (
         report / "README.md").read_text()
     monkeypatch.setattr(onpolicy_budget, "meta_train", lambda *args: pytest.fail("a finished run was trained again"))

@@ -78,3 +78,20 @@ def _wrappers(env: gym.Env) -> list[gym.Env]:
     while hasattr(chain[-1], "env"):
         chain.append(chain[-1].env)
     return chain
+
+
+def test_the_intrinsic_reward_reads_maze_frames_as_the_network_does(tmp_path):
+    from sb3_metashape.tasks import GridMazes
+
+    train, test = GridMazes(size=5, max_episode_steps=25).split(6, 1, seed=0)
+    LIRPGMeta("CnnPolicy", train, meta_batch_size=3, steps_per_task=20, seed=0, device="cpu").save(tmp_path / "m.zip")
+    meta = LIRPGMeta.load(tmp_path / "m.zip", device="cpu")
+    reward = meta.intrinsic_reward()
+    assert reward.transpose_images  # the env gives HWC frames, the network reads CHW
+    env = test[0].make_env()
+    obs, _ = env.reset(seed=0)
+    next_obs, *_ = env.step(1)
+    chw = [th.as_tensor(o).permute(2, 0, 1)[None] for o in (obs, next_obs)]
+    with th.no_grad():
+        expected = meta.reward_net(chw[0], th.tensor([1]), chw[1]).item()
+    assert reward(obs, 1, next_obs) == pytest.approx(expected)

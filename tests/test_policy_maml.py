@@ -13,7 +13,7 @@ from torch import nn
 from sb3_metashape.experiments.config import load_config, merge
 from sb3_metashape.experiments.runner import META_TRAIN, Job
 from sb3_metashape.meta_test import PolicyGradient
-from sb3_metashape.policy_maml import PolicyMAML
+from sb3_metashape.policy_maml import NoRML, PolicyMAML
 from sb3_metashape.policy_maml.maml_rl import (
     MetaObjective,
     PGBatch,
@@ -89,7 +89,9 @@ def test_a_trpo_step_stays_inside_its_trust_region_and_lowers_the_surrogate():
     new, stats = trpo_step(objective, params, max_kl=0.01)
     assert stats.accepted
     after = {n: p.clone().requires_grad_(True) for n, p in new.items()}
-    measured = categorical_kl(before_logits, objective.post_logits(after)).item()  # computed again, not the stats
+    measured = th.distributions.kl_divergence(  # computed by torch, not by the KL the line search used
+        th.distributions.Categorical(logits=before_logits),
+        th.distributions.Categorical(logits=objective.post_logits(after).detach())).mean().item()
     assert 0.001 < measured <= 0.01
     assert objective(after)[0].item() < loss_before
 
@@ -270,3 +272,49 @@ def test_norml_meta_testing_reads_s_next_and_never_the_rewards():
                 np.testing.assert_allclose(asked, real, rtol=1e-6)
     th.testing.assert_close(final[1.0, True], final[-5.0, True])  # NORML: the rewards change nothing
     assert not th.allclose(final[1.0, False], final[-5.0, False])  # from the rewards: they do
+
+
+def test_policy_gradient_learns_a_bandit_from_scratch():
+    """The meta-test learner itself: SGD steps on 4 pulls each find the good arm of a bandit."""
+    agent = PolicyGradient("MlpPolicy", TwoArmedBandits().task(1).make_env(), n_steps=4, seed=0, device="cpu",
+                           policy_kwargs={"net_arch": [16]})
+    obs = th.ones(1, 1)
+    before = th.softmax(agent.policy.get_distribution(obs).distribution.logits, -1)[0, 1].item()
+    agent.learn(400)  # 100 updates
+    after = th.softmax(agent.policy.get_distribution(obs).distribution.logits, -1)[0, 1].item()
+    assert before == pytest.approx(0.5, abs=0.05) and after > 0.9
+
+
+def test_norml_learns_its_advantage_saves_it_and_meta_tests_with_it(tmp_path):
+    train, test = CartPoles(max_episode_steps=50).split(6, 1, seed=0)
+    model = NoRML("MlpPolicy", train, meta_batch_size=3, steps_per_task=20, gradient_steps=2, seed=0, device="cpu")
+    assert {n for n in model._meta_parameters() if n.startswith("advantage.")} == {
+        "advantage." + n for n, _ in model.advantage_net.named_parameters()}
+    before = th.nn.utils.parameters_to_vector(model.advantage_net.parameters()).clone()
+    model.learn(300)
+    assert not th.allclose(before, th.nn.utils.parameters_to_vector(model.advantage_net.parameters()))
+    model.save(tmp_path / "norml.zip")
+    agent = PolicyGradient.from_meta(tmp_path / "norml.zip", test[0].make_env(), seed=0, device="cpu")
+    for a, b in zip(model.advantage_net.parameters(), agent.learned_advantage.parameters()):
+        assert th.equal(a, b)
+    assert not agent.normalize_advantage
+    with pytest.raises(ValueError, match="first_order"):
+        NoRML("MlpPolicy", train, first_order=True)
+
+
+def test_from_meta_refuses_a_model_whose_policy_was_not_meta_learned(tmp_path):
+    from sb3_metashape.lirpg import LIRPGMeta
+
+    train, test = CartPoles(max_episode_steps=50).split(6, 1, seed=0)
+    LIRPGMeta("MlpPolicy", train, meta_batch_size=3, steps_per_task=20, seed=0).save(tmp_path / "lirpg.zip")
+    with pytest.raises(ValueError, match="is not a saved NoRML or PolicyMAML"):
+        PolicyGradient.from_meta(tmp_path / "lirpg.zip", test[0].make_env())
+
+
+def test_a_loaded_model_goes_on_learning(tmp_path):
+    train, _ = CartPoles(max_episode_steps=50).split(6, 1, seed=0)
+    model = PolicyMAML("MlpPolicy", train, meta_batch_size=3, steps_per_task=20, seed=0, device="cpu").learn(60)
+    model.save(tmp_path / "policy_maml.zip")
+    loaded = PolicyMAML.load(tmp_path / "policy_maml.zip", device="cpu")
+    loaded.learn(60, reset_num_timesteps=False)
+    assert (loaded.num_timesteps, loaded._n_updates) == (120, 2)

@@ -32,8 +32,7 @@ __all__ = ["ConfigError", "SCALES", "config_path", "load_config", "merge"]
 
 SCALES = ("smoke", "small", "paper")
 SECTIONS = frozenset({"distribution", "split", "meta", "rainbow", "policy_maml", "test", "random_noise_scale", "stats",
-                      "tune",
-                      "gates"})
+                      "tune", "gates"})
 REQUIRED = {
     "split": ("n_train", "n_test"),
     "meta": ("total_timesteps", "meta_batch_size", "steps_per_task", "gradient_steps", "batch_size", "buffer_size"),

@@ -22,14 +22,14 @@ from sb3_metashape.experiments.domains import CASES, Context
 from sb3_metashape.meta_dqn.meta_dqn import MetaDQN
 from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
 from sb3_metashape.meta_dqn.naive_averaging import NaiveAveragingDQN
+from sb3_metashape.lirpg import IntrinsicReward, LIRPGMeta
+from sb3_metashape.policy_maml import NoRML, PolicyMAML
 from sb3_metashape.shaping.potentials import (
     RandomNetworkPotential,
     RandomNoisePotential,
     euclidean_potential,
     manhattan_potential,
 )
-from sb3_metashape.lirpg import IntrinsicReward, LIRPGMeta
-from sb3_metashape.policy_maml import NoRML, PolicyMAML
 from sb3_metashape.shaping.prior import Prior
 from sb3_metashape.rainbow import Rainbow
 from sb3_metashape.shaping.wrappers import Potential

@@ -4,11 +4,12 @@ intrinsic reward meta-learned so that a fresh policy-gradient agent learning fro
 from __future__ import annotations
 
 from functools import partial
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from torch.func import functional_call
 
 from sb3_metashape.lirpg.wrappers import IntrinsicReward
@@ -66,8 +67,6 @@ class LIRPGMeta(PolicyMAML):
         ``eta``'s only path to the objective, so it is refused)
     """
 
-    learns_inner_advantages: ClassVar[bool] = True
-
     def __init__(self, policy: Any, task_sampler: Any = None, reward_net_arch: tuple[int, ...] = (64, 64),
                  **kwargs: Any) -> None:
         if kwargs.get("first_order"):
@@ -81,7 +80,7 @@ class LIRPGMeta(PolicyMAML):
         self.reward_net = TransitionMLP(self.observation_space, int(self.action_space.n), self.reward_net_arch,
                                         self.policy.normalize_images).to(self.device)
 
-    def _iteration(self, tasks: list[Task], callback: Any) -> bool:
+    def _iteration(self, tasks: list[Task], callback: BaseCallback) -> bool:
         """A new lifetime: a fresh actor (SB3's initialisation), then :meth:`PolicyMAML._iteration`."""
         policy = self.policy
         for module, gain in ((policy.pi_features_extractor, np.sqrt(2)), (policy.mlp_extractor.policy_net, np.sqrt(2)),

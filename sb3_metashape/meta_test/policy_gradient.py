@@ -13,7 +13,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import GymEnv
 from torch import nn
 
-from sb3_metashape.common.saved import saved_algorithm, subclasses
+from sb3_metashape.common.saved import saved_algorithm
 from sb3_metashape.policy_maml import NoRML, PolicyMAML
 
 __all__ = ["PolicyGradient"]
@@ -43,7 +43,7 @@ class PolicyGradient(A2C):
     :param policy: an :class:`~stable_baselines3.common.policies.ActorCriticPolicy` (alias or class)
     :param env: the new task
     :param learning_rate: SGD step size (the meta-trained inner step size alpha)
-    :param n_steps: env steps per update (at least 2)
+    :param n_steps: env steps per env per update (at least 2)
     :param gamma: discount
     :param gae_lambda: GAE's lambda for the advantages (1: Monte-Carlo returns minus the baseline)
     :param learning_starts: env steps before the first update
@@ -77,8 +77,8 @@ class PolicyGradient(A2C):
         :param kwargs: other arguments of :class:`PolicyGradient` (``n_steps``, ``learning_starts``, ``seed``, ...)
         :raises ValueError: not a PolicyMAML zip, or ``env``'s spaces are not those it was meta-trained on
         """
-        algorithm = saved_algorithm(meta, [PolicyMAML, *subclasses(PolicyMAML)],
-                                    "policy-gradient meta-testing starts from a meta-trained PolicyMAML")
+        algorithm = saved_algorithm(meta, [PolicyMAML, NoRML],  # not LIRPGMeta: its actor is not meta-learned
+                                    "policy-gradient meta-testing starts from a meta-trained PolicyMAML or NoRML")
         trained = algorithm.load(meta, device=kwargs.get("device", "auto"))
         settings = {"learning_rate": trained.inner_learning_rate, "gamma": trained.gamma,
                     "gae_lambda": trained.gae_lambda, **kwargs}

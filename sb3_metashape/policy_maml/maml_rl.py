@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import torch as th
 import torch.nn.functional as F
-from sb3_contrib.common.utils import conjugate_gradient_solver
+from sb3_contrib.common.utils import conjugate_gradient_solver, flat_grad
 from torch import nn
 from torch.func import functional_call, vmap
 
@@ -107,7 +107,7 @@ class MetaObjective:
         self.net, self.pre, self.post, self.alpha, self.first_order = net, pre, post, alpha, first_order
         self.inner_advantages, self.inner_inputs = inner_advantages, inner_inputs
         self.fixed_actor = {name: p.detach() for name, p in net.named_parameters()}
-        self.data_log_probs: th.Tensor | None = None
+        self.data_logits: th.Tensor | None = None
         self.anchor_logits: th.Tensor | None = None
 
     def post_logits(self, params: Params) -> th.Tensor:
@@ -133,11 +133,17 @@ class MetaObjective:
     def __call__(self, params: Params) -> tuple[th.Tensor, th.Tensor]:
         """``(outer loss, KL)`` at ``params``."""
         logits = self.post_logits(params)
-        if self.data_log_probs is None:
-            self.data_log_probs = log_probs(logits, self.post.actions).detach()
-            self.anchor_logits = logits.detach()
-        loss = surrogate_loss(logits, self.data_log_probs, self.post.actions, self.post.advantages)
+        if self.data_logits is None:
+            self.data_logits = self.anchor_logits = logits.detach()
+        loss = surrogate_loss(logits, log_probs(self.data_logits, self.post.actions), self.post.actions,
+                              self.post.advantages)
         return loss, categorical_kl(self.anchor_logits, logits)
+
+    def kl_to_data(self, params: Params) -> float:
+        """``mean_i KL(pi_{phi_i(theta_0)} || pi_{phi_i(params)})``: how far the steps so far moved from the
+        policies that sampled the data (each step's trust region bounds only its own move)."""
+        assert self.data_logits is not None, "call the objective first"
+        return categorical_kl(self.data_logits, self.post_logits(params)).item()
 
 
 class TRPOStats(NamedTuple):
@@ -147,10 +153,6 @@ class TRPOStats(NamedTuple):
     loss_after: float
     kl: float
     accepted: bool
-
-
-def _flat(tensors: tuple[th.Tensor, ...]) -> th.Tensor:
-    return th.cat([t.reshape(-1) for t in tensors])
 
 
 def _unflat(vector: th.Tensor, like: Params) -> Params:
@@ -168,7 +170,7 @@ def trpo_step(objective: Callable[[Params], tuple[th.Tensor, th.Tensor]], params
     Fisher-vector products (Hessian-vector products of the KL), scaled to the trust region's boundary, then a
     backtracking line search that accepts the first point that lowers the loss and keeps ``KL <= max_kl``.
 
-    :param objective: ``params -> (loss, KL to the data's policy)``; the KL must be 0 at ``params``
+    :param objective: ``params -> (loss, KL to the anchor)``; the anchor is ``params`` (the KL is 0 there)
     :param params: the current parameters (leaf tensors that require grad)
     :param max_kl: the trust region's bound
     :param damping: added to the Fisher matrix (``F + damping I``)
@@ -177,18 +179,17 @@ def trpo_step(objective: Callable[[Params], tuple[th.Tensor, th.Tensor]], params
     :param max_backtracks: line-search tries
     :return: the new parameters (``params`` themselves when no point was accepted) and the step's statistics
     """
-    names = list(params)
-    values = [params[n] for n in names]
+    values = list(params.values())
     loss, kl = objective(params)
-    gradient = _flat(th.autograd.grad(loss, values, retain_graph=True))
-    kl_gradient = _flat(th.autograd.grad(kl, values, create_graph=True))
+    gradient = flat_grad(loss, values, retain_graph=True)
+    kl_gradient = flat_grad(kl, values, create_graph=True, retain_graph=True)
 
     def fisher_vector(vector: th.Tensor) -> th.Tensor:
-        return _flat(th.autograd.grad(kl_gradient @ vector, values, retain_graph=True)) + damping * vector
+        return flat_grad(kl_gradient @ vector, values, retain_graph=True) + damping * vector
 
     direction = conjugate_gradient_solver(fisher_vector, -gradient.detach(), max_iter=cg_max_steps)
     curvature = float(direction @ fisher_vector(direction))
-    theta = _flat(tuple(v.detach() for v in values))
+    theta = th.nn.utils.parameters_to_vector([v.detach() for v in values])
     stats = TRPOStats(loss.item(), loss.item(), 0.0, False)
     if not math.isfinite(curvature) or curvature <= 0:
         return params, stats

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 from typing import Any
 
-from typing import ClassVar
-
 import torch as th
 from stable_baselines3.common.buffers import RolloutBuffer
 from torch.func import functional_call
@@ -40,17 +38,18 @@ class NoRML(PolicyMAML):
     :param kwargs: the arguments of :class:`~sb3_metashape.policy_maml.PolicyMAML`
     """
 
-    learns_inner_advantages: ClassVar[bool] = True
-
     def __init__(self, policy: Any, task_sampler: Any = None, advantage_net_arch: tuple[int, ...] = (64, 64),
                  **kwargs: Any) -> None:
+        if kwargs.get("first_order"):
+            raise ValueError("NORML's advantage reaches the objective only through the inner step: first_order "
+                             "would leave it without a gradient")
         self.advantage_net_arch = tuple(advantage_net_arch)
         super().__init__(policy, task_sampler, **kwargs)
 
     def _setup_model(self) -> None:  # on construction and on ``load``
         super()._setup_model()
-        self.advantage_net = TransitionMLP(self.observation_space, int(self.action_space.n),
-                                              self.advantage_net_arch, self.policy.normalize_images).to(self.device)
+        self.advantage_net = TransitionMLP(self.observation_space, int(self.action_space.n), self.advantage_net_arch,
+                                           self.policy.normalize_images).to(self.device)
 
     def _inner_inputs(self, buffer: RolloutBuffer, next_observations: th.Tensor) -> tuple[th.Tensor, ...]:
         return (next_observations,)

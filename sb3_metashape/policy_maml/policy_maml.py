@@ -86,8 +86,6 @@ class PolicyMAML(OnPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "CnnPolicy": CnnPolicy}
     policy: ActorCriticPolicy
-    #: the inner step's advantages come from :meth:`inner_advantages` of the meta-parameters, not from the rewards
-    learns_inner_advantages: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -120,7 +118,10 @@ class PolicyMAML(OnPolicyAlgorithm):
             if meta_batch_size < 1 or steps_per_task < 2 or gradient_steps < 1:
                 raise ValueError("meta_batch_size and gradient_steps must be >= 1 and steps_per_task >= 2")
             gamma = task_sampler.gamma if gamma is None else gamma
-            policy_kwargs = {**task_sampler.policy_kwargs, "share_features_extractor": False, **(policy_kwargs or {})}
+            if (policy_kwargs or {}).get("share_features_extractor"):
+                raise ValueError("the actor and the critic must not share a features extractor: the value head's Adam "
+                                 "step would move the actor outside TRPO's trust region")
+            policy_kwargs = {**task_sampler.policy_kwargs, **(policy_kwargs or {}), "share_features_extractor": False}
             venv = task_sampler.make_vec_env(task_sampler.sample(meta_batch_size, seed=0))
         self.task_sampler = task_sampler
         self.inner_learning_rate = inner_learning_rate
@@ -233,20 +234,23 @@ class PolicyMAML(OnPolicyAlgorithm):
 
     # --- training -------------------------------------------------------------------------------------------
     def learn(self: SelfPolicyMAML, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
-              tb_log_name: str = "PolicyMAML", reset_num_timesteps: bool = True,
+              tb_log_name: str | None = None, reset_num_timesteps: bool = True,
               progress_bar: bool = False) -> SelfPolicyMAML:
         """Meta-train for ``total_timesteps`` env steps (all tasks together), one iteration at a time.
 
         :param total_timesteps: env interactions; iterations = total / (meta_batch_size * steps_per_task)
         :param callback: SB3 callback(s), called at every env step
         :param log_interval: iterations between log dumps
-        :param tb_log_name: tensorboard run name
+        :param tb_log_name: tensorboard run name (default: the class's name)
         :param reset_num_timesteps: start counting from 0
         :param progress_bar: show a progress bar
         """
         assert self.task_sampler is not None, "a model loaded without its task sampler cannot learn"
-        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name,
-                                                      progress_bar)
+        if self.env is None:  # loaded from a file: any env of the right spaces, the iterations bring their own
+            self.env = self._wrap_env(self.task_sampler.make_vec_env(self.task_sampler.sample(self.meta_batch_size,
+                                                                                             seed=0)), verbose=0)
+        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps,
+                                                      tb_log_name or type(self).__name__, progress_bar)
         callback.on_training_start(locals(), globals())
         while self.num_timesteps < total_timesteps:
             if not self._iteration(self.task_sampler.sample(self.meta_batch_size, self._task_rng), callback):
@@ -270,19 +274,17 @@ class PolicyMAML(OnPolicyAlgorithm):
             return False
         pre_next = self._by_task(pre[1])
         inner, inputs = self._task_batches(pre[0]), self._inner_inputs(pre[0], pre_next)
-        learned = self.learns_inner_advantages
-        if learned:  # the inner step of collection reads the same advantages as the objective's
-            params = self._meta_parameters()
-            with th.no_grad():
-                advantages = vmap(lambda batch, extra: self.inner_advantages(params, PGBatch(*batch), *extra),
-                                  randomness="same")(tuple(inner), inputs)
-            inner = inner._replace(advantages=advantages)
+        params = self._meta_parameters()
+        with th.no_grad():  # the inner step of collection reads the advantages that the objective's does
+            advantages = vmap(lambda batch, extra: self.inner_advantages(params, PGBatch(*batch), *extra),
+                              randomness="same")(tuple(inner), inputs)
+        inner = inner._replace(advantages=advantages)
         adapted = adapted_params(self.actor, dict(self.actor.named_parameters()), inner, self.inner_learning_rate)
         post = self._rollout(self.env, self.steps_per_task - self.n_steps, self._adapted_logits(adapted), callback)
         if post is None:
             return False
         objective = MetaObjective(self.actor, inner, self._task_batches(post[0]), self.inner_learning_rate,
-                                  self.first_order, self.inner_advantages if learned else None, inputs)
+                                  self.first_order, self.inner_advantages, inputs)
         self._train(objective, [pre[0], post[0]])
         return True
 
@@ -318,6 +320,7 @@ class PolicyMAML(OnPolicyAlgorithm):
         self.logger.record("train/surrogate_before", float(np.mean([s.loss_before for s in stats])))
         self.logger.record("train/surrogate_after", float(np.mean([s.loss_after for s in stats])))
         self.logger.record("train/kl", float(np.mean([s.kl for s in stats])))
+        self.logger.record("train/kl_to_data", objective.kl_to_data(self._meta_parameters()))
         self.logger.record("train/accepted", float(np.mean([s.accepted for s in stats])))
         self.logger.record("train/value_loss", float(np.mean(value_losses)))
 
