@@ -18,7 +18,7 @@ from sb3_metashape.experiments import runner, sweep
 from sb3_metashape.experiments.cli import main, parse_seeds
 from sb3_metashape.experiments.config import SCALES, ConfigError, config_path, load_config
 from sb3_metashape.experiments.domains import DOMAIN_NAMES, get_domain
-from sb3_metashape.experiments.report import render_report
+from sb3_metashape.experiments.report import method_label, render_report
 from sb3_metashape.experiments.results import CountsMismatchError, ResultFileError
 from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, JobError, plan
 from sb3_metashape.experiments.stats import Curves, auc, ours_beats, summarize
@@ -212,7 +212,7 @@ def test_cartpoles_smoke_end_to_end(cartpoles):
         assert all(r["config"]["split"] and r["package_version"] and r["wall_time_s"] >= 0 for r in results)
         assert entry["iqm_auc"]["ci_low"] <= entry["iqm_auc"]["point"] <= entry["iqm_auc"]["ci_high"]
     meta = [json.loads(p.read_text()) for p in out.glob("seed0/meta/*/result.json")]
-    assert len({(r["env_steps"], r["updates"]) for r in meta}) == 1 and len(meta) == 4
+    assert len({(r["env_steps"], r["updates"]) for r in meta}) == 1 and len(meta) == 5  # lirpg_meta meta-trains too
     quality = on_disk["prior_quality"]  # every meta-learned potential against the controller's returns
     assert quality["domain"] == "cartpoles"
     assert set(quality["methods"]) == {"ours", "naive_averaging", "mddqn", "rainbow_naive_averaging"}
@@ -220,7 +220,7 @@ def test_cartpoles_smoke_end_to_end(cartpoles):
     for name, entry in quality["methods"].items():
         assert entry["summary"]["n_tasks"] == len(entry["tasks"]) == n_test
         assert entry["summary"]["mae"]["median"] > 0 and entry["summary"]["near_termination_reference"]["median"] == 1
-        assert f"| {name.upper().replace('_', ' ')} | {n_test} | " in (out / "REPORT.md").read_text()
+        assert f"| {method_label(name)} | {n_test} | " in (out / "REPORT.md").read_text()
 
 
 def test_rerun_skips_every_finished_job(cartpoles, monkeypatch):

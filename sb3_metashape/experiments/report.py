@@ -18,9 +18,14 @@ def _quartile_text(entry: dict[str, Any]) -> str:
     return f"{entry['median']:.2f} [{entry['q25']:.2f}, {entry['q75']:.2f}]"
 
 
+#: the paper's names where they are not the registry name in capitals
+PAPER_NAMES = {"rainbow_naive_averaging": "RAINBOW + NAIVE AVERAGING", "policy_maml": "POLICY-BASED MAML",
+               "lirpg_meta": "LIRPG-META"}
+
+
 def method_label(name: str) -> str:
     """How reports and figures name a method: ``naive_averaging`` -> ``NAIVE AVERAGING``, as the paper does."""
-    return name.upper().replace("_", " ")
+    return PAPER_NAMES.get(name, name.upper().replace("_", " "))
 
 
 def _verdicts(methods: dict[str, Any]) -> list[str]:
