@@ -4,7 +4,7 @@ intrinsic reward meta-learned so that a fresh policy-gradient agent learning fro
 from __future__ import annotations
 
 from functools import partial
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
@@ -67,11 +67,10 @@ class LIRPGMeta(PolicyMAML):
         ``eta``'s only path to the objective, so it is refused)
     """
 
+    learned_module: ClassVar[str | None] = "reward_net"
+
     def __init__(self, policy: Any, task_sampler: Any = None, reward_net_arch: tuple[int, ...] = (64, 64),
                  **kwargs: Any) -> None:
-        if kwargs.get("first_order"):
-            raise ValueError("LIRPG-META's reward reaches the objective only through the inner step: first_order "
-                             "would leave it without a gradient")
         self.reward_net_arch = tuple(reward_net_arch)
         super().__init__(policy, task_sampler, **kwargs)
 
@@ -108,10 +107,3 @@ class LIRPGMeta(PolicyMAML):
         raw_space = self.task_sampler.observation_space if self.task_sampler is not None else self.observation_space
         return IntrinsicReward(self.reward_net, raw_space,
                                transpose_images=raw_space.shape != self.observation_space.shape)
-
-    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        state_dicts, tensors = super()._get_torch_save_params()
-        return [*state_dicts, "reward_net"], tensors
-
-    def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "reward_net"]

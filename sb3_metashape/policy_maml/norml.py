@@ -3,7 +3,7 @@ step reads a learned advantage instead of the task's rewards."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import torch as th
 from stable_baselines3.common.buffers import RolloutBuffer
@@ -35,14 +35,14 @@ class NoRML(PolicyMAML):
         model = NoRML("MlpPolicy", train, seed=0).learn(20_000)
 
     :param advantage_net_arch: hidden layer sizes of ``A_psi`` (a :class:`~sb3_metashape.policy_maml.TransitionMLP`)
-    :param kwargs: the arguments of :class:`~sb3_metashape.policy_maml.PolicyMAML`
+    :param kwargs: the arguments of :class:`~sb3_metashape.policy_maml.PolicyMAML` (``first_order`` would cut
+        ``psi``'s only path to the objective, so it is refused)
     """
+
+    learned_module: ClassVar[str | None] = "advantage_net"
 
     def __init__(self, policy: Any, task_sampler: Any = None, advantage_net_arch: tuple[int, ...] = (64, 64),
                  **kwargs: Any) -> None:
-        if kwargs.get("first_order"):
-            raise ValueError("NORML's advantage reaches the objective only through the inner step: first_order "
-                             "would leave it without a gradient")
         self.advantage_net_arch = tuple(advantage_net_arch)
         super().__init__(policy, task_sampler, **kwargs)
 
@@ -63,10 +63,3 @@ class NoRML(PolicyMAML):
         """The actor's parameters and the learned advantage's (prefixed ``advantage.``)."""
         return {**super()._meta_parameters(),
                 **{ADVANTAGE + name: p for name, p in self.advantage_net.named_parameters()}}
-
-    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        state_dicts, tensors = super()._get_torch_save_params()
-        return [*state_dicts, "advantage_net"], tensors
-
-    def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "advantage_net"]

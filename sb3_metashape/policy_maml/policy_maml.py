@@ -86,6 +86,9 @@ class PolicyMAML(OnPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "CnnPolicy": CnnPolicy}
     policy: ActorCriticPolicy
+    #: a module learned beside the actor (NORML's advantage, LIRPG-META's reward), saved with the policy; its only path
+    #: to the objective is the inner step, so ``first_order`` is refused
+    learned_module: ClassVar[str | None] = None
 
     def __init__(
         self,
@@ -113,6 +116,9 @@ class PolicyMAML(OnPolicyAlgorithm):
         env: GymEnv | None = None,
         _init_setup_model: bool = True,
     ) -> None:
+        if first_order and self.learned_module is not None:
+            raise ValueError(f"{type(self).__name__}'s {self.learned_module} reaches the objective only through the "
+                             "inner step: first_order would leave it without a gradient")
         venv = None
         if task_sampler is not None:
             if meta_batch_size < 1 or steps_per_task < 2 or gradient_steps < 1:
@@ -324,8 +330,13 @@ class PolicyMAML(OnPolicyAlgorithm):
         self.logger.record("train/accepted", float(np.mean([s.accepted for s in stats])))
         self.logger.record("train/value_loss", float(np.mean(value_losses)))
 
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, tensors = super()._get_torch_save_params()
+        return [*state_dicts, *([self.learned_module] if self.learned_module else [])], tensors
+
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "actor"]  # rebuilt from the policy on load
+        # the actor is rebuilt from the policy on load; the learned module is saved as a state dict
+        return [*super()._excluded_save_params(), "actor", *([self.learned_module] if self.learned_module else [])]
 
     def train(self) -> None:
         raise NotImplementedError("PolicyMAML trains inside learn(): each iteration samples its own tasks")
