@@ -1,4 +1,5 @@
-"""PEARL's posterior and MQL's propensity weights against closed forms (issue 18's building blocks)."""
+"""PEARL's posterior and MQL's propensity weights against closed forms; PEARL with MD3QN telling two bandits with
+opposite best arms apart by their inferred context, in meta-training and meta-testing."""
 
 import numpy as np
 import pytest
@@ -11,6 +12,8 @@ from sb3_metashape.context import (
     kl_to_standard_normal,
     product_of_gaussians,
 )
+
+from bandits import TwoArmedBandits
 
 
 def test_the_product_of_gaussian_factors_is_the_normalised_product_of_their_densities():
@@ -62,3 +65,101 @@ def test_propensity_weights_match_the_true_density_ratio():
     weights = classifier.density_ratio(train)
     assert 0.0 < effective_sample_size(weights).item() < 1.0
     assert effective_sample_size(th.ones(10)).item() == pytest.approx(1.0)
+
+
+# --- PEARL with MD3QN ---------------------------------------------------------------------------------------------
+def _pearl_on_bandits(seed: int = 0, total: int = 800):
+    """PEARL on the two bandits; the TD loss of a 0/1 reward is small, so the KL weight is too (PEARL's 0.1 keeps
+    every posterior at the prior here)."""
+    from sb3_metashape.context import PEARLDQN
+
+    return PEARLDQN("MlpPolicy", TwoArmedBandits(), meta_batch_size=2, steps_per_task=20, gradient_steps=50,
+                    batch_size=16, context_size=16, kl_weight=0.001, n_steps=1, learning_rate=3e-3,
+                    exploration_fraction=0.3, target_update_interval=100, seed=seed, device="cpu").learn(total)
+
+
+def _greedy_arm(model, z: th.Tensor) -> int:
+    with th.no_grad():
+        return int(model.q_net(th.ones(1, 1), z.view(1, -1)).argmax())
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_inferred_context_picks_each_tasks_arm_where_one_network_without_it_cannot(seed):
+    """Both bandits show the same observation and want opposite arms: only z can tell them apart, so a network that
+    drops the context gets at most one of the two right."""
+    model = _pearl_on_bandits(seed)
+    means = {}
+    for good in (0, 1):  # the meta-training task with this good arm that has the most data
+        key = max((k for k in model.replay_buffer.slots if int(k.rsplit("/", 1)[1]) % 2 == good),
+                  key=model.replay_buffer.size)
+        with th.no_grad():
+            mean, _ = model.policy.posterior(model.replay_buffer.sample([key], 16), 1)
+        means[good] = mean
+        assert _greedy_arm(model, mean) == good
+    assert (means[0] - means[1]).norm() > 0.5  # the posteriors of the two tasks are apart
+    zero = th.zeros(1, model.policy.latent_dim)
+    assert {_greedy_arm(model, zero)} <= {0, 1}  # one action for both tasks: the same observation, the same z
+
+
+def test_meta_testing_infers_the_new_tasks_context_from_its_own_transitions_without_an_update(tmp_path):
+    from sb3_metashape.meta_test import PEARLMetaTestDQN
+
+    model = _pearl_on_bandits(0)
+    model.save(tmp_path / "pearl.zip")
+    for index in (0, 1):
+        env = TwoArmedBandits().task(index).make_env()
+        agent = PEARLMetaTestDQN.from_meta(tmp_path / "pearl.zip", env, learning_starts=1000, seed=0, device="cpu")
+        assert (agent.kl_weight, agent.context_size, agent.n_steps) == (0.001, 16, 1)  # the meta model's
+        agent.learn(40)  # random pulls only: no gradient step
+        assert agent._n_updates == 0
+        th.manual_seed(index)
+        agent.infer_task_variable()
+        assert int(agent.predict(np.ones(1, np.float32), deterministic=True)[0]) == index % 2
+
+
+def test_pearl_loss_is_td_plus_weighted_kl_and_the_td_term_trains_the_encoder():
+    from sb3_metashape.context import pearl_loss
+
+    model = _pearl_on_bandits(0, total=200)
+    keys = [task.task_id for task in model._meta_batch]
+    context, batch = model.replay_buffer.sample(keys, 8), model.replay_buffer.sample(keys, 8)
+    th.manual_seed(3)
+    loss, td, kl = pearl_loss(model.policy, context, batch, 2, kl_weight=0.25)
+    assert loss.item() == pytest.approx(td.item() + 0.25 * kl.item(), rel=1e-6)
+    model.policy.zero_grad()
+    pearl_loss(model.policy, context, batch, 2, kl_weight=0.0)[0].backward()
+    encoder_grad = sum(p.grad.abs().sum() for p in model.policy.encoder.parameters() if p.grad is not None)
+    assert encoder_grad > 0
+    assert all(p.grad is None or not p.grad.any() for p in model.policy.q_net_target.parameters())
+
+
+def test_pearls_prior_is_the_value_at_the_prior_mean_of_z_and_the_model_reloads(tmp_path):
+    from sb3_metashape.context import PEARLDQN
+
+    model = _pearl_on_bandits(0, total=200)
+    obs = np.array([[1.0], [0.0], [0.5]], np.float32)
+    with th.no_grad():
+        expected = model.q_net.value(th.as_tensor(obs), th.zeros(1, model.policy.latent_dim)).numpy()
+    np.testing.assert_allclose(model.prior()(obs), expected, rtol=1e-6)
+    model.save(tmp_path / "pearl.zip")
+    loaded = PEARLDQN.load(tmp_path / "pearl.zip", device="cpu")
+    z = th.randn(3, model.policy.latent_dim)
+    with th.no_grad():
+        th.testing.assert_close(loaded.q_net(th.as_tensor(obs), z), model.q_net(th.as_tensor(obs), z))
+        assert sum(p.numel() for p in loaded.policy.encoder.parameters()) > 0
+    with pytest.raises(RuntimeError, match="task variable"):
+        loaded.q_net(th.as_tensor(obs))  # a loaded network acts only once z is inferred
+
+
+def test_agents_refuse_a_meta_model_of_the_other_kind(tmp_path):
+    from sb3_metashape import NaiveAveragingDQN
+    from sb3_metashape.meta_test import AdaptiveShapingDQN, PEARLMetaTestDQN
+
+    _pearl_on_bandits(0, total=100).save(tmp_path / "pearl.zip")
+    NaiveAveragingDQN("MlpPolicy", TwoArmedBandits(), meta_batch_size=2, steps_per_task=20, gradient_steps=1,
+                      seed=0, device="cpu").learn(40).save(tmp_path / "naive.zip")
+    env = TwoArmedBandits().task(0).make_env()
+    with pytest.raises(ValueError, match="takes a task variable"):
+        AdaptiveShapingDQN.from_meta(tmp_path / "pearl.zip", env)
+    with pytest.raises(ValueError, match="takes no task variable"):
+        PEARLMetaTestDQN.from_meta(tmp_path / "naive.zip", env)

@@ -118,6 +118,24 @@ def test_stock_agents_take_test_agent_and_only_dqn_the_md3qn_network():
         assert (agent.learning_starts, agent.batch_size) == (config["test"]["agent"]["learning_starts"],
                                                             config["test"]["agent"]["batch_size"])
         assert (agent.policy_kwargs.get("net_arch") == [32, 32]) == (cls is DQN)  # DDPG keeps its own networks
+        if cls is DDPG:  # the config's float is the std of Gaussian exploration noise on the one action
+            std = config["test"]["agent"]["action_noise"]
+            assert std > 0 and np.array_equal(agent.action_noise._sigma, [std])
+            assert np.array_equal(agent.action_noise._mu, [0.0])
+
+
+def test_gaussian_action_noise_refuses_discrete_actions_and_a_negative_std():
+    import gymnasium as gym
+
+    from sb3_metashape.experiments.evaluation import gaussian_action_noise
+
+    noise = gaussian_action_noise(gym.spaces.Box(-1, 1, (2,)), 0.3)
+    samples = np.stack([noise() for _ in range(4000)])
+    assert samples.shape == (4000, 2) and np.allclose(samples.std(axis=0), 0.3, rtol=0.1)
+    with pytest.raises(ValueError, match="Box"):
+        gaussian_action_noise(gym.spaces.Discrete(2), 0.1)
+    with pytest.raises(ValueError, match=">= 0"):
+        gaussian_action_noise(gym.spaces.Box(-1, 1, (1,)), -0.1)
 
 
 def test_plan_shares_the_split_and_schedules_meta_training_first():

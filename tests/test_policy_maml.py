@@ -2,8 +2,6 @@
 differences, TRPO's KL bound, meta-learning on two-armed bandits, NORML's learned advantage in place of the rewards,
 the meta-testing agent and the registry entry."""
 
-from typing import Any
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -23,6 +21,8 @@ from sb3_metashape.policy_maml.maml_rl import (
     trpo_step,
 )
 from sb3_metashape.tasks import CartPoles, TaskSampler
+
+from bandits import TwoArmedBandits
 
 
 def _batch(generator: th.Generator, k: int | None, t: int, obs_dim: int = 3) -> PGBatch:
@@ -94,48 +94,6 @@ def test_a_trpo_step_stays_inside_its_trust_region_and_lowers_the_surrogate():
         th.distributions.Categorical(logits=objective.post_logits(after).detach())).mean().item()
     assert 0.001 < measured <= 0.01
     assert objective(after)[0].item() < loss_before
-
-
-class TwoArmedBandits(TaskSampler):
-    """One-step tasks: pull arm 0 or 1; the good arm (reward 1, else 0) is ``index % 2``."""
-
-    def __init__(self) -> None:
-        super().__init__("bandits", gamma=0.99)
-
-    def _params(self, index: int) -> dict[str, Any]:
-        return {"good": index % 2}
-
-    def _param_key(self, params: dict[str, Any]) -> Any:
-        return params["good"]
-
-    def _max_distinct_tasks(self) -> int:
-        return 2
-
-    def make_env(self, task: Any) -> gym.Env:
-        return _Bandit(task.params["good"])
-
-    @property
-    def observation_space(self) -> gym.spaces.Space:
-        return gym.spaces.Box(0.0, 1.0, (1,), np.float32)
-
-    @property
-    def action_space(self) -> gym.spaces.Space:
-        return gym.spaces.Discrete(2)
-
-
-class _Bandit(gym.Env):
-    observation_space = gym.spaces.Box(0.0, 1.0, (1,), np.float32)
-    action_space = gym.spaces.Discrete(2)
-
-    def __init__(self, good: int) -> None:
-        self.good = good
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
-        super().reset(seed=seed)
-        return np.ones(1, np.float32), {}
-
-    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
-        return np.ones(1, np.float32), float(action == self.good), True, False, {}
 
 
 def _good_arm_after_one_step(model: PolicyMAML, sampler: TaskSampler, seed: int) -> float:

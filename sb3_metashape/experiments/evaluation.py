@@ -7,9 +7,11 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 
@@ -18,7 +20,22 @@ from sb3_metashape.experiments.methods import Method, policy_kwargs
 from sb3_metashape.lirpg import IntrinsicRewardWrapper
 from sb3_metashape.shaping.wrappers import PotentialShapingWrapper
 
-__all__ = ["GradientStepEvaluation", "make_agent", "meta_test"]
+__all__ = ["GradientStepEvaluation", "gaussian_action_noise", "make_agent", "meta_test"]
+
+
+def gaussian_action_noise(action_space: gym.spaces.Space, std: float) -> NormalActionNoise:
+    """SB3's ``NormalActionNoise`` with standard deviation ``std`` on every action (``test.agent.action_noise``).
+
+    :param action_space: the env's actions (a ``Box``)
+    :param std: the noise's standard deviation, in action units
+    :raises ValueError: actions that are not a ``Box``, or a negative ``std``
+    """
+    if not isinstance(action_space, gym.spaces.Box):
+        raise ValueError(f"test.agent.action_noise needs continuous (Box) actions, not {action_space}")
+    if not std >= 0:
+        raise ValueError(f"test.agent.action_noise must be a standard deviation >= 0, not {std}")
+    shape = action_space.shape
+    return NormalActionNoise(np.zeros(shape), np.full(shape, float(std)))
 
 
 class GradientStepEvaluation(BaseCallback):
@@ -62,8 +79,8 @@ class GradientStepEvaluation(BaseCallback):
 def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder: Path | None) -> BaseAlgorithm:
     """The agent that ``method`` meta-tests with on task ``task_index`` in ``case``.
 
-    In the shaping case it is the domain's stock agent with the arguments of ``test.agent``, and the meta-trained
-    network's architecture unless ``test.shaping_network`` (``{policy, policy_kwargs}``) names another: shaping only
+    In the shaping case it is the domain's stock agent with the arguments of ``test.agent`` (``action_noise``: the
+    standard deviation of :func:`gaussian_action_noise`), and the meta-trained network's architecture unless ``test.shaping_network`` (``{policy, policy_kwargs}``) names another: shaping only
     takes any agent, while the prior stays the meta-trained ``V_theta``.
     """
     env = ctx.domain.make_test_env(task_index, ctx.config.get("distribution"))
@@ -76,6 +93,8 @@ def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder:
     if method.reward is not None:  # a learned reward in place of the task's (LIRPG-META)
         env = IntrinsicRewardWrapper(env, method.reward(ctx, folder, ctx.distribution.task(task_index)))
     kwargs: dict[str, Any] = dict(ctx.config["test"]["agent"])
+    if "action_noise" in kwargs:  # the config gives the std of Gaussian exploration noise (DDPG)
+        kwargs["action_noise"] = gaussian_action_noise(env.action_space, kwargs["action_noise"])
     network = ctx.config["test"].get("shaping_network")  # the stock agent's own network, e.g. an MLP on maze frames
     if network is not None:
         policy, kwargs["policy_kwargs"] = network["policy"], dict(network.get("policy_kwargs", {}))

@@ -17,7 +17,8 @@ import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from sb3_metashape.meta_test import AdaptiveShapingDQN, PolicyGradient, VanillaMAMLDQN
+from sb3_metashape.context import PEARLDQN
+from sb3_metashape.meta_test import AdaptiveShapingDQN, PEARLMetaTestDQN, PolicyGradient, VanillaMAMLDQN
 from sb3_metashape.experiments.domains import CASES, Context
 from sb3_metashape.meta_dqn.meta_dqn import MetaDQN
 from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
@@ -104,12 +105,14 @@ class MultiTaskMetaTraining:
     """Meta-training by a :class:`~sb3_metashape.meta_dqn.multitask_dqn.MultiTaskDQN` subclass with the config's
     ``meta`` section (``total_timesteps`` env steps); the model and its prior are saved in the job's folder.
 
-    :param cls: the algorithm (``MetaDQN``, ``NaiveAveragingDQN``)
+    :param cls: the algorithm (``MetaDQN``, ``NaiveAveragingDQN``, ``PEARLDQN``)
     :param policy_kwargs: policy arguments of this method (MDDQN: ``dueling=False``)
+    :param section: a config section with this method's own arguments (PEARL: ``"pearl"``), merged over ``meta``'s
     """
 
     cls: type[MultiTaskDQN]
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
+    section: str | None = None
 
     def model(self, ctx: Context, train: TaskSet) -> MultiTaskDQN:
         """The untrained model of ``ctx``'s seed on the meta-training tasks ``train``."""
@@ -118,6 +121,8 @@ class MultiTaskMetaTraining:
         if self.cls is not MetaDQN:
             for key in ("inner_learning_rate", "first_order", "meta_gradient"):
                 config.pop(key, None)
+        if self.section is not None:
+            config.update(ctx.config.get(self.section, {}))
         kwargs = {**config, "policy_kwargs": {**config.get("policy_kwargs", {}), **self.policy_kwargs}}
         return self.cls(ctx.domain.policy, train, seed=ctx.seed, device="cpu", **kwargs)
 
@@ -230,7 +235,7 @@ def policy_kwargs(ctx: Context) -> dict[str, Any]:
     return {**ctx.distribution.policy_kwargs, **ctx.config["test"]["agent"].get("policy_kwargs", {})}
 
 
-def _from_theta(cls: type[AdaptiveShapingDQN] | type[VanillaMAMLDQN]) -> AdaptFn:
+def _from_theta(cls: type[AdaptiveShapingDQN] | type[VanillaMAMLDQN] | type[PEARLMetaTestDQN]) -> AdaptFn:
     def adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicyAlgorithm:
         assert folder is not None
         return cls.from_meta(folder / MODEL_FILE, env, **meta_test_agent_kwargs(ctx))
@@ -300,6 +305,9 @@ METHODS: dict[str, Method] = {m.name: m for m in [
     Method("lirpg_meta", PolicyGradientMetaTraining(LIRPGMeta), None, None, ("shaping",), DISCRETE,
            config_section="policy_maml", reward=_intrinsic_reward,
            description="a meta-learned intrinsic reward that replaces the task's (Zheng et al. 2020)"),
+    Method("pearl", MultiTaskMetaTraining(PEARLDQN, section="pearl"), None, _from_theta(PEARLMetaTestDQN),
+           ("adaptation",), DISCRETE, config_section="pearl",
+           description="PEARL with MD3QN: Q(s, a, z), z inferred from the task's transitions (Rakelly et al. 2019)"),
     Method("manhattan", None, _fixed(manhattan_potential), None, ("shaping",), MAZES,
            description="negative Manhattan distance to the goal"),
     Method("euclidean", None, _fixed(euclidean_potential), None, ("shaping",), MAZES,

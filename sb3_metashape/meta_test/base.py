@@ -15,6 +15,7 @@ from stable_baselines3.common.vec_env import VecTransposeImage
 from stable_baselines3.dqn import DQN
 
 from sb3_metashape.common.saved import saved_algorithm, subclasses
+from sb3_metashape.context.policies import ContextMD3QNPolicy
 from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
 from sb3_metashape.meta_dqn.policies import CnnPolicy, MD3QNPolicy, MlpPolicy
 from sb3_metashape.shaping.prior import describe_space_mismatch
@@ -33,6 +34,8 @@ class MetaTestDQN(DQN):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "CnnPolicy": CnnPolicy}
     policy: MD3QNPolicy
+    #: whether the network takes a task variable z (PEARL's context-conditioned MD3QN)
+    reads_context: ClassVar[bool] = False
 
     def __init__(self, policy: str | type[MD3QNPolicy], env: GymEnv | str | None, learning_rate: float = 1e-3,
                  n_steps: int = 3, exploration_initial_eps: float = 0.1, **kwargs: Any) -> None:
@@ -48,8 +51,10 @@ class MetaTestDQN(DQN):
             loaded as the class that saved it (a :class:`~sb3_metashape.NaiveAveragingDQN` zip as one)
         :param env: the new task's env; its spaces must be the meta-training ones (for another action space use
             shaping-only: ``PotentialShapingWrapper(env, meta.prior())``)
-        :param kwargs: arguments of this class; ``gamma`` and ``n_steps`` default to the meta model's
-        :raises ValueError: the env's spaces differ from the meta model's, or the zip is not a saved ``MultiTaskDQN``
+        :param kwargs: arguments of this class; ``gamma`` and ``n_steps`` (and :meth:`_defaults_from_meta`'s others)
+            default to the meta model's
+        :raises ValueError: the env's spaces differ from the meta model's, the zip is not a saved ``MultiTaskDQN``, or
+            its network does (not) take a task variable where this class needs one (not)
         """
         if isinstance(meta, (str, Path)):
             meta = saved_algorithm(meta, subclasses(MultiTaskDQN),
@@ -57,11 +62,19 @@ class MetaTestDQN(DQN):
         if isinstance(env, str):
             env = gym.make(env)
         _check_spaces(meta, env.observation_space, env.action_space)
-        kwargs.setdefault("gamma", meta.gamma)
-        kwargs.setdefault("n_steps", meta.multi_step)
+        if isinstance(meta.policy, ContextMD3QNPolicy) != cls.reads_context:
+            raise ValueError(f"{cls.__name__} cannot start from a {type(meta).__name__}: "
+                             + ("its network takes a task variable z (PEARLMetaTestDQN does)" if not cls.reads_context
+                                else "its network takes no task variable z"))
+        kwargs = {**cls._defaults_from_meta(meta), **kwargs}
         model = cls(meta.policy_class, env, policy_kwargs=dict(meta.policy_kwargs), **kwargs)
         model.policy.load_state_dict(meta.policy.state_dict())
         return model
+
+    @classmethod
+    def _defaults_from_meta(cls, meta: MultiTaskDQN) -> dict[str, Any]:
+        """Arguments that default to the meta model's: ``gamma`` and ``n_steps``."""
+        return {"gamma": meta.gamma, "n_steps": meta.multi_step}
 
     def _setup_model(self) -> None:
         with warnings.catch_warnings():  # SB3 warns on reload that its own saved NStepReplayBuffer is "custom"

@@ -19,6 +19,7 @@ defaults:
       gradient_steps: 1
       batch_size: 64
       buffer_size: 50000
+      action_noise: 0.1       # std of Gaussian exploration noise on the action in [-1, 1] (SB3's default is none)
   stats: {bootstrap_reps: 2000}
 
 smoke:
@@ -48,6 +49,14 @@ small:                        # all methods, 5 seeds: ~14 min on 2 cores
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
     shaping:                  # stock DDPG learns the raw task within the horizon: final return >= 80% of 200
       - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 160, share: 0.5}
+  tune:                       # sb3-metashape tune (docs/tuning.md): NO SHAPING (DDPG) on meta-training tasks only
+    grid:                     # 2 x 2 = 4 candidates over test.agent; 16 jobs
+      action_noise: [0.1, 0.3]
+      train_freq+gradient_steps: [[4, 1], [1, 1]]   # env steps per gradient step: 4 or 1
+    seeds: [0, 1]
+    tasks_per_seed: 2
+    total_gradient_steps: 4000  # a probe (noise 0.1, train_freq 4) reached 200 after 3000-5000 gradient steps
+    eval_interval: 500
 
 paper:
   split: {n_train: 500, n_test: 40}

@@ -1,0 +1,166 @@
+"""Context-conditioned MD3QN: the dueling head of eq. 7 on the features of ``s`` and a task variable ``z``, and the
+PEARL encoder ``q(z | c)`` that infers ``z`` from a task's transitions (Rakelly et al. 2019, with MD3QN for SAC).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch as th
+import torch.nn.functional as F
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
+from stable_baselines3.common.type_aliases import PyTorchObs, ReplayBufferSamples, Schedule
+from torch import nn
+
+from sb3_metashape.context.pearl import ContextEncoder
+from sb3_metashape.meta_dqn.policies import MaxOverActions, MD3QNetwork, MD3QNPolicy, SqueezeLast, dueling_q
+
+__all__ = ["ContextMD3QNetwork", "ContextMD3QNPolicy", "MlpPolicy", "CnnPolicy", "AppendFixedContext"]
+
+
+class AppendFixedContext(nn.Module):
+    """``features -> [features, z]`` with one fixed ``z`` for every row (the potential of a context-free prior).
+
+    :param context: the fixed task variable, shape ``(latent_dim,)``
+    """
+
+    def __init__(self, context: th.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("context", context.detach().clone())
+
+    def forward(self, features: th.Tensor) -> th.Tensor:
+        return th.cat([features, self.context.expand(len(features), -1)], dim=-1)
+
+
+class ContextMD3QNetwork(MD3QNetwork):
+    """:class:`~sb3_metashape.meta_dqn.policies.MD3QNetwork` whose trunk reads ``[features(s), z]``.
+
+    ``z`` is given per row (training) or, when it is not, taken from :attr:`task_variable`: what the algorithm sets
+    for acting (one row per env of a VecEnv, or one row for all).
+
+    :param latent_dim: size of ``z``
+    :param kwargs: the arguments of ``MD3QNetwork``; ``features_dim`` is the features extractor's
+    """
+
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Discrete,
+                 features_extractor: BaseFeaturesExtractor, features_dim: int, latent_dim: int = 5,
+                 **kwargs: Any) -> None:
+        super().__init__(observation_space, action_space, features_extractor, features_dim + latent_dim, **kwargs)
+        self.features_dim = features_dim
+        self.latent_dim = latent_dim
+        #: ``z`` of the rows of the next forward passes that get none, shape ``(n_envs or 1, latent_dim)``
+        self.task_variable: th.Tensor | None = None
+
+    def _latent(self, obs: PyTorchObs, z: th.Tensor | None) -> th.Tensor:
+        features = self.extract_features(obs, self.features_extractor)
+        if z is None:
+            if self.task_variable is None:
+                raise RuntimeError("no task variable z: pass z, or set task_variable (the algorithm infers it from "
+                                   "the task's transitions)")
+            z = self.task_variable
+        return self.trunk(th.cat([features, z.to(features.dtype).expand(len(features), -1)], dim=-1))
+
+    def value_and_advantage(self, obs: PyTorchObs, z: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor]:
+        """``(V(s, z), A(s, z, .))``; for MDDQN ``V = max_a Q``, ``A = Q - V``."""
+        latent = self._latent(obs, z)
+        if self.dueling:
+            return self.value_head(latent).squeeze(-1), self.advantage_head(latent)
+        q_values = self.q_head(latent)
+        value = q_values.max(dim=-1).values
+        return value, q_values - value.unsqueeze(-1)
+
+    def value(self, obs: PyTorchObs, z: th.Tensor | None = None) -> th.Tensor:
+        return self.value_and_advantage(obs, z)[0]
+
+    def forward(self, obs: PyTorchObs, z: th.Tensor | None = None) -> th.Tensor:
+        """Q-values ``(n, n_actions)`` given ``z`` (rows of ``z``, or :attr:`task_variable`)."""
+        if not self.dueling:
+            return self.q_head(self._latent(obs, z))
+        return dueling_q(*self.value_and_advantage(obs, z))
+
+    def prior_modules(self) -> tuple[nn.Module, nn.Module]:
+        """``(features_extractor, value_net)`` computing ``V(s, z = 0)``: the potential at the prior's mean of ``z``
+        (``N(0, I)``), what a context-free shaping prior can use."""
+        import copy
+
+        head = self.value_head if self.dueling else self.q_head
+        tail: nn.Module = SqueezeLast() if self.dueling else MaxOverActions()
+        zero = th.zeros(self.latent_dim, device=next(self.parameters()).device)
+        value_net = nn.Sequential(AppendFixedContext(zero), copy.deepcopy(self.trunk), copy.deepcopy(head), tail)
+        return copy.deepcopy(self.features_extractor), value_net
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(latent_dim=self.latent_dim)
+        return data
+
+
+class ContextMD3QNPolicy(MD3QNPolicy):
+    """:class:`~sb3_metashape.meta_dqn.policies.MD3QNPolicy` with :class:`ContextMD3QNetwork` Q-networks and PEARL's
+    encoder, trained by the same optimizer.
+
+    The encoder reads a transition as ``[features(s), one_hot(a), r, features(s')]``, with the online network's
+    features extractor (the raw observation for MLPs, the CNN's features for images), ``r`` the n-step return of the
+    replay buffer's sample.
+
+    :param latent_dim: size of ``z`` (PEARL: 5)
+    :param encoder_net_arch: hidden layers of the encoder
+    :param kwargs: the arguments of ``MD3QNPolicy``
+    """
+
+    q_net: ContextMD3QNetwork
+    q_net_target: ContextMD3QNetwork
+
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Discrete, lr_schedule: Schedule,
+                 *args: Any, latent_dim: int = 5, encoder_net_arch: tuple[int, ...] = (64, 64),
+                 **kwargs: Any) -> None:
+        if latent_dim < 1:
+            raise ValueError(f"latent_dim must be >= 1, got {latent_dim}")
+        self.latent_dim = latent_dim
+        self.encoder_net_arch = tuple(encoder_net_arch)
+        super().__init__(observation_space, action_space, lr_schedule, *args, **kwargs)
+
+    def make_q_net(self) -> ContextMD3QNetwork:
+        net_args = self._update_features_extractor(self.net_args, features_extractor=None)
+        return ContextMD3QNetwork(**net_args, dueling=self.dueling, latent_dim=self.latent_dim).to(self.device)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        super()._build(lr_schedule)
+        transition_dim = 2 * self.q_net.features_dim + int(self.action_space.n) + 1
+        self.encoder = ContextEncoder(transition_dim, self.latent_dim, self.encoder_net_arch).to(self.device)
+        self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
+            [*self.q_net.parameters(), *self.encoder.parameters()], lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def context_transitions(self, samples: ReplayBufferSamples) -> th.Tensor:
+        """The encoder's input rows ``[features(s), one_hot(a), r, features(s')]`` of ``samples``."""
+        features = lambda obs: self.q_net.extract_features(obs, self.q_net.features_extractor)  # noqa: E731
+        actions = F.one_hot(samples.actions.flatten().long(), int(self.action_space.n)).float()
+        return th.cat([features(samples.observations), actions, samples.rewards.reshape(-1, 1).float(),
+                       features(samples.next_observations)], dim=-1)
+
+    def posterior(self, samples: ReplayBufferSamples, n_tasks: int) -> tuple[th.Tensor, th.Tensor]:
+        """``q(z | c)`` of each of ``n_tasks`` tasks whose contexts are the consecutive equal row blocks of
+        ``samples``: ``(mean, variance)``, each ``(n_tasks, latent_dim)``."""
+        rows = self.context_transitions(samples)
+        return self.encoder(rows.view(n_tasks, -1, rows.shape[-1]))
+
+    def set_task_variable(self, z: th.Tensor | None) -> None:
+        """The ``z`` that acting uses (rows per env, or one row), in the online network (the target gets its own)."""
+        self.q_net.task_variable = None if z is None else z.detach().to(self.device)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(latent_dim=self.latent_dim, encoder_net_arch=self.encoder_net_arch)
+        return data
+
+
+MlpPolicy = ContextMD3QNPolicy
+
+
+class CnnPolicy(ContextMD3QNPolicy):
+    """:class:`ContextMD3QNPolicy` with SB3's NatureCNN by default; task samplers may pass another extractor."""
+
+    def __init__(self, *args: Any, features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
+                 **kwargs: Any) -> None:
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
