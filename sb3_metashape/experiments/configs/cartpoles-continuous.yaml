@@ -55,7 +55,8 @@ small:                        # all methods, 5 seeds: ~14 min on 2 cores
       train_freq+gradient_steps: [[4, 1], [1, 1]]   # env steps per gradient step: 4 or 1
     seeds: [0, 1]
     tasks_per_seed: 2
-    total_gradient_steps: 4000  # a probe (noise 0.1, train_freq 4) reached 200 after 3000-5000 gradient steps
+    total_gradient_steps: 4000  # a probe (noise 0.1, train_freq 4) reached 200 after 3000-5000 gradient steps on two
+                                # poles of 0.66 and 0.86 m; without noise it stayed at 7-10 (TUNING.md: long poles fail)
     eval_interval: 500
 
 paper:
