@@ -163,3 +163,31 @@ def test_agents_refuse_a_meta_model_of_the_other_kind(tmp_path):
         AdaptiveShapingDQN.from_meta(tmp_path / "pearl.zip", env)
     with pytest.raises(ValueError, match="takes no task variable"):
         PEARLMetaTestDQN.from_meta(tmp_path / "naive.zip", env)
+
+
+def test_ours_pearl_runs_algorithm_2_on_the_inferred_context(tmp_path):
+    """OURS + PEARL: Algorithm 2's A head and shaping potential are read at the z inferred from the new task; with
+    another task's z the arm and the eq. 10 loss change."""
+    from sb3_metashape.meta_test import PEARLAdaptiveShapingDQN
+
+    _pearl_on_bandits(0).save(tmp_path / "pearl.zip")
+    inferred = {}
+    for index in (0, 1):
+        env = TwoArmedBandits().task(index).make_env()
+        agent = PEARLAdaptiveShapingDQN.from_meta(tmp_path / "pearl.zip", env, learning_starts=40, train_freq=1,
+                                                  batch_size=8, seed=0, device="cpu")
+        agent.learn(40)  # random pulls only
+        th.manual_seed(index)
+        inferred[index] = (agent, agent.infer_task_variable())
+        assert int(agent.predict(np.ones(1, np.float32), deterministic=True)[0]) == index % 2
+    for index, (agent, z) in inferred.items():
+        samples = agent._sample_batch(8)
+        value, _ = agent.shaping_potentials(samples)
+        with th.no_grad():
+            th.testing.assert_close(value, agent.q_net.value(samples.observations, z))
+            loss = agent.advantage_loss(samples).item()
+            agent.policy.set_task_variable(inferred[1 - index][1])  # the other task's z
+            assert agent.advantage_loss(samples).item() != pytest.approx(loss, rel=1e-3)
+        agent.policy.set_task_variable(z)
+        agent.learn(20, reset_num_timesteps=False)  # Algorithm 2's updates run on the context network
+        assert agent._n_updates > 0

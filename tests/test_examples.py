@@ -39,3 +39,13 @@ def test_policy_maml_example_prints_each_agent_before_and_after(tmp_path):
     row = run.stdout.strip().splitlines()[-1]
     assert row.startswith("cartpoles/") and row.count("->") == 2
     assert (tmp_path / "policy_maml.zip").is_file()
+
+
+def test_pearl_example_prints_each_agent_before_and_after(tmp_path):
+    example = _EXAMPLE.with_name("pearl_cartpoles.py")
+    run = subprocess.run([sys.executable, str(example), "--meta-timesteps", "1000", "--test-timesteps", "300",
+                          "--n-test-tasks", "1", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=600, check=True)
+    row = run.stdout.strip().splitlines()[-1]
+    assert row.startswith("cartpoles/") and row.count("->") == 2
+    assert (tmp_path / "pearl.zip").is_file()

@@ -52,7 +52,8 @@ class ContextMD3QNetwork(MD3QNetwork):
         #: ``z`` of the rows of the next forward passes that get none, shape ``(n_envs or 1, latent_dim)``
         self.task_variable: th.Tensor | None = None
 
-    def _latent(self, obs: PyTorchObs, z: th.Tensor | None) -> th.Tensor:
+    def latent(self, obs: PyTorchObs, z: th.Tensor | None = None) -> th.Tensor:
+        """The trunk's output on ``[features(s), z]`` (``z``: rows, or :attr:`task_variable` when ``None``)."""
         features = self.extract_features(obs, self.features_extractor)
         if z is None:
             if self.task_variable is None:
@@ -63,7 +64,7 @@ class ContextMD3QNetwork(MD3QNetwork):
 
     def value_and_advantage(self, obs: PyTorchObs, z: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor]:
         """``(V(s, z), A(s, z, .))``; for MDDQN ``V = max_a Q``, ``A = Q - V``."""
-        latent = self._latent(obs, z)
+        latent = self.latent(obs, z)
         if self.dueling:
             return self.value_head(latent).squeeze(-1), self.advantage_head(latent)
         q_values = self.q_head(latent)
@@ -76,7 +77,7 @@ class ContextMD3QNetwork(MD3QNetwork):
     def forward(self, obs: PyTorchObs, z: th.Tensor | None = None) -> th.Tensor:
         """Q-values ``(n, n_actions)`` given ``z`` (rows of ``z``, or :attr:`task_variable`)."""
         if not self.dueling:
-            return self.q_head(self._latent(obs, z))
+            return self.q_head(self.latent(obs, z))
         return dueling_q(*self.value_and_advantage(obs, z))
 
     def prior_modules(self) -> tuple[nn.Module, nn.Module]:
@@ -146,8 +147,10 @@ class ContextMD3QNPolicy(MD3QNPolicy):
         return self.encoder(rows.view(n_tasks, -1, rows.shape[-1]))
 
     def set_task_variable(self, z: th.Tensor | None) -> None:
-        """The ``z`` that acting uses (rows per env, or one row), in the online network (the target gets its own)."""
-        self.q_net.task_variable = None if z is None else z.detach().to(self.device)
+        """The ``z`` of the forward passes that get none (acting; Algorithm 2's updates), in the online and the
+        target network: rows per env, or one row."""
+        z = None if z is None else z.detach().to(self.device)
+        self.q_net.task_variable = self.q_net_target.task_variable = z
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

@@ -18,9 +18,16 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_metashape.context import PEARLDQN
-from sb3_metashape.meta_test import AdaptiveShapingDQN, PEARLMetaTestDQN, PolicyGradient, VanillaMAMLDQN
+from sb3_metashape.meta_test import (
+    AdaptiveShapingDQN,
+    PEARLAdaptiveShapingDQN,
+    PEARLMetaTestDQN,
+    PolicyGradient,
+    VanillaMAMLDQN,
+)
 from sb3_metashape.experiments.domains import CASES, Context
 from sb3_metashape.meta_dqn.meta_dqn import MetaDQN
+from sb3_metashape.meta_test.base import MetaTestDQN
 from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
 from sb3_metashape.meta_dqn.naive_averaging import NaiveAveragingDQN
 from sb3_metashape.lirpg import IntrinsicReward, LIRPGMeta
@@ -235,7 +242,7 @@ def policy_kwargs(ctx: Context) -> dict[str, Any]:
     return {**ctx.distribution.policy_kwargs, **ctx.config["test"]["agent"].get("policy_kwargs", {})}
 
 
-def _from_theta(cls: type[AdaptiveShapingDQN] | type[VanillaMAMLDQN] | type[PEARLMetaTestDQN]) -> AdaptFn:
+def _from_theta(cls: type[MetaTestDQN]) -> AdaptFn:
     def adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicyAlgorithm:
         assert folder is not None
         return cls.from_meta(folder / MODEL_FILE, env, **meta_test_agent_kwargs(ctx))
@@ -308,6 +315,9 @@ METHODS: dict[str, Method] = {m.name: m for m in [
     Method("pearl", MultiTaskMetaTraining(PEARLDQN, section="pearl"), None, _from_theta(PEARLMetaTestDQN),
            ("adaptation",), DISCRETE, config_section="pearl",
            description="PEARL with MD3QN: Q(s, a, z), z inferred from the task's transitions (Rakelly et al. 2019)"),
+    Method("ours_pearl", None, None, _from_theta(PEARLAdaptiveShapingDQN), ("adaptation",), DISCRETE,
+           meta_train_as="pearl", config_section="pearl",
+           description="OURS + PEARL: PEARL's meta-training, Algorithm 2 on V(s, z) and A(s, z, .) at meta-test"),
     Method("manhattan", None, _fixed(manhattan_potential), None, ("shaping",), MAZES,
            description="negative Manhattan distance to the goal"),
     Method("euclidean", None, _fixed(euclidean_potential), None, ("shaping",), MAZES,

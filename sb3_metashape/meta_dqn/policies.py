@@ -78,9 +78,13 @@ class MD3QNetwork(QNetwork):
         else:
             self.q_head = nn.Linear(latent_dim, n_actions)
 
+    def latent(self, obs: PyTorchObs) -> th.Tensor:
+        """The trunk's output, what the heads read."""
+        return self.trunk(self.extract_features(obs, self.features_extractor))
+
     def value_and_advantage(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
         """``(V(s), A(s, .))`` of shapes ``(n,)`` and ``(n, n_actions)``; for MDDQN ``V = max_a Q``, ``A = Q - V``."""
-        latent = self.trunk(self.extract_features(obs, self.features_extractor))
+        latent = self.latent(obs)
         if self.dueling:
             return self.value_head(latent).squeeze(-1), self.advantage_head(latent)
         q_values = self.q_head(latent)
@@ -94,7 +98,7 @@ class MD3QNetwork(QNetwork):
     def forward(self, obs: PyTorchObs) -> th.Tensor:
         """Q-values, shape ``(n, n_actions)``."""
         if not self.dueling:
-            return self.q_head(self.trunk(self.extract_features(obs, self.features_extractor)))
+            return self.q_head(self.latent(obs))
         return dueling_q(*self.value_and_advantage(obs))
 
     def prior_modules(self) -> tuple[nn.Module, nn.Module]:

@@ -96,7 +96,7 @@ class AdaptiveShapingDQN(MetaTestDQN):
         else:
             q_net = self.q_net
             with th.no_grad():
-                latent = q_net.trunk(q_net.extract_features(samples.observations, q_net.features_extractor))
+                latent = q_net.latent(samples.observations)
                 advantage = q_net.advantage_head(latent)
             value = q_net.value_head(latent).squeeze(-1)
         y = (advantage.max(dim=-1).values + value).detach()
