@@ -191,3 +191,64 @@ def test_ours_pearl_runs_algorithm_2_on_the_inferred_context(tmp_path):
         agent.policy.set_task_variable(z)
         agent.learn(20, reset_num_timesteps=False)  # Algorithm 2's updates run on the context network
         assert agent._n_updates > 0
+
+
+def _pearl_on_cartpoles(total: int = 300):
+    from sb3_metashape.context import PEARLDQN
+    from sb3_metashape.tasks import CartPoles
+
+    train, _ = CartPoles(max_episode_steps=50).split(6, 1, seed=0)
+    return PEARLDQN("MlpPolicy", train, meta_batch_size=3, steps_per_task=25, gradient_steps=2, batch_size=8,
+                    context_size=8, seed=0, device="cpu").learn(total)
+
+
+def test_pearl_loss_against_an_independent_computation_on_transitions_that_bootstrap():
+    """The TD targets bootstrap from the target network at each task's own z (a z of 0 there gives another loss);
+    the KL is summed over the tasks."""
+    from sb3_metashape.context import pearl_loss
+    from sb3_metashape.meta_dqn.policies import dueling_q
+
+    model = _pearl_on_cartpoles()
+    policy = model.policy
+    keys = [task.task_id for task in model._meta_batch]
+    context, batch = model.replay_buffer.sample(keys, 8), model.replay_buffer.sample(keys, 8)
+    assert (batch.dones == 0).any()
+    th.manual_seed(5)
+    loss, td, kl = pearl_loss(policy, context, batch, len(keys), kl_weight=0.5)
+    with th.no_grad():
+        mean, variance = policy.posterior(context, len(keys))
+        th.manual_seed(5)
+        z = (mean + variance.sqrt() * th.randn_like(mean)).repeat_interleave(8, dim=0)
+        expected_kl = sum(0.5 * (v + m ** 2 - 1 - v.log()).sum() for m, v in zip(mean, variance))
+
+        def q(net, obs, z_rows):
+            value, advantage = net.value_and_advantage(obs, z_rows)
+            return dueling_q(value, advantage)
+
+        def td_at(target_z):
+            best = q(policy.q_net, batch.next_observations, target_z).argmax(dim=1, keepdim=True)
+            bootstrap = q(policy.q_net_target, batch.next_observations, target_z).gather(1, best).flatten()
+            y = batch.rewards.flatten() + batch.discounts.flatten() * (1 - batch.dones.flatten()) * bootstrap
+            chosen = q(policy.q_net, batch.observations, z).gather(1, batch.actions.long()).flatten()
+            return (chosen - y).square().mean()
+
+    assert kl.item() == pytest.approx(expected_kl.item(), rel=1e-5)
+    assert td.item() == pytest.approx(td_at(z).item(), rel=1e-5)
+    assert td.item() != pytest.approx(td_at(th.zeros_like(z)).item(), rel=1e-4)
+    assert loss.item() == pytest.approx(td.item() + 0.5 * kl.item(), rel=1e-6)
+
+
+def test_meta_testing_draws_a_new_z_at_each_episode_start_not_at_each_step(tmp_path):
+    from sb3_metashape.meta_test import PEARLAdaptiveShapingDQN, PEARLMetaTestDQN
+    from sb3_metashape.tasks import CartPoles
+
+    _pearl_on_cartpoles(100).save(tmp_path / "pearl.zip")
+    env = CartPoles(max_episode_steps=50).task(0).make_env()
+    for cls in (PEARLMetaTestDQN, PEARLAdaptiveShapingDQN):
+        agent = cls.from_meta(tmp_path / "pearl.zip", env, learning_starts=100, seed=0, device="cpu")
+        assert agent.predict(env.reset(seed=0)[0], deterministic=True)[0] in (0, 1)  # a prior z from the start
+        draws = []
+        infer = agent.infer_task_variable
+        agent.infer_task_variable = lambda: draws.append(1) or infer()  # type: ignore[method-assign]
+        agent.learn(300)
+        assert agent._episode_num >= 5 and len(draws) == 1 + agent._episode_num  # learn's start, then per episode

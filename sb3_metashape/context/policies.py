@@ -60,6 +60,8 @@ class ContextMD3QNetwork(MD3QNetwork):
                 raise RuntimeError("no task variable z: pass z, or set task_variable (the algorithm infers it from "
                                    "the task's transitions)")
             z = self.task_variable
+        if len(z) not in (1, len(features)):
+            raise ValueError(f"{len(z)} rows of z for {len(features)} observations: give one z, or one per row")
         return self.trunk(th.cat([features, z.to(features.dtype).expand(len(features), -1)], dim=-1))
 
     def value_and_advantage(self, obs: PyTorchObs, z: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor]:

@@ -8,6 +8,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
@@ -45,6 +46,10 @@ class PosteriorSampling:
         return {**super()._defaults_from_meta(meta),  # type: ignore[misc]
                 "kl_weight": meta.kl_weight, "context_size": meta.context_size}
 
+    def _setup_model(self) -> None:
+        super()._setup_model()  # type: ignore[misc]
+        self.infer_task_variable()  # a prior sample, so that a fresh or loaded agent can act at once
+
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
         result = super()._setup_learn(*args, **kwargs)  # type: ignore[misc]
         self.infer_task_variable()
@@ -62,9 +67,10 @@ class PosteriorSampling:
         self.policy.set_task_variable(z)
         return z
 
-    def _on_step(self) -> None:
-        super()._on_step()  # type: ignore[misc]
-        if np.any(self._last_episode_starts):  # type: ignore[attr-defined]  # a new posterior sample per episode
+    def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any,
+                          reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)  # type: ignore[misc]
+        if np.any(dones):  # an episode just ended: a new posterior sample for the next one
             self.infer_task_variable()
 
 
