@@ -13,16 +13,20 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
 from stable_baselines3 import DDPG
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_metashape import MetaDQN, PotentialShapingWrapper, Prior
 from sb3_metashape.tasks import CartPoles, ContinuousCartPoles
 from sb3_metashape.common.threads import set_torch_threads
 
+#: DDPG explores only through its action noise (SB3's default is none): Gaussian noise of 0.1 on the action in [-1, 1]
 DDPG_KWARGS = dict(learning_rate=1e-3, buffer_size=20_000, learning_starts=500, batch_size=64, train_freq=4,
-                   gradient_steps=1, policy_kwargs={"net_arch": [64, 64]})
+                   gradient_steps=1, policy_kwargs={"net_arch": [64, 64]},
+                   action_noise=NormalActionNoise(np.zeros(1), np.full(1, 0.1)))
 
 
 def main() -> None:
