@@ -31,21 +31,12 @@ def test_readme_example_reports_auc_and_final_return_of_each_run(tmp_path):
     assert (out / "learning_curves.png").stat().st_size > 1000 and (out / "prior.pt").is_file()
 
 
-def test_policy_maml_example_prints_each_agent_before_and_after(tmp_path):
-    example = _EXAMPLE.with_name("policy_maml_cartpoles.py")
-    run = subprocess.run([sys.executable, str(example), "--meta-timesteps", "1000", "--test-timesteps", "300",
-                          "--n-test-tasks", "1", "--out", str(tmp_path)],
+@pytest.mark.parametrize("script, model", [("policy_maml_cartpoles.py", "policy_maml.zip"),
+                                           ("pearl_cartpoles.py", "pearl.zip")])
+def test_meta_test_examples_print_each_agent_before_and_after(script, model, tmp_path):
+    run = subprocess.run([sys.executable, str(_EXAMPLE.with_name(script)), "--meta-timesteps", "1000",
+                          "--test-timesteps", "300", "--n-test-tasks", "1", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=600, check=True)
     row = run.stdout.strip().splitlines()[-1]
     assert row.startswith("cartpoles/") and row.count("->") == 2
-    assert (tmp_path / "policy_maml.zip").is_file()
-
-
-def test_pearl_example_prints_each_agent_before_and_after(tmp_path):
-    example = _EXAMPLE.with_name("pearl_cartpoles.py")
-    run = subprocess.run([sys.executable, str(example), "--meta-timesteps", "1000", "--test-timesteps", "300",
-                          "--n-test-tasks", "1", "--out", str(tmp_path)],
-                         capture_output=True, text=True, timeout=600, check=True)
-    row = run.stdout.strip().splitlines()[-1]
-    assert row.startswith("cartpoles/") and row.count("->") == 2
-    assert (tmp_path / "pearl.zip").is_file()
+    assert (tmp_path / model).is_file()

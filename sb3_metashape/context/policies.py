@@ -14,7 +14,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, ReplayBufferSample
 from torch import nn
 
 from sb3_metashape.context.pearl import ContextEncoder
-from sb3_metashape.meta_dqn.policies import MaxOverActions, MD3QNetwork, MD3QNPolicy, SqueezeLast, dueling_q
+from sb3_metashape.meta_dqn.policies import MD3QNetwork, MD3QNPolicy, dueling_q
 
 __all__ = ["ContextMD3QNetwork", "ContextMD3QNPolicy", "MlpPolicy", "CnnPolicy", "AppendFixedContext"]
 
@@ -82,16 +82,10 @@ class ContextMD3QNetwork(MD3QNetwork):
             return self.q_head(self.latent(obs, z))
         return dueling_q(*self.value_and_advantage(obs, z))
 
-    def prior_modules(self) -> tuple[nn.Module, nn.Module]:
-        """``(features_extractor, value_net)`` computing ``V(s, z = 0)``: the potential at the prior's mean of ``z``
-        (``N(0, I)``), what a context-free shaping prior can use."""
-        import copy
-
-        head = self.value_head if self.dueling else self.q_head
-        tail: nn.Module = SqueezeLast() if self.dueling else MaxOverActions()
-        zero = th.zeros(self.latent_dim, device=next(self.parameters()).device)
-        value_net = nn.Sequential(AppendFixedContext(zero), copy.deepcopy(self.trunk), copy.deepcopy(head), tail)
-        return copy.deepcopy(self.features_extractor), value_net
+    def _prior_inputs(self) -> list[nn.Module]:
+        """``z = 0`` appended to the features: the prior's value is ``V(s, 0)``, at the mean of PEARL's ``N(0, I)``,
+        what a context-free shaping prior can use."""
+        return [AppendFixedContext(th.zeros(self.latent_dim, device=next(self.parameters()).device))]
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

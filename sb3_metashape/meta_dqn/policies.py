@@ -107,8 +107,12 @@ class MD3QNetwork(QNetwork):
 
         head = self.value_head if self.dueling else self.q_head
         tail: nn.Module = SqueezeLast() if self.dueling else MaxOverActions()
-        value_net = nn.Sequential(copy.deepcopy(self.trunk), copy.deepcopy(head), tail)
+        value_net = nn.Sequential(*self._prior_inputs(), copy.deepcopy(self.trunk), copy.deepcopy(head), tail)
         return copy.deepcopy(self.features_extractor), value_net
+
+    def _prior_inputs(self) -> list[nn.Module]:
+        """Modules between the features and the trunk in the prior's value net (none here)."""
+        return []
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
