@@ -16,9 +16,12 @@ from sb3_metashape.tasks import Task
 __all__ = ["greedy_return", "parse_args", "print_before_after"]
 
 
-def parse_args(doc: str, out: str) -> argparse.Namespace:
-    """``--meta-timesteps``, ``--test-timesteps``, ``--n-test-tasks``, ``--seed`` and ``--out`` (default ``out``)."""
+def parse_args(doc: str, out: str, methods: Sequence[str] = ()) -> argparse.Namespace:
+    """``--meta-timesteps``, ``--test-timesteps``, ``--n-test-tasks``, ``--seed``, ``--out`` (default ``out``) and,
+    where ``methods`` are given, ``--method`` (default the first)."""
     parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    if methods:
+        parser.add_argument("--method", choices=list(methods), default=methods[0])
     parser.add_argument("--meta-timesteps", type=int, default=20_000)
     parser.add_argument("--test-timesteps", type=int, default=10_000)
     parser.add_argument("--n-test-tasks", type=int, default=3)

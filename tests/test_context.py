@@ -165,6 +165,22 @@ def test_agents_refuse_a_meta_model_of_the_other_kind(tmp_path):
         PEARLMetaTestDQN.from_meta(tmp_path / "naive.zip", env)
 
 
+def _assert_algorithm_2_reads_the_inferred_z(inferred):
+    """Each agent's eq. 10 potential is V(s, z) at its inferred z, another task's z changes eq. 10's loss, and
+    Algorithm 2's updates run on the context network."""
+    for index, (agent, z) in inferred.items():
+        samples = agent._sample_batch(8)
+        value, _ = agent.shaping_potentials(samples)
+        with th.no_grad():
+            th.testing.assert_close(value, agent.q_net.value(samples.observations, z))
+            loss = agent.advantage_loss(samples).item()
+            agent.policy.set_task_variable(inferred[1 - index][1])  # the other task's z
+            assert agent.advantage_loss(samples).item() != pytest.approx(loss, rel=1e-3)
+        agent.policy.set_task_variable(z)
+        agent.learn(20, reset_num_timesteps=False)  # Algorithm 2's updates run on the context network
+        assert agent._n_updates > 0
+
+
 def test_ours_pearl_runs_algorithm_2_on_the_inferred_context(tmp_path):
     """OURS + PEARL: Algorithm 2's A head and shaping potential are read at the z inferred from the new task; with
     another task's z the arm and the eq. 10 loss change."""
@@ -180,17 +196,7 @@ def test_ours_pearl_runs_algorithm_2_on_the_inferred_context(tmp_path):
         th.manual_seed(index)
         inferred[index] = (agent, agent.infer_task_variable())
         assert int(agent.predict(np.ones(1, np.float32), deterministic=True)[0]) == index % 2
-    for index, (agent, z) in inferred.items():
-        samples = agent._sample_batch(8)
-        value, _ = agent.shaping_potentials(samples)
-        with th.no_grad():
-            th.testing.assert_close(value, agent.q_net.value(samples.observations, z))
-            loss = agent.advantage_loss(samples).item()
-            agent.policy.set_task_variable(inferred[1 - index][1])  # the other task's z
-            assert agent.advantage_loss(samples).item() != pytest.approx(loss, rel=1e-3)
-        agent.policy.set_task_variable(z)
-        agent.learn(20, reset_num_timesteps=False)  # Algorithm 2's updates run on the context network
-        assert agent._n_updates > 0
+    _assert_algorithm_2_reads_the_inferred_z(inferred)
 
 
 def _pearl_on_cartpoles(total: int = 300):
@@ -252,3 +258,140 @@ def test_meta_testing_draws_a_new_z_at_each_episode_start_not_at_each_step(tmp_p
         agent.infer_task_variable = lambda: draws.append(1) or infer()  # type: ignore[method-assign]
         agent.learn(300)
         assert agent._episode_num >= 5 and len(draws) == 1 + agent._episode_num  # learn's start, then per episode
+
+
+# --- MQL with MD3QN -----------------------------------------------------------------------------------------------
+def test_recent_history_is_the_newest_transitions_oldest_first():
+    from sb3_metashape.meta_dqn.buffers import TaskReplayBuffers, recent_rows
+
+    buffers = TaskReplayBuffers(4, TwoArmedBandits().observation_space, TwoArmedBandits().action_space, "cpu",
+                                n_steps=1)
+    buffers.set_tasks(["a"])
+    one = np.ones((1, 1), np.float32)
+    for step in range(3):
+        buffers.add(one, one, np.zeros((1, 1)), np.array([float(step)]), np.array([True]), [{}])
+    assert buffers.recent(["a"], 2).rewards.flatten().tolist() == [1.0, 2.0]
+    assert buffers.recent(["a"], 4).rewards.flatten().tolist() == [0.0, 0.0, 1.0, 2.0]  # fewer stored: the oldest
+    for step in range(3, 6):  # the ring wraps: rows 0, 1 now hold steps 4, 5
+        buffers.add(one, one, np.zeros((1, 1)), np.array([float(step)]), np.array([True]), [{}])
+    assert buffers.recent(["a"], 4).rewards.flatten().tolist() == [2.0, 3.0, 4.0, 5.0]
+    assert recent_rows(2, True, 4, 4).tolist() == [2, 3, 0, 1]
+
+
+@pytest.fixture(scope="module")
+def mql_on_bandits(tmp_path_factory):
+    """MQL meta-trained on the two bandits (seed 0), saved."""
+    from sb3_metashape.context import MQLDQN
+
+    model = MQLDQN("MlpPolicy", TwoArmedBandits(), meta_batch_size=2, steps_per_task=20, gradient_steps=50,
+                   batch_size=16, history_length=16, meta_sample_size=200, n_steps=1, learning_rate=3e-3,
+                   exploration_fraction=0.3, exploration_final_eps=0.5, target_update_interval=100, seed=0,
+                   device="cpu").learn(400)
+    path = tmp_path_factory.mktemp("mql") / "mql.zip"
+    model.save(path)
+    return model, path
+
+
+def test_mqls_history_context_picks_each_tasks_arm_where_one_network_without_it_cannot(mql_on_bandits):
+    model, _ = mql_on_bandits
+    contexts = {}
+    for good in (0, 1):
+        key = max((k for k in model.replay_buffer.slots if int(k.rsplit("/", 1)[1]) % 2 == good),
+                  key=model.replay_buffer.size)
+        with th.no_grad():
+            contexts[good] = model.policy.history_context(model.replay_buffer.recent([key], 16), 1)
+        assert _greedy_arm(model, contexts[good]) == good
+    assert (contexts[0] - contexts[1]).norm() > 0.1
+
+
+def test_mql_keeps_and_reloads_its_meta_training_sample(mql_on_bandits):
+    from sb3_metashape.context import MQLDQN
+
+    model, path = mql_on_bandits
+    good = [int(k.rsplit("/", 1)[1]) % 2 for k in model.replay_buffer.slots if model.replay_buffer.size(k) > 0]
+    per_task = 200 // len(good)  # meta_sample_size spread over the tasks with data
+    assert len(model.meta_histories) == 16 * len(good) and len(model.meta_transitions) == per_task * len(good)
+    loaded = MQLDQN.load(path, device="cpu")
+    for name in ("observations", "actions", "rewards", "dones", "discounts"):
+        th.testing.assert_close(getattr(loaded.meta_transitions, name), getattr(model.meta_transitions, name))
+        th.testing.assert_close(getattr(loaded.meta_histories, name), getattr(model.meta_histories, name))
+    # each block is its task's: the good arm of the rows' task pays, the other does not
+    samples = model.meta_transitions.samples()
+    for block, arm in enumerate(good):
+        rows = slice(per_task * block, per_task * (block + 1))
+        paid = samples.rewards[rows].flatten() == 1
+        assert (samples.actions[rows].flatten()[paid] == arm).all()
+
+
+def test_mql_meta_test_loss_against_an_independent_computation(mql_on_bandits):
+    """L_new at the new task's history z + mean(beta * L_meta) at each row's task z + (1 - ESS) / 2 * ||theta -
+    theta_meta||^2, with beta the clipped propensity ratio; the proximal term is 0 at theta_meta."""
+    from sb3_metashape.context import PropensityClassifier, effective_sample_size
+    from sb3_metashape.meta_dqn.policies import dueling_q
+    from sb3_metashape.meta_test import MQLMetaTestDQN
+
+    _, path = mql_on_bandits
+    agent = MQLMetaTestDQN.from_meta(path, TwoArmedBandits().task(1).make_env(), learning_starts=1000, seed=0,
+                                     device="cpu", max_density_ratio=3.0)
+    n_tasks = len(agent.meta_histories) // 16
+    assert agent.history_length == 16 and len(agent.meta_transitions) == 200 // n_tasks * n_tasks
+    agent.learn(30)  # random pulls only
+    weights = agent.fit_propensity()
+    assert agent.proximal_weight == pytest.approx(1 - effective_sample_size(weights).item(), rel=1e-6)
+    assert weights.max().item() <= 3.0
+    np.random.seed(1)
+    new_rows = np.random.randint(agent.replay_buffer.size(), size=8)
+    meta_rows = np.random.randint(len(agent.meta_transitions), size=8)
+    np.random.seed(1)
+    loss, parts = agent._context_loss(8)
+    with th.no_grad():
+        def q(net, obs, z):
+            return dueling_q(*net.value_and_advantage(obs, z))
+
+        def td(batch, z, w):
+            best = q(agent.q_net, batch.next_observations, z).argmax(dim=1, keepdim=True)
+            bootstrap = q(agent.q_net_target, batch.next_observations, z).gather(1, best).flatten()
+            y = batch.rewards + batch.discounts * (1 - batch.dones) * bootstrap
+            chosen = q(agent.q_net, batch.observations, z).gather(1, batch.actions.view(-1, 1)).flatten()
+            return (w * (chosen - y).square()).mean()
+
+        new = agent._as_batch(agent.replay_buffer._get_samples(new_rows))
+        z_new = agent.policy.history_context(agent.recent_history(), 1).expand(8, -1)
+        z_tasks = agent.policy.history_context(agent._as_batch(agent.meta_histories.samples()), n_tasks)
+        meta = agent._as_batch(agent.meta_transitions.samples(th.as_tensor(meta_rows)))
+        expected = (td(new, z_new, th.ones(8)) + td(meta, z_tasks[th.as_tensor(meta_rows) // (200 // n_tasks)],
+                                                    weights[th.as_tensor(meta_rows)]))
+    assert parts["proximal"].item() == pytest.approx(0.0, abs=1e-12)  # no update yet: theta = theta_meta
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+    agent.learning_starts = 0
+    agent.learn(40, reset_num_timesteps=False)
+    assert agent._n_updates > 0
+    _, parts = agent._context_loss(8)
+    assert parts["proximal"].item() > 0  # theta moved, theta_meta did not
+
+
+def test_ours_mql_runs_algorithm_2_on_the_history_context(mql_on_bandits, tmp_path):
+    from sb3_metashape.meta_test import MQLAdaptiveShapingDQN, MQLMetaTestDQN, PEARLMetaTestDQN
+
+    _, path = mql_on_bandits
+    inferred = {}
+    for index in (0, 1):
+        agent = MQLAdaptiveShapingDQN.from_meta(path, TwoArmedBandits().task(index).make_env(), learning_starts=40,
+                                                train_freq=1, batch_size=8, seed=0, device="cpu")
+        agent.learn(40)  # random pulls only
+        inferred[index] = (agent, agent.infer_task_variable())
+        with th.no_grad():
+            th.testing.assert_close(inferred[index][1], agent.policy.history_context(agent.recent_history(), 1))
+    _assert_algorithm_2_reads_the_inferred_z(inferred)
+    agent.save(tmp_path / "agent.zip")
+    env = TwoArmedBandits().task(0).make_env()
+    with pytest.raises(ValueError, match="takes no task variable z of the kind"):
+        PEARLMetaTestDQN.from_meta(path, env)
+    with pytest.raises(ValueError, match="takes no task variable z of the kind"):
+        MQLMetaTestDQN.from_meta(_pearl_saved(tmp_path), env)
+
+
+def _pearl_saved(folder):
+    path = folder / "pearl.zip"
+    _pearl_on_bandits(0, total=40).save(path)
+    return path

@@ -31,10 +31,11 @@ def test_readme_example_reports_auc_and_final_return_of_each_run(tmp_path):
     assert (out / "learning_curves.png").stat().st_size > 1000 and (out / "prior.pt").is_file()
 
 
-@pytest.mark.parametrize("script, model", [("policy_maml_cartpoles.py", "policy_maml.zip"),
-                                           ("pearl_cartpoles.py", "pearl.zip")])
-def test_meta_test_examples_print_each_agent_before_and_after(script, model, tmp_path):
-    run = subprocess.run([sys.executable, str(_EXAMPLE.with_name(script)), "--meta-timesteps", "1000",
+@pytest.mark.parametrize("script, options, model", [("policy_maml_cartpoles.py", [], "policy_maml.zip"),
+                                                    ("context_cartpoles.py", [], "pearl.zip"),
+                                                    ("context_cartpoles.py", ["--method", "mql"], "mql.zip")])
+def test_meta_test_examples_print_each_agent_before_and_after(script, options, model, tmp_path):
+    run = subprocess.run([sys.executable, str(_EXAMPLE.with_name(script)), *options, "--meta-timesteps", "1000",
                           "--test-timesteps", "300", "--n-test-tasks", "1", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=600, check=True)
     row = run.stdout.strip().splitlines()[-1]

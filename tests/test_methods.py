@@ -17,7 +17,8 @@ CONFIG = {
                  total_gradient_steps=40, eval_interval=20, n_eval_episodes=1),
 }
 NAMES = ["ours", "no_shaping", "naive_averaging", "rainbow_naive_averaging", "mddqn", "vanilla_maml", "policy_maml",
-         "norml", "lirpg_meta", "pearl", "ours_pearl", "manhattan", "euclidean", "random_noise", "random_network", "oracle"]
+         "norml", "lirpg_meta", "pearl", "ours_pearl", "mql", "ours_mql", "manhattan", "euclidean", "random_noise",
+         "random_network", "oracle"]
 
 
 def test_registry_holds_the_issue_names():

@@ -1,12 +1,33 @@
-"""MQL's propensity scores (Fakoor et al. 2020): a logistic classifier between the meta-training data and the new
-task's, whose odds estimate the density ratio that reweights meta-training data at meta-test."""
+"""MQL's parts (Fakoor et al. 2020): the recurrent context of a task's recent history, and the propensity scores (a
+logistic classifier between the meta-training data and the new task's, whose odds estimate the density ratio that
+reweights meta-training data at meta-test)."""
 
 from __future__ import annotations
 
 import torch as th
 from torch import nn
 
-__all__ = ["PropensityClassifier", "effective_sample_size"]
+__all__ = ["HistoryEncoder", "PropensityClassifier", "effective_sample_size"]
+
+
+class HistoryEncoder(nn.Module):
+    """MQL's context: a GRU over a task's recent transitions, oldest first; its last hidden state, mapped linearly,
+    is the task variable ``z``.
+
+    :param transition_dim: numbers per transition row
+    :param latent_dim: size of ``z``
+    :param hidden_size: GRU units
+    """
+
+    def __init__(self, transition_dim: int, latent_dim: int, hidden_size: int = 64) -> None:
+        super().__init__()
+        self.gru = nn.GRU(transition_dim, hidden_size, batch_first=True)
+        self.readout = nn.Linear(hidden_size, latent_dim)
+
+    def forward(self, history: th.Tensor) -> th.Tensor:
+        """``z`` of each history: ``(n_tasks, length, transition_dim) -> (n_tasks, latent_dim)``."""
+        _, last = self.gru(history)
+        return self.readout(last[-1])
 
 
 class PropensityClassifier(nn.Module):

@@ -12,14 +12,13 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
-import numpy as np
 import torch as th
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_metashape.context.pearl import kl_to_standard_normal
 from sb3_metashape.context.policies import CnnPolicy, ContextMD3QNPolicy, MlpPolicy
-from sb3_metashape.meta_dqn.maml import double_dqn_targets, td_loss
+from sb3_metashape.context.updates import ContextUpdates, conditioned_td_loss
 from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
 
 __all__ = ["PEARLDQN", "PEARLUpdates", "pearl_loss", "sample_task_variable"]
@@ -47,43 +46,27 @@ def pearl_loss(policy: ContextMD3QNPolicy, context: ReplayBufferSamples, batch: 
     """
     mean, variance = policy.posterior(context, n_tasks)
     z = sample_task_variable(mean, variance).repeat_interleave(len(batch.observations) // n_tasks, dim=0)
-    with th.no_grad():
-        targets = double_dqn_targets(policy.q_net(batch.next_observations, z),
-                                     policy.q_net_target(batch.next_observations, z),
-                                     batch.rewards.flatten(), batch.dones.flatten(), batch.discounts.flatten())
-    td = td_loss(policy.q_net(batch.observations, z), batch.actions.flatten().long(), targets, huber)
+    td = conditioned_td_loss(policy, z, batch, huber)
     kl = kl_to_standard_normal(mean, variance).sum()
     return td + kl_weight * kl, td, kl
 
 
-class PEARLUpdates:
-    """The update of both PEARL agents (meta-training, meta-testing): gradient steps of :func:`pearl_loss` on the
-    samples of :meth:`_pearl_samples`, logged as ``train/loss`` (the TD part) and ``train/kl``."""
+class PEARLUpdates(ContextUpdates):
+    """The update of both PEARL agents (meta-training, meta-testing): :func:`pearl_loss` on the samples of
+    :meth:`_pearl_samples`, logged as ``train/loss`` (the TD part) and ``train/kl``."""
 
     policy: ContextMD3QNPolicy
     kl_weight: float
     context_size: int
-    huber: bool
 
     def _pearl_samples(self, batch_size: int) -> tuple[ReplayBufferSamples, ReplayBufferSamples, int]:
         """``(contexts, TD batches, number of tasks)`` of one update."""
         raise NotImplementedError
 
-    def train(self, gradient_steps: int, batch_size: int = 32) -> None:
-        """``gradient_steps`` updates of :func:`pearl_loss`."""
-        self.policy.set_training_mode(True)
-        self._update_learning_rate(self.policy.optimizer)  # type: ignore[attr-defined]
-        losses, kls = [], []
-        for _ in range(gradient_steps):
-            context, batch, n_tasks = self._pearl_samples(batch_size)
-            loss, td, kl = pearl_loss(self.policy, context, batch, n_tasks, self.kl_weight, self.huber)
-            self._apply_gradient(loss)  # type: ignore[attr-defined]
-            losses.append(td.item())
-            kls.append(kl.item())
-        self._n_updates += gradient_steps  # type: ignore[attr-defined]
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")  # type: ignore[attr-defined]
-        self.logger.record("train/loss", float(np.mean(losses)))  # type: ignore[attr-defined]
-        self.logger.record("train/kl", float(np.mean(kls)))  # type: ignore[attr-defined]
+    def _context_loss(self, batch_size: int) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        context, batch, n_tasks = self._pearl_samples(batch_size)
+        loss, td, kl = pearl_loss(self.policy, context, batch, n_tasks, self.kl_weight, self.huber)
+        return loss, {"loss": td, "kl": kl}
 
 
 class PEARLDQN(PEARLUpdates, MultiTaskDQN):

@@ -1,5 +1,6 @@
 """Context-conditioned MD3QN: the dueling head of eq. 7 on the features of ``s`` and a task variable ``z``, and the
-PEARL encoder ``q(z | c)`` that infers ``z`` from a task's transitions (Rakelly et al. 2019, with MD3QN for SAC).
+encoder that infers ``z`` from a task's transitions: PEARL's ``q(z | c)`` (Rakelly et al. 2019) or MQL's recurrent
+history context (Fakoor et al. 2020), each with MD3QN as the RL part.
 """
 
 from __future__ import annotations
@@ -9,14 +10,16 @@ from typing import Any
 import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, ReplayBufferSamples, Schedule
 from torch import nn
 
+from sb3_metashape.context.mql import HistoryEncoder
 from sb3_metashape.context.pearl import ContextEncoder
-from sb3_metashape.meta_dqn.policies import MD3QNetwork, MD3QNPolicy, dueling_q
+from sb3_metashape.meta_dqn.policies import MD3QNetwork, MD3QNPolicy, NatureCNNByDefault, dueling_q
 
-__all__ = ["ContextMD3QNetwork", "ContextMD3QNPolicy", "MlpPolicy", "CnnPolicy", "AppendFixedContext"]
+__all__ = ["AppendFixedContext", "CnnPolicy", "ContextMD3QNetwork", "ContextMD3QNPolicy", "HistoryCnnPolicy",
+           "HistoryMD3QNPolicy", "HistoryMlpPolicy", "MlpPolicy", "TaskConditionedMD3QNPolicy"]
 
 
 class AppendFixedContext(nn.Module):
@@ -93,15 +96,16 @@ class ContextMD3QNetwork(MD3QNetwork):
         return data
 
 
-class ContextMD3QNPolicy(MD3QNPolicy):
-    """:class:`~sb3_metashape.meta_dqn.policies.MD3QNPolicy` with :class:`ContextMD3QNetwork` Q-networks and PEARL's
-    encoder, trained by the same optimizer.
+class TaskConditionedMD3QNPolicy(MD3QNPolicy):
+    """:class:`~sb3_metashape.meta_dqn.policies.MD3QNPolicy` with :class:`ContextMD3QNetwork` Q-networks and an
+    encoder of a task's transitions (:meth:`make_encoder`), trained by the same optimizer; the base of PEARL's
+    (:class:`ContextMD3QNPolicy`) and MQL's (:class:`HistoryMD3QNPolicy`) policies.
 
     The encoder reads a transition as ``[features(s), one_hot(a), r, features(s')]``, with the online network's
     features extractor (the raw observation for MLPs, the CNN's features for images), ``r`` the n-step return of the
     replay buffer's sample.
 
-    :param latent_dim: size of ``z`` (PEARL: 5)
+    :param latent_dim: size of ``z``
     :param encoder_net_arch: hidden layers of the encoder
     :param kwargs: the arguments of ``MD3QNPolicy``
     """
@@ -122,10 +126,14 @@ class ContextMD3QNPolicy(MD3QNPolicy):
         net_args = self._update_features_extractor(self.net_args, features_extractor=None)
         return ContextMD3QNetwork(**net_args, dueling=self.dueling, latent_dim=self.latent_dim).to(self.device)
 
+    def make_encoder(self, transition_dim: int) -> nn.Module:
+        """The encoder of rows of ``transition_dim`` numbers."""
+        raise NotImplementedError
+
     def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)
         transition_dim = 2 * self.q_net.features_dim + int(self.action_space.n) + 1
-        self.encoder = ContextEncoder(transition_dim, self.latent_dim, self.encoder_net_arch).to(self.device)
+        self.encoder = self.make_encoder(transition_dim).to(self.device)
         self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
             [*self.q_net.parameters(), *self.encoder.parameters()], lr=lr_schedule(1), **self.optimizer_kwargs)
 
@@ -136,9 +144,8 @@ class ContextMD3QNPolicy(MD3QNPolicy):
         return th.cat([features(samples.observations), actions, samples.rewards.reshape(-1, 1).float(),
                        features(samples.next_observations)], dim=-1)
 
-    def posterior(self, samples: ReplayBufferSamples, n_tasks: int) -> tuple[th.Tensor, th.Tensor]:
-        """``q(z | c)`` of each of ``n_tasks`` tasks whose contexts are the consecutive equal row blocks of
-        ``samples``: ``(mean, variance)``, each ``(n_tasks, latent_dim)``."""
+    def _encode(self, samples: ReplayBufferSamples, n_tasks: int) -> Any:
+        """The encoder on ``n_tasks`` consecutive equal row blocks of ``samples``, one block per task."""
         rows = self.context_transitions(samples)
         return self.encoder(rows.view(n_tasks, -1, rows.shape[-1]))
 
@@ -154,12 +161,43 @@ class ContextMD3QNPolicy(MD3QNPolicy):
         return data
 
 
+class ContextMD3QNPolicy(TaskConditionedMD3QNPolicy):
+    """PEARL's policy: :class:`TaskConditionedMD3QNPolicy` whose encoder is PEARL's ``q(z | c)``, a product of
+    Gaussian factors over the context's transitions (latent_dim 5 by default, as PEARL's)."""
+
+    def make_encoder(self, transition_dim: int) -> nn.Module:
+        return ContextEncoder(transition_dim, self.latent_dim, self.encoder_net_arch)
+
+    def posterior(self, samples: ReplayBufferSamples, n_tasks: int) -> tuple[th.Tensor, th.Tensor]:
+        """``q(z | c)`` of each of ``n_tasks`` tasks whose contexts are the consecutive equal row blocks of
+        ``samples``: ``(mean, variance)``, each ``(n_tasks, latent_dim)``."""
+        return self._encode(samples, n_tasks)
+
+
+class HistoryMD3QNPolicy(TaskConditionedMD3QNPolicy):
+    """MQL's policy: :class:`TaskConditionedMD3QNPolicy` whose encoder is a GRU over a task's recent transitions in
+    the order they happened (:class:`~sb3_metashape.context.mql.HistoryEncoder`), a deterministic ``z``."""
+
+    def make_encoder(self, transition_dim: int) -> nn.Module:
+        return HistoryEncoder(transition_dim, self.latent_dim, self.encoder_net_arch[-1])
+
+    def history_context(self, samples: ReplayBufferSamples, n_tasks: int) -> th.Tensor:
+        """``z`` of each of ``n_tasks`` tasks whose histories (oldest first) are the consecutive equal row blocks
+        of ``samples``, shape ``(n_tasks, latent_dim)``."""
+        return self._encode(samples, n_tasks)
+
+    def empty_history_context(self, n_tasks: int = 1) -> th.Tensor:
+        """``z`` of a task with no transitions yet: the GRU over one row of zeros, ``(n_tasks, latent_dim)``."""
+        return self.encoder(th.zeros(n_tasks, 1, self.encoder.gru.input_size, device=self.device))
+
+
 MlpPolicy = ContextMD3QNPolicy
+HistoryMlpPolicy = HistoryMD3QNPolicy
 
 
-class CnnPolicy(ContextMD3QNPolicy):
-    """:class:`ContextMD3QNPolicy` with SB3's NatureCNN by default; task samplers may pass another extractor."""
+class CnnPolicy(NatureCNNByDefault, ContextMD3QNPolicy):
+    """:class:`ContextMD3QNPolicy` with SB3's NatureCNN by default."""
 
-    def __init__(self, *args: Any, features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
-                 **kwargs: Any) -> None:
-        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+
+class HistoryCnnPolicy(NatureCNNByDefault, HistoryMD3QNPolicy):
+    """:class:`HistoryMD3QNPolicy` with SB3's NatureCNN by default."""

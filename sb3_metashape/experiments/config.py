@@ -31,7 +31,7 @@ import yaml
 __all__ = ["ConfigError", "SCALES", "config_path", "load_config", "merge"]
 
 SCALES = ("smoke", "small", "paper")
-SECTIONS = frozenset({"distribution", "split", "meta", "rainbow", "policy_maml", "pearl", "test", "random_noise_scale", "stats",
+SECTIONS = frozenset({"distribution", "split", "meta", "rainbow", "policy_maml", "pearl", "mql", "test", "random_noise_scale", "stats",
                       "tune", "gates"})
 REQUIRED = {
     "split": ("n_train", "n_test"),

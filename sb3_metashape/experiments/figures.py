@@ -34,7 +34,8 @@ _COLORS = {"ours": "tab:red", "no_shaping": "tab:gray", "naive_averaging": "tab:
            "rainbow_naive_averaging": "tab:cyan", "mddqn": "tab:green", "vanilla_maml": "tab:purple",
            "manhattan": "tab:orange", "euclidean": "tab:brown", "random_noise": "tab:pink",
            "random_network": "tab:olive", "oracle": "black", "policy_maml": "gold", "norml": "navy",
-           "lirpg_meta": "lime", "pearl": "teal", "ours_pearl": "darkred"}
+           "lirpg_meta": "lime", "pearl": "teal", "ours_pearl": "darkred",
+           "mql": "olive", "ours_mql": "indigo"}
 
 
 def learning_curves(summary: dict[str, Any], path: Path, title: str, methods: tuple[str, ...] | None = None) -> Path:

@@ -17,9 +17,11 @@ import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from sb3_metashape.context import PEARLDQN
+from sb3_metashape.context import MQLDQN, PEARLDQN
 from sb3_metashape.meta_test import (
     AdaptiveShapingDQN,
+    MQLAdaptiveShapingDQN,
+    MQLMetaTestDQN,
     PEARLAdaptiveShapingDQN,
     PEARLMetaTestDQN,
     PolicyGradient,
@@ -112,9 +114,9 @@ class MultiTaskMetaTraining:
     """Meta-training by a :class:`~sb3_metashape.meta_dqn.multitask_dqn.MultiTaskDQN` subclass with the config's
     ``meta`` section (``total_timesteps`` env steps); the model and its prior are saved in the job's folder.
 
-    :param cls: the algorithm (``MetaDQN``, ``NaiveAveragingDQN``, ``PEARLDQN``)
+    :param cls: the algorithm (``MetaDQN``, ``NaiveAveragingDQN``, ``PEARLDQN``, ``MQLDQN``)
     :param policy_kwargs: policy arguments of this method (MDDQN: ``dueling=False``)
-    :param section: a config section with this method's own arguments (PEARL: ``"pearl"``), merged over ``meta``'s
+    :param section: a config section with this method's own arguments (PEARL: ``"pearl"``, MQL: ``"mql"``), merged over ``meta``'s
     """
 
     cls: type[MultiTaskDQN]
@@ -318,6 +320,13 @@ METHODS: dict[str, Method] = {m.name: m for m in [
     Method("ours_pearl", None, None, _from_theta(PEARLAdaptiveShapingDQN), ("adaptation",), DISCRETE,
            meta_train_as="pearl", config_section="pearl",
            description="OURS + PEARL: PEARL's meta-training, Algorithm 2 on V(s, z) and A(s, z, .) at meta-test"),
+    Method("mql", MultiTaskMetaTraining(MQLDQN, section="mql"), None, _from_theta(MQLMetaTestDQN),
+           ("adaptation",), DISCRETE, config_section="mql",
+           description="MQL with MD3QN: Q(s, a, z), z a GRU over recent history; reweighted meta-training data and "
+                       "a proximal term at meta-test (Fakoor et al. 2020)"),
+    Method("ours_mql", None, None, _from_theta(MQLAdaptiveShapingDQN), ("adaptation",), DISCRETE,
+           meta_train_as="mql", config_section="mql",
+           description="OURS + MQL: MQL's meta-training, Algorithm 2 on V(s, z) and A(s, z, .) at meta-test"),
     Method("manhattan", None, _fixed(manhattan_potential), None, ("shaping",), MAZES,
            description="negative Manhattan distance to the goal"),
     Method("euclidean", None, _fixed(euclidean_potential), None, ("shaping",), MAZES,

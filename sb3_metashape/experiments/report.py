@@ -20,7 +20,8 @@ def _quartile_text(entry: dict[str, Any]) -> str:
 
 #: the paper's names where they are not the registry name in capitals
 PAPER_NAMES = {"rainbow_naive_averaging": "RAINBOW + NAIVE AVERAGING", "policy_maml": "POLICY-BASED MAML",
-               "lirpg_meta": "LIRPG-META", "pearl": "PEARL", "ours_pearl": "OURS + PEARL"}
+               "lirpg_meta": "LIRPG-META", "pearl": "PEARL", "ours_pearl": "OURS + PEARL",
+               "mql": "MQL", "ours_mql": "OURS + MQL"}
 
 
 def method_label(name: str) -> str:

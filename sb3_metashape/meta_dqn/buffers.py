@@ -20,11 +20,12 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from torch import nn
 from stable_baselines3.common.buffers import ReplayBufferSamples
 from stable_baselines3.common.preprocessing import get_action_dim, get_obs_shape
 from stable_baselines3.common.utils import get_device
 
-__all__ = ["TaskReplayBuffers"]
+__all__ = ["TaskReplayBuffers", "TransitionSet", "recent_rows"]
 
 #: the arrays that hold one row per slot
 _ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts", "pos", "full")
@@ -183,6 +184,15 @@ class TaskReplayBuffers:
         start = np.random.randint(0, np.repeat(sizes, batch_size)).astype(np.int64)
         return self._get_samples(slot, start)
 
+    def recent(self, keys: list[str], length: int) -> ReplayBufferSamples:
+        """The ``length`` newest n-step transitions of each of ``keys``, oldest first (MQL's history); a key with
+        fewer stored repeats its oldest. Rows ``k*length...`` are key ``k``."""
+        slots = np.array([self.slots[key] for key in keys], dtype=np.int64)
+        if (self.size_of(slots) == 0).any():
+            raise ValueError(f"no data stored yet for {[k for k, s in zip(keys, self.size_of(slots)) if s == 0]}")
+        return self._get_samples(np.repeat(slots, length), recent_rows(self.pos[slots], self.full[slots], length,
+                                                                        self.buffer_size).ravel())
+
     def _get_samples(self, slot: np.ndarray, start: np.ndarray) -> ReplayBufferSamples:
         """The n-step transitions starting at row ``start[j]`` of slot ``slot[j]``."""
         window = (start[:, None] + np.arange(self.n_steps)[None, :]) % self.buffer_size
@@ -205,3 +215,46 @@ class TaskReplayBuffers:
             rewards=to_torch(rewards.astype(np.float32)[:, None]),
             discounts=to_torch((self.gamma ** (first_stop + 1)).astype(np.float32)[:, None]),
         )
+
+
+def recent_rows(pos: np.ndarray | int, full: np.ndarray | bool, length: int, buffer_size: int) -> np.ndarray:
+    """Ring-buffer rows of the ``length`` newest entries, oldest first, ``(..., length)`` for each ``(pos, full)``;
+    a ring not yet full repeats its row 0 where it has fewer."""
+    rows = np.asarray(pos)[..., None] - length + np.arange(length)
+    return np.where(np.asarray(full)[..., None], rows % buffer_size, np.maximum(rows, 0)).astype(np.int64)
+
+
+class TransitionSet(nn.Module):
+    """Transitions kept in a model's state dict (saved and loaded with it, whatever their number), e.g. MQL's sample
+    of the meta-training data that meta-testing reweights.
+
+    Example::
+
+        kept = TransitionSet()
+        kept.store(buffer.sample(["task-0"], 100))
+        kept.samples()  # the ReplayBufferSamples back, as tensors of the module's device
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        for name in ReplayBufferSamples._fields:
+            self.register_buffer(name, th.zeros(0))
+
+    def __len__(self) -> int:
+        return len(self.observations)
+
+    def store(self, samples: ReplayBufferSamples) -> None:
+        """Keep ``samples`` (detached copies)."""
+        for name in ReplayBufferSamples._fields:
+            value = getattr(samples, name)
+            setattr(self, name, th.zeros(0) if value is None else value.detach().clone())
+
+    def samples(self, rows: th.Tensor | np.ndarray | slice = slice(None)) -> ReplayBufferSamples:
+        """The kept transitions (``rows`` of them)."""
+        return ReplayBufferSamples(*(getattr(self, name)[rows] for name in ReplayBufferSamples._fields))
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
+        for name in ReplayBufferSamples._fields:  # take the saved sizes, then let torch copy and check the rest
+            if prefix + name in state_dict:
+                setattr(self, name, th.empty_like(state_dict[prefix + name]))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)

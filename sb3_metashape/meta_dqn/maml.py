@@ -43,10 +43,15 @@ def double_dqn_targets(
     return rewards + discounts * (1.0 - dones) * next_q_target.gather(-1, greedy).squeeze(-1)
 
 
-def td_loss(q_values: th.Tensor, actions: th.Tensor, targets: th.Tensor, huber: bool = False) -> th.Tensor:
-    """The Q-learning loss ``L^Q = E ||y - Q(s, a)||^2`` (squared as in the paper, or Huber)."""
+def td_loss(q_values: th.Tensor, actions: th.Tensor, targets: th.Tensor, huber: bool = False,
+            weights: th.Tensor | None = None) -> th.Tensor:
+    """The Q-learning loss ``L^Q = E ||y - Q(s, a)||^2`` (squared as in the paper, or Huber).
+
+    :param weights: per-row weights of the mean (MQL's propensity weights), none by default
+    """
     chosen = q_values.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
-    return F.smooth_l1_loss(chosen, targets) if huber else (chosen - targets).square().mean()
+    errors = F.smooth_l1_loss(chosen, targets, reduction="none") if huber else (chosen - targets).square()
+    return errors.mean() if weights is None else (weights * errors).mean()
 
 
 def _batch_loss(q_net: nn.Module, params: Params, batch: TDBatch, huber: bool) -> th.Tensor:

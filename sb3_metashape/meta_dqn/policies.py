@@ -170,10 +170,14 @@ class MD3QNPolicy(DQNPolicy):
 MlpPolicy = MD3QNPolicy
 
 
-class CnnPolicy(MD3QNPolicy):
-    """:class:`MD3QNPolicy` with SB3's NatureCNN by default (64x64 pixels); task samplers may pass another extractor
-    (GridMazes: ``MazeCNN``) through their ``policy_kwargs``."""
+class NatureCNNByDefault:
+    """A policy mixin: SB3's NatureCNN (64x64 pixels) is the default features extractor; task samplers may pass
+    another (GridMazes: ``MazeCNN``) through their ``policy_kwargs``."""
 
     def __init__(self, *args: Any, features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
                  **kwargs: Any) -> None:
-        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)  # type: ignore[call-arg]
+
+
+class CnnPolicy(NatureCNNByDefault, MD3QNPolicy):
+    """:class:`MD3QNPolicy` with SB3's NatureCNN by default."""

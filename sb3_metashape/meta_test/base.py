@@ -7,7 +7,9 @@ from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
+import numpy as np
 import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples
@@ -15,12 +17,12 @@ from stable_baselines3.common.vec_env import VecTransposeImage
 from stable_baselines3.dqn import DQN
 
 from sb3_metashape.common.saved import saved_algorithm, subclasses
-from sb3_metashape.context.policies import ContextMD3QNPolicy
+from sb3_metashape.context.policies import TaskConditionedMD3QNPolicy
 from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
 from sb3_metashape.meta_dqn.policies import CnnPolicy, MD3QNPolicy, MlpPolicy
 from sb3_metashape.shaping.prior import describe_space_mismatch
 
-__all__ = ["MetaTestDQN"]
+__all__ = ["MetaTestDQN", "TaskInference"]
 
 SelfMetaTestDQN = TypeVar("SelfMetaTestDQN", bound="MetaTestDQN")
 
@@ -34,8 +36,8 @@ class MetaTestDQN(DQN):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "CnnPolicy": CnnPolicy}
     policy: MD3QNPolicy
-    #: whether the network takes a task variable z (PEARL's context-conditioned MD3QN)
-    reads_context: ClassVar[bool] = False
+    #: the policy class of a network that takes a task variable z, where this class needs one (PEARL's, MQL's)
+    context_policy: ClassVar[type[TaskConditionedMD3QNPolicy] | None] = None
 
     def __init__(self, policy: str | type[MD3QNPolicy], env: GymEnv | str | None, learning_rate: float = 1e-3,
                  n_steps: int = 3, exploration_initial_eps: float = 0.1, **kwargs: Any) -> None:
@@ -62,10 +64,12 @@ class MetaTestDQN(DQN):
         if isinstance(env, str):
             env = gym.make(env)
         _check_spaces(meta, env.observation_space, env.action_space)
-        if isinstance(meta.policy, ContextMD3QNPolicy) != cls.reads_context:
+        needed = cls.context_policy
+        if not (isinstance(meta.policy, needed) if needed is not None
+                else not isinstance(meta.policy, TaskConditionedMD3QNPolicy)):
             raise ValueError(f"{cls.__name__} cannot start from a {type(meta).__name__}: "
-                             + ("its network takes a task variable z (PEARLMetaTestDQN does)" if not cls.reads_context
-                                else "its network takes no task variable z"))
+                             + ("its network takes a task variable z" if needed is None
+                                else f"its network takes no task variable z of the kind a {needed.__name__} reads"))
         kwargs = {**cls._defaults_from_meta(meta), **kwargs}
         model = cls(meta.policy_class, env, policy_kwargs=dict(meta.policy_kwargs), **kwargs)
         model.policy.load_state_dict(meta.policy.state_dict())
@@ -82,7 +86,10 @@ class MetaTestDQN(DQN):
             super()._setup_model()
 
     def _sample_batch(self, batch_size: int) -> ReplayBufferSamples:
-        samples = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+        return self._as_batch(self.replay_buffer.sample(batch_size, env=self._vec_normalize_env))  # type: ignore[union-attr]
+
+    def _as_batch(self, samples: ReplayBufferSamples) -> ReplayBufferSamples:
+        """Flat rewards, dones, discounts (``gamma`` without n-step returns) and long actions."""
         discounts = samples.discounts if samples.discounts is not None else th.full_like(samples.rewards, self.gamma)
         return samples._replace(rewards=samples.rewards.flatten(), dones=samples.dones.flatten(),
                                 discounts=discounts.flatten(), actions=samples.actions.flatten().long())
@@ -92,6 +99,31 @@ class MetaTestDQN(DQN):
         loss.backward()
         th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
         self.policy.optimizer.step()
+
+
+class TaskInference:
+    """A :class:`MetaTestDQN` mixin for a network that takes a task variable ``z``: :meth:`infer_task_variable` sets
+    the ``z`` the agent acts with at construction (so that a fresh or loaded agent can act), at the start of each
+    ``learn`` and whenever an episode ends."""
+
+    def infer_task_variable(self) -> th.Tensor:
+        """Set the ``z`` the agent acts with, from the task's stored transitions; return it."""
+        raise NotImplementedError
+
+    def _setup_model(self) -> None:
+        super()._setup_model()  # type: ignore[misc]
+        self.infer_task_variable()
+
+    def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
+        result = super()._setup_learn(*args, **kwargs)  # type: ignore[misc]
+        self.infer_task_variable()
+        return result
+
+    def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any,
+                          reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)  # type: ignore[misc]
+        if np.any(dones):  # an episode just ended: the next one acts with a new z
+            self.infer_task_variable()
 
 
 def _check_spaces(meta: MultiTaskDQN, observation_space: gym.spaces.Space, action_space: gym.spaces.Space) -> None:

@@ -6,9 +6,7 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
-import numpy as np
 import torch as th
-from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
@@ -16,12 +14,12 @@ from sb3_metashape.context.pearl_dqn import PEARLDQN, PEARLUpdates, sample_task_
 from sb3_metashape.context.policies import CnnPolicy, ContextMD3QNPolicy, MlpPolicy
 from sb3_metashape.meta_dqn.multitask_dqn import MultiTaskDQN
 from sb3_metashape.meta_test.adaptive_dqn import AdaptiveShapingDQN
-from sb3_metashape.meta_test.base import MetaTestDQN
+from sb3_metashape.meta_test.base import MetaTestDQN, TaskInference
 
 __all__ = ["PEARLAdaptiveShapingDQN", "PEARLMetaTestDQN", "PosteriorSampling"]
 
 
-class PosteriorSampling:
+class PosteriorSampling(TaskInference):
     """PEARL's posterior sampling on a new task, for a :class:`~sb3_metashape.meta_test.base.MetaTestDQN` whose
     network takes ``z``: the agent acts with a ``z`` drawn at each episode start from the posterior over
     ``context_size`` of the task's stored transitions (from ``N(0, I)`` before there are any).
@@ -33,7 +31,7 @@ class PosteriorSampling:
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "CnnPolicy": CnnPolicy}
     policy: ContextMD3QNPolicy
-    reads_context = True
+    context_policy = ContextMD3QNPolicy
 
     def __init__(self, policy: Any, env: Any, kl_weight: float = 0.1, context_size: int = 64, **kwargs: Any) -> None:
         self.kl_weight = kl_weight
@@ -46,15 +44,6 @@ class PosteriorSampling:
         return {**super()._defaults_from_meta(meta),  # type: ignore[misc]
                 "kl_weight": meta.kl_weight, "context_size": meta.context_size}
 
-    def _setup_model(self) -> None:
-        super()._setup_model()  # type: ignore[misc]
-        self.infer_task_variable()  # a prior sample, so that a fresh or loaded agent can act at once
-
-    def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
-        result = super()._setup_learn(*args, **kwargs)  # type: ignore[misc]
-        self.infer_task_variable()
-        return result
-
     def infer_task_variable(self) -> th.Tensor:
         """Draw the ``z`` the agent acts with: from the posterior over a context of the task's stored transitions,
         or from ``N(0, I)`` while there are none; returns it."""
@@ -66,12 +55,6 @@ class PosteriorSampling:
             z = th.randn(1, self.policy.latent_dim, device=self.device)  # type: ignore[attr-defined]
         self.policy.set_task_variable(z)
         return z
-
-    def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any,
-                          reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
-        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)  # type: ignore[misc]
-        if np.any(dones):  # an episode just ended: a new posterior sample for the next one
-            self.infer_task_variable()
 
 
 class PEARLMetaTestDQN(PEARLUpdates, PosteriorSampling, MetaTestDQN):

@@ -14,6 +14,7 @@ defaults:
   policy_maml:                # policy_maml, norml, lirpg_meta: MAML-RL's fast lr and max KL; lr: the value head (baseline)
     {inner_learning_rate: 0.1, target_kl: 0.01, gae_lambda: 1.0, learning_rate: 0.001}
   pearl: {kl_weight: 0.1, context_size: 64}   # pearl: PEARL's KL weight (kl_lambda); transitions per context
+  mql: {history_length: 32, meta_sample_size: 5000}   # mql: transitions of the recent history that give z; meta-training transitions kept for meta-testing
   test:                       # meta-testing: the same collection per gradient step for every method
     agent:                    # learning_rate, train_freq, gradient_steps, target_update_interval and
       learning_rate: 0.001    # exploration_fraction chosen by `sb3-metashape tune --scale small` (NO SHAPING on
