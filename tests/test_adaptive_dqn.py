@@ -177,7 +177,7 @@ def test_from_meta_loads_the_class_that_was_saved(tmp_path):
     for (name, a), b in zip(naive.policy.state_dict().items(), adapted.policy.state_dict().values()):
         assert th.equal(a, b), name
     DQN("MlpPolicy", "CartPole-v1").save(tmp_path / "dqn.zip")
-    with pytest.raises(ValueError, match=r"dqn.zip is not a saved MetaDQN or NaiveAveragingDQN"):
+    with pytest.raises(ValueError, match=r"dqn.zip is not a saved (MQLDQN or )?MetaDQN or NaiveAveragingDQN"):
         AdaptiveShapingDQN.from_meta(tmp_path / "dqn.zip", test[0].make_env())
     (tmp_path / "junk.zip").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="junk.zip is not a saved Stable-Baselines3 model"):

@@ -16,7 +16,7 @@ from torch import nn
 
 from sb3_metashape.context.mql import HistoryEncoder
 from sb3_metashape.context.pearl import ContextEncoder
-from sb3_metashape.meta_dqn.policies import MD3QNetwork, MD3QNPolicy, NatureCNNByDefault, dueling_q
+from sb3_metashape.meta_dqn.policies import MD3QNetwork, MD3QNPolicy, NatureCNNByDefault
 
 __all__ = ["AppendFixedContext", "CnnPolicy", "ContextMD3QNetwork", "ContextMD3QNPolicy", "HistoryCnnPolicy",
            "HistoryMD3QNPolicy", "HistoryMlpPolicy", "MlpPolicy", "TaskConditionedMD3QNPolicy"]
@@ -68,22 +68,15 @@ class ContextMD3QNetwork(MD3QNetwork):
         return self.trunk(th.cat([features, z.to(features.dtype).expand(len(features), -1)], dim=-1))
 
     def value_and_advantage(self, obs: PyTorchObs, z: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor]:
-        """``(V(s, z), A(s, z, .))``; for MDDQN ``V = max_a Q``, ``A = Q - V``."""
-        latent = self.latent(obs, z)
-        if self.dueling:
-            return self.value_head(latent).squeeze(-1), self.advantage_head(latent)
-        q_values = self.q_head(latent)
-        value = q_values.max(dim=-1).values
-        return value, q_values - value.unsqueeze(-1)
+        """``(V(s, z), A(s, z, .))``."""
+        return self.heads(self.latent(obs, z))
 
     def value(self, obs: PyTorchObs, z: th.Tensor | None = None) -> th.Tensor:
         return self.value_and_advantage(obs, z)[0]
 
     def forward(self, obs: PyTorchObs, z: th.Tensor | None = None) -> th.Tensor:
         """Q-values ``(n, n_actions)`` given ``z`` (rows of ``z``, or :attr:`task_variable`)."""
-        if not self.dueling:
-            return self.q_head(self.latent(obs, z))
-        return dueling_q(*self.value_and_advantage(obs, z))
+        return self.q_values(self.latent(obs, z))
 
     def _prior_inputs(self) -> list[nn.Module]:
         """``z = 0`` appended to the features: the prior's value is ``V(s, 0)``, at the mean of PEARL's ``N(0, I)``,

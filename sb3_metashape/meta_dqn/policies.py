@@ -82,14 +82,22 @@ class MD3QNetwork(QNetwork):
         """The trunk's output, what the heads read."""
         return self.trunk(self.extract_features(obs, self.features_extractor))
 
-    def value_and_advantage(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
-        """``(V(s), A(s, .))`` of shapes ``(n,)`` and ``(n, n_actions)``; for MDDQN ``V = max_a Q``, ``A = Q - V``."""
-        latent = self.latent(obs)
+    def heads(self, latent: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """``(V, A)`` of the trunk's output, shapes ``(n,)`` and ``(n, n_actions)``; for MDDQN ``V = max_a Q``,
+        ``A = Q - V``."""
         if self.dueling:
             return self.value_head(latent).squeeze(-1), self.advantage_head(latent)
         q_values = self.q_head(latent)
         value = q_values.max(dim=-1).values
         return value, q_values - value.unsqueeze(-1)
+
+    def q_values(self, latent: th.Tensor) -> th.Tensor:
+        """Q-values of the trunk's output (eq. 7's ``V + A - max_a A``, or MDDQN's Q head)."""
+        return dueling_q(*self.heads(latent)) if self.dueling else self.q_head(latent)
+
+    def value_and_advantage(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
+        """``(V(s), A(s, .))`` of shapes ``(n,)`` and ``(n, n_actions)``."""
+        return self.heads(self.latent(obs))
 
     def value(self, obs: PyTorchObs) -> th.Tensor:
         """The potential ``V(s)``, shape ``(n,)``."""
@@ -97,9 +105,7 @@ class MD3QNetwork(QNetwork):
 
     def forward(self, obs: PyTorchObs) -> th.Tensor:
         """Q-values, shape ``(n, n_actions)``."""
-        if not self.dueling:
-            return self.q_head(self.latent(obs))
-        return dueling_q(*self.value_and_advantage(obs))
+        return self.q_values(self.latent(obs))
 
     def prior_modules(self) -> tuple[nn.Module, nn.Module]:
         """``(features_extractor, value_head)`` modules computing ``V(s)`` (copies), for :class:`~sb3_metashape.Prior`."""
