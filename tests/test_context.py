@@ -358,6 +358,7 @@ def test_mql_meta_test_loss_against_an_independent_computation(mql_on_bandits):
         new = agent._as_batch(agent.replay_buffer._get_samples(new_rows))
         z_new = agent.policy.history_context(agent.recent_history(), 1).expand(8, -1)
         z_tasks = agent.policy.history_context(agent._as_batch(agent.meta_histories.samples()), n_tasks)
+        th.testing.assert_close(agent.meta_task_variables, z_tasks)  # set at the fit, from the saved histories
         meta = agent._as_batch(agent.meta_transitions.samples(th.as_tensor(meta_rows)))
         expected = (td(new, z_new, th.ones(8)) + td(meta, z_tasks[th.as_tensor(meta_rows) // (200 // n_tasks)],
                                                     weights[th.as_tensor(meta_rows)]))

@@ -78,8 +78,10 @@ class MQLMetaTestDQN(ContextUpdates, RecentHistory, MetaTestDQN):
     saved with the meta model, each row at its own task's ``z`` and weighted by ``beta``, the propensity-score
     estimate of ``p_new / p_meta`` (a logistic classifier between the two data sets' transitions, clipped at
     ``max_density_ratio``), and MQL's proximal term, whose weight is one minus the normalised effective sample size
-    of the weights. The classifier is refitted every ``propensity_interval`` new env steps. One gradient step per
-    ``train_freq / gradient_steps`` env steps like the other agents; ``theta`` is the Q-network and the GRU.
+    of the weights. The classifier, and the meta-training tasks' ``z`` (from their saved histories, without
+    gradient), are refitted every ``propensity_interval`` new env steps. One gradient step per
+    ``train_freq / gradient_steps`` env steps like the other agents; ``theta`` is the Q-network and the GRU (which
+    the new task's TD loss trains through its ``z``).
 
     Example::
 
@@ -109,6 +111,7 @@ class MQLMetaTestDQN(ContextUpdates, RecentHistory, MetaTestDQN):
         self.propensity_interval = propensity_interval
         self.max_density_ratio = max_density_ratio
         self.meta_weights: th.Tensor | None = None
+        self.meta_task_variables: th.Tensor | None = None
         self.proximal_weight = 0.0
         self._fitted_at = -propensity_interval
         super().__init__(policy, env, **kwargs)
@@ -137,9 +140,13 @@ class MQLMetaTestDQN(ContextUpdates, RecentHistory, MetaTestDQN):
 
     def fit_propensity(self) -> th.Tensor:
         """Refit the classifier between the meta-training sample and as many of the new task's transitions (all,
-        if fewer); set the weights ``beta`` of the sample and the proximal weight ``1 - ESS``; return ``beta``."""
+        if fewer); set the weights ``beta`` of the sample, the proximal weight ``1 - ESS`` and the ``z`` of each
+        meta-training task (from its saved history, at the current parameters); return ``beta``."""
         n_meta = len(self.meta_transitions)
         with th.no_grad():
+            n_tasks = len(self.meta_histories) // self.history_length
+            self.meta_task_variables = self.policy.history_context(self._as_batch(self.meta_histories.samples()),
+                                                                   n_tasks)
             meta_rows = self.policy.context_transitions(self.meta_transitions.samples())
             new_rows = self.policy.context_transitions(self._sample_batch(min(n_meta, self.replay_buffer.size())))
         classifier = PropensityClassifier(meta_rows.shape[-1]).to(self.device).fit(meta_rows, new_rows)
@@ -153,13 +160,11 @@ class MQLMetaTestDQN(ContextUpdates, RecentHistory, MetaTestDQN):
             raise ValueError("MQLMetaTestDQN needs the meta-training sample: build it with from_meta")
         if self.meta_weights is None or self.num_timesteps - self._fitted_at >= self.propensity_interval:
             self.fit_propensity()
-        assert self.meta_weights is not None
+        assert self.meta_weights is not None and self.meta_task_variables is not None
         z_new = self.policy.history_context(self.recent_history(), 1).expand(batch_size, -1)
         td_new = conditioned_td_loss(self.policy, z_new, self._sample_batch(batch_size), self.huber)
-        n_tasks = len(self.meta_histories) // self.history_length
         rows = th.as_tensor(np.random.randint(len(self.meta_transitions), size=batch_size), device=self.device)
-        z = self.policy.history_context(self._as_batch(self.meta_histories.samples()), n_tasks)
-        z_rows = z[rows // (len(self.meta_transitions) // n_tasks)]
+        z_rows = self.meta_task_variables[rows // (len(self.meta_transitions) // len(self.meta_task_variables))]
         td_meta = conditioned_td_loss(self.policy, z_rows, self._as_batch(self.meta_transitions.samples(rows)),
                                       self.huber, self.meta_weights[rows])
         proximal = proximal_term(list(self._adapted().parameters()), list(self.anchor.parameters()))
@@ -175,7 +180,7 @@ class MQLMetaTestDQN(ContextUpdates, RecentHistory, MetaTestDQN):
         return [*state_dicts, "meta_transitions", "meta_histories", "anchor"], variables
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "meta_weights"]
+        return [*super()._excluded_save_params(), "meta_weights", "meta_task_variables"]
 
 
 class MQLAdaptiveShapingDQN(RecentHistory, AdaptiveShapingDQN):
