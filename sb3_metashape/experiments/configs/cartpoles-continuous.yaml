@@ -12,10 +12,10 @@ defaults:
     exploration_final_eps: 0.05
   rainbow: {learning_rate: 0.001, v_min: -10.0, v_max: 110.0}
   test:
-    agent:                    # the same DDPG for every method
-      learning_rate: 0.001
+    agent:                    # the same DDPG for every method; train_freq, action_noise and SB3's default
+      learning_rate: 0.001    # [400, 300] network from docs/results/tuning/cartpoles-continuous/TUNING.md
       learning_starts: 200
-      train_freq: 4
+      train_freq: 1
       gradient_steps: 1
       batch_size: 64
       buffer_size: 50000
@@ -37,27 +37,27 @@ smoke:
     shaping:                  # stock DDPG learns the raw task within the horizon: final return >= 80% of 100
       - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 80, share: 0.5}
 
-small:                        # all methods, 5 seeds: ~14 min on 2 cores
+small:                        # all methods, 5 seeds; 2 test tasks per seed, as 8000-step DDPG runs cost ~2-5 min each
   distribution: {max_episode_steps: 200}
-  split: {n_train: 50, n_test: 6}
+  split: {n_train: 50, n_test: 2}
   meta: {total_timesteps: 20000, steps_per_task: 100, gradient_steps: 25, batch_size: 32, buffer_size: 5000,
          target_update_interval: 1000}
   test:
-    total_gradient_steps: 1000
-    eval_interval: 100
+    total_gradient_steps: 8000  # the tuning horizon (TUNING.md): no candidate reaches 80% of 200 earlier
+    eval_interval: 1000
     n_eval_episodes: 3
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
     shaping:                  # stock DDPG learns the raw task within the horizon: final return >= 80% of 200
       - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 160, share: 0.5}
   tune:                       # sb3-metashape tune (docs/tuning.md): NO SHAPING (DDPG) on meta-training tasks only
     grid:                     # 2 x 2 = 4 candidates over test.agent; 16 jobs
+      policy_kwargs: [{net_arch: [400, 300]}, {net_arch: [64, 64]}]   # SB3's default network, and the size of MD3QN's
       action_noise: [0.1, 0.3]
-      train_freq+gradient_steps: [[4, 1], [1, 1]]   # env steps per gradient step: 4 or 1
     seeds: [0, 1]
     tasks_per_seed: 2
-    total_gradient_steps: 4000  # a probe (noise 0.1, train_freq 4) reached 200 after 3000-5000 gradient steps on two
-                                # poles of 0.66 and 0.86 m; without noise it stayed at 7-10 (TUNING.md: long poles fail)
-    eval_interval: 500
+    total_gradient_steps: 8000  # probes (one update per env step, noise 0.1): SB3's default [400, 300] network
+                                # stayed at 17 on a 4.2 m pole through 8000 steps; [64, 64] reached 156
+    eval_interval: 1000
 
 paper:
   split: {n_train: 500, n_test: 40}
