@@ -12,14 +12,15 @@ defaults:
     exploration_final_eps: 0.05
   rainbow: {learning_rate: 0.001, v_min: -10.0, v_max: 110.0}
   test:
-    agent:                    # the same DDPG for every method; train_freq, action_noise and SB3's default
-      learning_rate: 0.001    # [400, 300] network from docs/results/tuning/cartpoles-continuous/TUNING.md
+    agent:                    # the same DDPG for every method; train_freq, action_noise and policy_kwargs
+      learning_rate: 0.001    # from docs/results/tuning/cartpoles-continuous/TUNING.md
       learning_starts: 200
       train_freq: 1
       gradient_steps: 1
       batch_size: 64
       buffer_size: 50000
-      action_noise: 0.1       # std of Gaussian exploration noise on the action in [-1, 1] (SB3's default is none)
+      action_noise: 0.5       # std of Gaussian exploration noise on the action in [-1, 1] (SB3's default is none)
+      policy_kwargs: {net_arch: [64, 64]}   # SB3's default [400, 300] did not learn 4.2 m poles
   stats: {bootstrap_reps: 2000}
 
 smoke:
@@ -37,26 +38,25 @@ smoke:
     shaping:                  # stock DDPG learns the raw task within the horizon: final return >= 80% of 100
       - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 80, share: 0.5}
 
-small:                        # all methods, 5 seeds; 2 test tasks per seed, as 8000-step DDPG runs cost ~2-5 min each
+small:                        # all methods, 5 seeds; 3 test tasks per seed, as 12000-step DDPG runs cost ~1 min each
   distribution: {max_episode_steps: 200}
-  split: {n_train: 50, n_test: 2}
+  split: {n_train: 50, n_test: 3}
   meta: {total_timesteps: 20000, steps_per_task: 100, gradient_steps: 25, batch_size: 32, buffer_size: 5000,
          target_update_interval: 1000}
   test:
-    total_gradient_steps: 8000  # the tuning horizon (TUNING.md): no candidate reaches 80% of 200 earlier
+    total_gradient_steps: 12000  # the tuning horizon (TUNING.md): the chosen agent's median reaches 80% of 200 at 9000
     eval_interval: 1000
     n_eval_episodes: 3
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
     shaping:                  # stock DDPG learns the raw task within the horizon: final return >= 80% of 200
       - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 160, share: 0.5}
   tune:                       # sb3-metashape tune (docs/tuning.md): NO SHAPING (DDPG) on meta-training tasks only
-    grid:                     # 2 x 2 = 4 candidates over test.agent; 16 jobs
-      policy_kwargs: [{net_arch: [400, 300]}, {net_arch: [64, 64]}]   # SB3's default network, and the size of MD3QN's
-      action_noise: [0.1, 0.3]
+    grid:                     # 2 candidates over test.agent; 8 jobs. The network was fixed first by the same grid
+      policy_kwargs: [{net_arch: [64, 64]}]   # with [400, 300] too at 8000 steps (docs/tuning.md)
+      action_noise: [0.3, 0.5]
     seeds: [0, 1]
     tasks_per_seed: 2
-    total_gradient_steps: 8000  # probes (one update per env step, noise 0.1): SB3's default [400, 300] network
-                                # stayed at 17 on a 4.2 m pole through 8000 steps; [64, 64] reached 156
+    total_gradient_steps: 12000
     eval_interval: 1000
 
 paper:
