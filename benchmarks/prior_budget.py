@@ -9,7 +9,8 @@ by the largest budget; ``--set key=value`` overrides a key of that block) on the
 its prior when it passes each budget: the prior after ``b`` env steps of one run of the largest budget (its
 exploration schedule is that run's). The priors are scored by :mod:`sb3_metashape.experiments.prior_quality` on the
 seed's first ``--n-tasks`` meta-test maps, next to a randomly initialised MD3QN of the same architecture (the floor).
-A finished (method, seed) is not run again; an interrupted one starts over. Writes ``results.json`` under ``--out``
+``--workers N`` meta-trains N (method, seed) pairs at a time, one process and one torch thread each. A finished
+(method, seed) is not run again; an interrupted one starts over. Writes ``results.json`` under ``--out``
 and, with ``--report DIR``, ``DIR/README.md`` (the table) and ``DIR/prior_budget.png``.
 """
 
@@ -17,7 +18,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -57,8 +60,9 @@ class SavePriorAtBudgets(BaseCallback):
         return True
 
 
-def meta_train(method: str, seed: int, config: dict[str, Any], budgets: list[int], folder: Path) -> list[dict]:
-    """Meta-train ``method`` on ``seed``'s split, saving its prior at each budget; the budgets' counts and times."""
+def meta_train(method: str, seed: int, config: dict[str, Any], budgets: list[int], folder: Path) -> None:
+    """Meta-train ``method`` on ``seed``'s split, saving its prior at each budget and the budgets' counts and times
+    (``budgets.json``, written last)."""
     training = get_method(method).meta_train
     if not isinstance(training, MultiTaskMetaTraining):
         raise SystemExit(f"{method!r} saves no prior (choose from ours, naive_averaging, mddqn)")
@@ -68,7 +72,28 @@ def meta_train(method: str, seed: int, config: dict[str, Any], budgets: list[int
     callback = SavePriorAtBudgets(budgets, folder)
     training.model(ctx, train).learn(max(budgets), callback=callback)
     atomic_write_text(folder / "budgets.json", json.dumps(callback.saved, indent=1))
-    return callback.saved
+
+
+def meta_train_all(jobs: list[tuple[str, int]], config: dict[str, Any], budgets: list[int], out: Path,
+                   workers: int) -> None:
+    """Meta-train every ``(method, seed)`` of ``jobs`` into ``out/method/seed<seed>``, ``workers`` at a time."""
+    def announce(what: str, method: str, seed: int) -> None:
+        print(f"{what} {method}, seed {seed}, to {max(budgets)} env steps", flush=True)
+
+    if workers <= 1:
+        for method, seed in jobs:
+            announce("meta-training", method, seed)
+            meta_train(method, seed, config, budgets, out / method / f"seed{seed}")
+        return
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=set_torch_threads, initargs=(1,)) as pool:
+        futures = {}
+        for method, seed in jobs:
+            announce("queued", method, seed)
+            futures[pool.submit(meta_train, method, seed, config, budgets, out / method / f"seed{seed}")] = method, seed
+        for future in as_completed(futures):
+            future.result()
+            print("finished {}, seed {}".format(*futures[future]), flush=True)
 
 
 def score(prior: Any, tasks: list, references: list) -> dict[str, Any]:
@@ -86,6 +111,7 @@ def main() -> None:
     parser.add_argument("--n-tasks", type=int, default=40, help="unseen maps per seed")
     parser.add_argument("--out", type=Path, default=Path("runs/prior_budget"))
     parser.add_argument("--report", type=Path, default=None, help="write README.md and prior_budget.png here")
+    parser.add_argument("--workers", type=int, default=1, help="(method, seed) meta-trainings run at a time")
     args = parser.parse_args()
     set_torch_threads(1)
     budgets = sorted(int(b) for b in args.budgets.split(","))
@@ -93,6 +119,10 @@ def main() -> None:
     overrides = {key: yaml.safe_load(value) for key, value in (item.split("=", 1) for item in args.set)}
     config["meta"] = {**config["meta"], **overrides, "total_timesteps": max(budgets)}
     seeds = parse_seeds(args.seeds)
+
+    pending = [(method, seed) for seed in seeds for method in args.methods
+               if not (args.out / method / f"seed{seed}" / "budgets.json").exists()]
+    meta_train_all(pending, config, budgets, args.out, args.workers)
 
     distribution = get_domain(DOMAIN).make_distribution(config["distribution"])
     rows = []
@@ -103,12 +133,7 @@ def main() -> None:
         rows.append({"method": RANDOM, "seed": seed, "budget": 0, **score(floor, tasks, references)["summary"]})
         for method in args.methods:
             folder = args.out / method / f"seed{seed}"
-            if (folder / "budgets.json").exists():
-                saved = json.loads((folder / "budgets.json").read_text())
-            else:
-                print(f"meta-training {method}, seed {seed}, to {max(budgets)} env steps", flush=True)
-                saved = meta_train(method, seed, config, budgets, folder)
-            for entry in saved:
+            for entry in json.loads((folder / "budgets.json").read_text()):
                 prior = Prior.load(folder / f"prior_{entry['budget']}.pt")
                 rows.append({"method": method, "seed": seed, **entry, **score(prior, tasks, references)["summary"]})
                 print(json.dumps({k: rows[-1][k] for k in ("method", "seed", "budget", "wall_s")}

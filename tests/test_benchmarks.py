@@ -173,6 +173,24 @@ def test_prior_budget_saves_each_budget_and_resumes(prior_budget, tmp_path, monk
     assert json.loads((out / "results.json").read_text())["rows"] == record["rows"]
 
 
+def test_prior_budget_workers_train_the_same_priors(tmp_path):
+    """``--workers 2`` meta-trains in spawned processes: the same scores as one process, run by run."""
+    import json
+    import subprocess
+
+    def rows(workers: int) -> list[dict]:
+        out = tmp_path / f"workers{workers}"
+        subprocess.run([sys.executable, str(_BENCHMARKS / "prior_budget.py"), "--methods", "ours", "naive_averaging",
+                        "--seeds", "0", "--budgets", "300", "--scale", "smoke", "--n-tasks", "2", "--out", str(out),
+                        "--workers", str(workers)], check=True, capture_output=True)
+        return [{k: v for k, v in row.items() if k != "wall_s"}
+                for row in json.loads((out / "results.json").read_text())["rows"]]
+
+    pooled = rows(2)
+    assert [row["method"] for row in pooled] == ["random_network", "ours", "naive_averaging"]
+    assert pooled == rows(1)
+
+
 # --- benchmarks/adaptation_dynamics.py ---------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def adaptation_dynamics():
