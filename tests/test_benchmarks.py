@@ -366,3 +366,38 @@ def test_onpolicy_budget_saves_each_multiple_and_resumes(onpolicy_budget, tmp_pa
     monkeypatch.setattr(onpolicy_budget, "meta_test_job", lambda *args: pytest.fail("a finished job ran again"))
     onpolicy_budget.main()
     assert json.loads((out / "results.json").read_text())["rows"] == record["rows"]
+
+
+# --- benchmarks/coinrun_speed.py ---------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def coinrun_speed():
+    pytest.importorskip("procgen")
+    yield from _load("coinrun_speed")
+
+
+def test_coinrun_speed_job_shares_are_calls_times_counts(coinrun_speed):
+    ms = {"env step": 0.5, "greedy action (NatureCNN)": 2.0, "potential V_theta(s)": 3.0, "DQN gradient step": 20.0,
+          "meta-batch actions (MD3QN)": 10.0, "meta-update, OURS": 1000.0}
+    config = {"distribution": {"max_episode_steps": 100},
+              "test": {"total_gradient_steps": 1000, "eval_interval": 500, "n_eval_episodes": 2,
+                       "agent": {"learning_starts": 500, "train_freq": 4, "gradient_steps": 1}},
+              "meta": {"total_timesteps": 20000, "steps_per_task": 100, "meta_batch_size": 10, "gradient_steps": 10}}
+    shares = coinrun_speed.job_shares(ms, config)
+    test_job = shares["meta-test job (shaping)"]
+    assert test_job["env steps"] == pytest.approx(4500 * 0.5 / 1000)  # 500 + 1000 x 4 env steps
+    assert test_job["potentials"] == pytest.approx(4500 * 3.0 / 1000)
+    assert test_job["gradient steps"] == pytest.approx(1000 * 20.0 / 1000)
+    assert test_job["evaluation (at most)"] == pytest.approx(3 * 2 * 100 * 2.5 / 1000)  # 3 checkpoints x 2 episodes
+    meta_job = shares["meta-training job (OURS)"]
+    assert meta_job["actions"] == pytest.approx(2000 * 10.0 / 1000)  # one batched call per meta-batch step
+    assert meta_job["meta-updates"] == pytest.approx(200 * 1000.0 / 1000)  # 20 iterations x 10
+
+
+def test_coinrun_speed_times_every_part_of_the_jobs(coinrun_speed, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["coinrun_speed.py", "--part", "jobs", "--scale", "smoke", "--calls", "1",
+                                      "--repeats", "1"])
+    coinrun_speed.main()
+    out = capsys.readouterr().out
+    for part in ("env step", "potential V_theta(s)", "Algorithm 2 gradient step", "meta-update, OURS",
+                 "meta-training job (OURS)", "meta-updates"):
+        assert part in out
