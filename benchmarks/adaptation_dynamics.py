@@ -58,7 +58,8 @@ DOMAIN = "cartpoles"
 class TargetValueShaping(AdaptiveShapingDQN):
     """Eq. 10 shaped by the target network's V head (updated every ``target_update_interval`` steps)."""
 
-    def shaping_potentials(self, samples: ReplayBufferSamples) -> tuple[th.Tensor, th.Tensor]:
+    def shaping_potentials(self, samples: ReplayBufferSamples, value: th.Tensor,
+                           next_value: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         with th.no_grad():
             return self.q_net_target.value(samples.observations), self.q_net_target.value(samples.next_observations)
 

@@ -239,8 +239,9 @@ def test_target_value_shaping_reads_the_target_network(adaptation_dynamics):
     with th.no_grad():
         for p in model.q_net.value_head.parameters():
             p.add_(1.0)  # online V moves, target V does not
-    value, next_value = model.shaping_potentials(batch)
     with th.no_grad():
+        online = model.q_net.value(batch.observations), model.q_net.value(batch.next_observations)
+        value, next_value = model.shaping_potentials(batch, *online)
         assert th.allclose(value, model.q_net_target.value(batch.observations))
         assert not th.allclose(value, model.q_net.value(batch.observations))
 

@@ -166,14 +166,23 @@ def test_agents_refuse_a_meta_model_of_the_other_kind(tmp_path):
 
 
 def _assert_algorithm_2_reads_the_inferred_z(inferred):
-    """Each agent's eq. 10 potential is V(s, z) at its inferred z, another task's z changes eq. 10's loss, and
-    Algorithm 2's updates run on the context network."""
+    """Each agent's eq. 10 reads V(s, z) and A(s, z, .) of both networks at its inferred z (its loss equals eq. 10
+    computed at an explicit z), another task's z changes eq. 10's loss, and Algorithm 2's updates run on the context
+    network."""
+    from sb3_metashape.meta_dqn.maml import double_dqn_targets, td_loss
+    from sb3_metashape.meta_test.adaptive_dqn import shaped_n_step_reward
+
     for index, (agent, z) in inferred.items():
         samples = agent._sample_batch(8)
-        value, _ = agent.shaping_potentials(samples)
         with th.no_grad():
-            th.testing.assert_close(value, agent.q_net.value(samples.observations, z))
+            value, advantage = agent.q_net.value_and_advantage(samples.observations, z)
+            next_value, next_advantage = agent.q_net.value_and_advantage(samples.next_observations, z)
+            _, next_advantage_target = agent.q_net_target.value_and_advantage(samples.next_observations, z)
+            shaped = shaped_n_step_reward(samples.rewards, value, next_value, samples.dones, samples.discounts)
+            target = double_dqn_targets(next_advantage, next_advantage_target, shaped, samples.dones,
+                                        samples.discounts)
             loss = agent.advantage_loss(samples).item()
+            assert loss == pytest.approx(td_loss(advantage, samples.actions, target).item(), rel=1e-6)
             agent.policy.set_task_variable(inferred[1 - index][1])  # the other task's z
             assert agent.advantage_loss(samples).item() != pytest.approx(loss, rel=1e-3)
         agent.policy.set_task_variable(z)

@@ -68,24 +68,25 @@ class AdaptiveShapingDQN(MetaTestDQN):
         if self.value_update == "value_head" and not self.q_net.dueling:
             raise ValueError("value_update='value_head' needs a dueling network (a V head); this one has none")
 
-    def shaping_potentials(self, samples: ReplayBufferSamples) -> tuple[th.Tensor, th.Tensor]:
-        """The potentials ``(V(s_0), V(s_m))`` that shape a batch: the current V head's (or noise), no gradient."""
-        with th.no_grad():
-            value = self.q_net.value(samples.observations)
-            next_value = self.q_net.value(samples.next_observations)
+    def shaping_potentials(self, samples: ReplayBufferSamples, value: th.Tensor,
+                           next_value: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """The potentials ``(Phi(s_0), Phi(s_m))`` that shape a batch: the current V head's ``value = V(s_0)`` and
+        ``next_value = V(s_m)`` (no gradient), or Gaussian noise of scale ``potential_noise`` in their place (RANDOM
+        NOISE SHAPING)."""
         if self.potential_noise is not None:
             return th.randn_like(value) * self.potential_noise, th.randn_like(next_value) * self.potential_noise
         return value, next_value
 
     def advantage_loss(self, samples: ReplayBufferSamples) -> th.Tensor:
-        """Eq. 10 on a batch: TD loss of the A head on the shaped reward of the current V head."""
-        value, next_value = self.shaping_potentials(samples)
+        """Eq. 10 on a batch: TD loss of the A head on the shaped reward of the current V head (one forward pass of
+        the online network at ``s_0`` and at ``s_m``, of the target network at ``s_m``)."""
+        value, advantage = self.q_net.value_and_advantage(samples.observations)
         with th.no_grad():
-            _, next_adv_online = self.q_net.value_and_advantage(samples.next_observations)
+            next_value, next_adv_online = self.q_net.value_and_advantage(samples.next_observations)
             _, next_adv_target = self.q_net_target.value_and_advantage(samples.next_observations)
-            shaped = shaped_n_step_reward(samples.rewards, value, next_value, samples.dones, samples.discounts)
+            potential, next_potential = self.shaping_potentials(samples, value.detach(), next_value)
+            shaped = shaped_n_step_reward(samples.rewards, potential, next_potential, samples.dones, samples.discounts)
             target = double_dqn_targets(next_adv_online, next_adv_target, shaped, samples.dones, samples.discounts)
-        _, advantage = self.q_net.value_and_advantage(samples.observations)
         return td_loss(advantage, samples.actions, target, huber=False)
 
     def value_loss(self, samples: ReplayBufferSamples) -> th.Tensor:
