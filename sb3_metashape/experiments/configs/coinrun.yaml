@@ -49,6 +49,14 @@ small:                        # under 3 hours per case on 2 cores (adaptation ~2
     total_gradient_steps: 1000
     eval_interval: 250
     n_eval_episodes: 2
+  tune:                       # sb3-metashape tune (docs/tuning.md): does stock DQN learn a level at 5x the small horizon?
+    grid:                     # (docs/results/tuning/coinrun/TUNING.md: no candidate does; the small block is unchanged)
+      learning_rate: [0.0005, 0.001]
+      target_update_interval: [250, 1000]
+    seeds: [0]
+    tasks_per_seed: 2
+    total_gradient_steps: 5000
+    eval_interval: 500
 
 paper:                        # paper: 2000 levels, 1500 meta-iterations, 1000 held-out levels
   split: {n_train: 2000, n_test: 1000}
