@@ -154,8 +154,8 @@ def job_shares(ms: dict[str, float], config: dict[str, Any]) -> dict[str, dict[s
     act = ms["greedy action (NatureCNN)"] + ms["env step"]
     return {
         "meta-test job (shaping)": {
-            "env steps": env_steps * ms["env step"] / 1000,
-            "actions": env_steps * ms["greedy action (NatureCNN)"] / 1000,
+            "env steps (training)": env_steps * ms["env step"] / 1000,
+            "actions (at most)": env_steps * ms["greedy action (NatureCNN)"] / 1000,
             "potentials": env_steps * ms["potential V_theta(s)"] / 1000,
             "gradient steps": gradient_steps * ms["DQN gradient step"] / 1000,
             "evaluation (at most)": eval_steps * act / 1000,

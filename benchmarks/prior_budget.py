@@ -9,8 +9,9 @@ by the largest budget; ``--set key=value`` overrides a key of that block) on the
 its prior when it passes each budget: the prior after ``b`` env steps of one run of the largest budget (its
 exploration schedule is that run's). The priors are scored by :mod:`sb3_metashape.experiments.prior_quality` on the
 seed's first ``--n-tasks`` meta-test maps, next to a randomly initialised MD3QN of the same architecture (the floor).
-``--workers N`` meta-trains N (method, seed) pairs at a time, one process and one torch thread each. A finished
-(method, seed) is not run again; an interrupted one starts over. Writes ``results.json`` under ``--out``
+Every (method, seed) still to run is meta-trained first, then all priors are scored; ``--workers N`` meta-trains N
+pairs at a time, one process and one torch thread each. A finished (method, seed) is not run again; an interrupted
+one starts over. Writes ``results.json`` under ``--out``
 and, with ``--report DIR``, ``DIR/README.md`` (the table) and ``DIR/prior_budget.png``.
 """
 
@@ -60,12 +61,18 @@ class SavePriorAtBudgets(BaseCallback):
         return True
 
 
-def meta_train(method: str, seed: int, config: dict[str, Any], budgets: list[int], folder: Path) -> None:
-    """Meta-train ``method`` on ``seed``'s split, saving its prior at each budget and the budgets' counts and times
-    (``budgets.json``, written last)."""
+def prior_training(method: str) -> MultiTaskMetaTraining:
+    """How ``method`` meta-trains; a clear exit for a method that saves no prior."""
     training = get_method(method).meta_train
     if not isinstance(training, MultiTaskMetaTraining):
         raise SystemExit(f"{method!r} saves no prior (choose from ours, naive_averaging, mddqn)")
+    return training
+
+
+def meta_train(method: str, seed: int, config: dict[str, Any], budgets: list[int], folder: Path) -> None:
+    """Meta-train ``method`` on ``seed``'s split, saving its prior at each budget and the budgets' counts and times
+    (``budgets.json``, written last)."""
+    training = prior_training(method)
     ctx = get_domain(DOMAIN).context(config, seed)
     train, _ = ctx.distribution.split(config["split"]["n_train"], config["split"]["n_test"], seed=seed)
     folder.mkdir(parents=True, exist_ok=True)
@@ -119,6 +126,8 @@ def main() -> None:
     overrides = {key: yaml.safe_load(value) for key, value in (item.split("=", 1) for item in args.set)}
     config["meta"] = {**config["meta"], **overrides, "total_timesteps": max(budgets)}
     seeds = parse_seeds(args.seeds)
+    for method in args.methods:  # before any job is queued
+        prior_training(method)
 
     pending = [(method, seed) for seed in seeds for method in args.methods
                if not (args.out / method / f"seed{seed}" / "budgets.json").exists()]
@@ -148,7 +157,7 @@ def main() -> None:
 
 def _argv(args: argparse.Namespace) -> list[str]:
     parts = ["--methods", *args.methods, "--seeds", args.seeds, "--budgets", args.budgets, "--scale", args.scale,
-             "--n-tasks", str(args.n_tasks), "--out", str(args.out)]
+             "--n-tasks", str(args.n_tasks), "--out", str(args.out), "--workers", str(args.workers)]
     if args.set:
         parts += ["--set", *args.set]
     if args.report is not None:

@@ -385,7 +385,7 @@ def test_coinrun_speed_job_shares_are_calls_times_counts(coinrun_speed):
               "meta": {"total_timesteps": 20000, "steps_per_task": 100, "meta_batch_size": 10, "gradient_steps": 10}}
     shares = coinrun_speed.job_shares(ms, config)
     test_job = shares["meta-test job (shaping)"]
-    assert test_job["env steps"] == pytest.approx(4500 * 0.5 / 1000)  # 500 + 1000 x 4 env steps
+    assert test_job["env steps (training)"] == pytest.approx(4500 * 0.5 / 1000)  # 500 + 1000 x 4 env steps
     assert test_job["potentials"] == pytest.approx(4500 * 3.0 / 1000)
     assert test_job["gradient steps"] == pytest.approx(1000 * 20.0 / 1000)
     assert test_job["evaluation (at most)"] == pytest.approx(3 * 2 * 100 * 2.5 / 1000)  # 3 checkpoints x 2 episodes

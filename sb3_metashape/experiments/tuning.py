@@ -220,12 +220,14 @@ def render_tuning(record: dict[str, Any]) -> str:
                      f"{c['auc']['median']:.2f} | {c['final_return']['mean']:.2f} | {c['final_return']['median']:.2f} "
                      f"| {c['reaches_80pct_at'] if c['reaches_80pct_at'] is not None else '-'} | {c['env_steps']} | "
                      f"{c['wall_time_s']:.0f} |")
-    step = chosen["reaches_80pct_at"]
+    step, (first, final) = chosen["reaches_80pct_at"], (chosen["curve"]["median"][0], chosen["curve"]["median"][-1])
+    if step is None:
+        course = f"goes from {first:.2f} to {final:.2f}: it ends no higher than it starts"
+    else:
+        course = f"rises from {first:.2f} to {final:.2f}; it is 80% of the way at gradient step {step}"
     lines += [
         "", "## Chosen", "",
-        f"Candidate `{chosen['id']}`: {_label(chosen['overrides'])}. Its median curve rises from "
-        f"{chosen['curve']['median'][0]:.2f} to {chosen['curve']['median'][-1]:.2f}; it is 80% of the way at gradient "
-        f"step {step if step is not None else '- (it ends no higher than it starts)'}. As `test.agent`:", "",
+        f"Candidate `{chosen['id']}`: {_label(chosen['overrides'])}. Its median curve {course}. As `test.agent`:", "",
         "```yaml", *(f"{key}: {_show(value)}" for key, value in chosen["agent"].items()), "```", "",
         f"Curves: [{FIGURE_FILE}]({FIGURE_FILE}); every candidate's per-task numbers: [{TUNING_FILE}]({TUNING_FILE}).",
         "",
