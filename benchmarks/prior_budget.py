@@ -217,6 +217,8 @@ def write_report(record: dict[str, Any], folder: Path) -> None:
             axis.plot(budgets, medians, marker="o", label=method)
             axis.fill_between(budgets, low, high, alpha=0.2)
         axis.set_xscale("log")
+        axis.set_xticks(record["budgets"], [f"{b // 1000}k" if b % 1000 == 0 else str(b) for b in record["budgets"]])
+        axis.minorticks_off()
         axis.set_xlabel("meta-training env steps")
         axis.set_ylabel(label)
     axes[0].legend(fontsize=8)
