@@ -139,6 +139,7 @@ def test_selection_takes_the_best_mean_auc_then_the_final_return(tmp_path, monke
     assert best["reaches_80pct_at"] is None  # a median curve that stays at 0 has no 80% step
     table = (tmp_path / "out" / "TUNING.md").read_text()
     assert table.count("**(chosen)**") == 1 and f"`{best['id']}`" in table
+    assert "median curve goes from 0.00 to 0.00: it ends no higher than it starts" in table  # not "rises"
 
 
 def test_the_80_percent_step_is_measured_from_the_first_value():
