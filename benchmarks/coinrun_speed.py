@@ -121,7 +121,7 @@ def job_parts(scale: str, seed: int) -> dict[str, Callable[[], object]]:
     agent_config = config["test"]["agent"]
     for agent in agents.values():
         agent.learn(agent_config["learning_starts"] + agent_config["batch_size"])
-    env = CoinRunEnv(task, **{k: v for k, v in config["distribution"].items()})
+    env = test[0].make_env()
     frame, _ = env.reset(seed=seed)
     actions = iter(np.random.default_rng(seed).integers(15, size=10**7))
 

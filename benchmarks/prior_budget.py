@@ -10,8 +10,8 @@ its prior when it passes each budget: the prior after ``b`` env steps of one run
 exploration schedule is that run's). The priors are scored by :mod:`sb3_metashape.experiments.prior_quality` on the
 seed's first ``--n-tasks`` meta-test maps, next to a randomly initialised MD3QN of the same architecture (the floor).
 Every (method, seed) still to run is meta-trained first, then all priors are scored; ``--workers N`` meta-trains N
-pairs at a time, one process and one torch thread each. A finished (method, seed) is not run again; an interrupted
-one starts over. Writes ``results.json`` under ``--out``
+pairs at a time, each in a process of its own with one torch thread. A finished (method, seed) is not run again; an
+interrupted one starts over. Writes ``results.json`` under ``--out``
 and, with ``--report DIR``, ``DIR/README.md`` (the table) and ``DIR/prior_budget.png``.
 """
 
@@ -19,9 +19,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -81,28 +80,6 @@ def meta_train(method: str, seed: int, config: dict[str, Any], budgets: list[int
     atomic_write_text(folder / "budgets.json", json.dumps(callback.saved, indent=1))
 
 
-def meta_train_all(jobs: list[tuple[str, int]], config: dict[str, Any], budgets: list[int], out: Path,
-                   workers: int) -> None:
-    """Meta-train every ``(method, seed)`` of ``jobs`` into ``out/method/seed<seed>``, ``workers`` at a time."""
-    def announce(what: str, method: str, seed: int) -> None:
-        print(f"{what} {method}, seed {seed}, to {max(budgets)} env steps", flush=True)
-
-    if workers <= 1:
-        for method, seed in jobs:
-            announce("meta-training", method, seed)
-            meta_train(method, seed, config, budgets, out / method / f"seed{seed}")
-        return
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=set_torch_threads, initargs=(1,)) as pool:
-        futures = {}
-        for method, seed in jobs:
-            announce("queued", method, seed)
-            futures[pool.submit(meta_train, method, seed, config, budgets, out / method / f"seed{seed}")] = method, seed
-        for future in as_completed(futures):
-            future.result()
-            print("finished {}, seed {}".format(*futures[future]), flush=True)
-
-
 def score(prior: Any, tasks: list, references: list) -> dict[str, Any]:
     """The pooled rows and the summary of ``prior`` on ``tasks``."""
     return prior_quality(prior, tasks, DOMAIN, references)
@@ -129,9 +106,13 @@ def main() -> None:
     for method in args.methods:  # before any job is queued
         prior_training(method)
 
-    pending = [(method, seed) for seed in seeds for method in args.methods
-               if not (args.out / method / f"seed{seed}" / "budgets.json").exists()]
-    meta_train_all(pending, config, budgets, args.out, args.workers)
+    folders = {(method, seed): args.out / method / f"seed{seed}" for seed in seeds for method in args.methods}
+    pending = [key for key, folder in folders.items() if not (folder / "budgets.json").exists()]
+    with ProcessPoolExecutor(args.workers) as pool:  # every prior first, then the scores
+        runs = [pool.submit(meta_train, *key, config, budgets, folders[key]) for key in pending]
+        for (method, seed), run in zip(pending, runs):
+            run.result()
+            print(f"meta-trained {method}, seed {seed}, to {max(budgets)} env steps", flush=True)
 
     distribution = get_domain(DOMAIN).make_distribution(config["distribution"])
     rows = []
@@ -141,7 +122,7 @@ def main() -> None:
         floor = RandomNetworkPotential(distribution.observation_space, seed=seed, **distribution.policy_kwargs)
         rows.append({"method": RANDOM, "seed": seed, "budget": 0, **score(floor, tasks, references)["summary"]})
         for method in args.methods:
-            folder = args.out / method / f"seed{seed}"
+            folder = folders[method, seed]
             for entry in json.loads((folder / "budgets.json").read_text()):
                 prior = Prior.load(folder / f"prior_{entry['budget']}.pt")
                 rows.append({"method": method, "seed": seed, **entry, **score(prior, tasks, references)["summary"]})
