@@ -426,6 +426,8 @@ def test_smoke_sweep(domain, case, tmp_path):
         assert "figures/figure4b_cartpoles_continuous_ddpg.png" in summary["figures"]
     if (domain, case) == ("mazes", "shaping"):
         assert "figures/figure4a_mazes_hand_designed.png" in summary["figures"]
+    if case == "adaptation":  # the default methods include PEARL and MQL, with and without OURS
+        assert f"figures/figure4c_{domain}_context.png" in summary["figures"]
 
 
 def test_ray_backend_gives_the_local_results(cartpoles, tmp_path):

@@ -6,7 +6,9 @@
   solve ratio) of every method;
 - Figure 4a: hand-designed shaping (Manhattan, Euclidean) against OURS, NO SHAPING and the ORACLE ``Phi = V*`` on
   mazes;
-- Figure 4b: DDPG on continuous CartPoles.
+- Figure 4b: DDPG on continuous CartPoles;
+- Figure 4c: OURS, PEARL, MQL, OURS + PEARL and OURS + MQL (adaptation case), on any domain whose sweep ran them
+  (the paper's is CoinRun).
 
 The ORACLE curve (``Phi = V*``) is drawn wherever the domain has it (mazes).
 """
@@ -25,17 +27,18 @@ import numpy as np  # noqa: E402
 from sb3_metashape.experiments.report import method_label  # noqa: E402
 from sb3_metashape.tasks import GridMazes, Task  # noqa: E402
 
-__all__ = ["FIGURE2_FILE", "FIGURE4A_METHODS", "learning_curves", "value_map", "domain_figures"]
+__all__ = ["FIGURE2_FILE", "FIGURE4A_METHODS", "FIGURE4C_METHODS", "learning_curves", "value_map", "domain_figures"]
 
 #: Figure 2's file under a sweep's ``figures/``
 FIGURE2_FILE = "figure2_mazes_value_map.png"
 FIGURE4A_METHODS = ("ours", "manhattan", "euclidean", "no_shaping", "oracle")
+FIGURE4C_METHODS = ("ours", "pearl", "mql", "ours_pearl", "ours_mql")
 _COLORS = {"ours": "tab:red", "no_shaping": "tab:gray", "naive_averaging": "tab:blue",
            "rainbow_naive_averaging": "tab:cyan", "mddqn": "tab:green", "vanilla_maml": "tab:purple",
            "manhattan": "tab:orange", "euclidean": "tab:brown", "random_noise": "tab:pink",
            "random_network": "tab:olive", "oracle": "black", "policy_maml": "gold", "norml": "navy",
            "lirpg_meta": "lime", "pearl": "teal", "ours_pearl": "darkred",
-           "mql": "olive", "ours_mql": "indigo"}
+           "mql": "magenta", "ours_mql": "indigo"}
 
 
 def learning_curves(summary: dict[str, Any], path: Path, title: str, methods: tuple[str, ...] | None = None) -> Path:
@@ -106,7 +109,8 @@ def value_map(prior: Any, task: Task, correlation: dict[str, Any], path: Path) -
 
 
 def domain_figures(summary: dict[str, Any], domain: str, case: str, folder: Path) -> list[Path]:
-    """The figures of a domain and case: Figure 3, with Figure 4a for mazes (shaping); Figure 4b for continuous
+    """The figures of a domain and case: Figure 3, with Figure 4a for mazes (shaping) and Figure 4c for the
+    adaptation case when the sweep ran a context method (PEARL or MQL, alone or with OURS); Figure 4b for continuous
     CartPoles (the paper's Figure 3 has no continuous column).
 
     :param summary: the sweep's summary
@@ -121,4 +125,7 @@ def domain_figures(summary: dict[str, Any], domain: str, case: str, folder: Path
     if domain == "mazes" and case == "shaping":
         paths.append(learning_curves(summary, folder / "figure4a_mazes_hand_designed.png",
                                      "mazes: hand-designed shaping vs OURS", FIGURE4A_METHODS))
+    if case == "adaptation" and set(FIGURE4C_METHODS[1:]) & set(summary["methods"]):
+        paths.append(learning_curves(summary, folder / f"figure4c_{domain}_context.png",
+                                     f"{domain}: context meta-RL with and without OURS", FIGURE4C_METHODS))
     return paths
