@@ -184,6 +184,27 @@ def test_statistics_by_hand():
     assert ours["probability_of_improvement"] is None
 
 
+def test_combinations_compare_ours_plus_x_with_x_alone(cartpoles):
+    """Figure 4c's claim: P(OURS + X > X) for each combination whose method also ran, in summary and report."""
+    steps = np.array([0, 10, 20])
+    returns = np.random.default_rng(0).uniform(0, 10, size=(2, 3, 3))
+    make = lambda shift: Curves(steps, returns + shift, (0, 1), np.arange(6).reshape(2, 3))  # noqa: E731
+    counts = {"meta_train": None, "meta_test": {"env_steps": [1, 1], "updates": [1, 1]}}
+    methods = {"ours": make(0), "pearl": make(0), "ours_pearl": make(5), "mql": make(0), "ours_mql": make(-5)}
+    summary = summarize(methods, dict.fromkeys(methods, counts), {"stats": {"bootstrap_reps": 100}})
+    rows = {row["method"]: row for row in summary["combinations"]}
+    assert rows["ours_pearl"]["over"] == "pearl" and rows["ours_pearl"]["probability_of_improvement"]["point"] == 1.0
+    assert rows["ours_mql"]["over"] == "mql" and rows["ours_mql"]["probability_of_improvement"]["point"] == 0.0
+    del methods["mql"]  # a combination is compared only with its method in the sweep
+    assert [r["method"] for r in summarize(methods, dict.fromkeys(methods, counts), {"stats": {"bootstrap_reps": 100}})[
+        "combinations"]] == ["ours_pearl"]
+    _, report_summary = cartpoles
+    text = render_report({**report_summary, "combinations": summary["combinations"]})
+    assert "| OURS + PEARL | PEARL | 1.00 [1.00, 1.00] | beats it |" in text
+    assert "| OURS + MQL | MQL | 0.00 [0.00, 0.00] | is beaten |" in text
+    assert "## OURS + X against X" not in render_report({**report_summary, "combinations": []})
+
+
 def test_report_states_where_ours_does_not_beat_a_baseline(cartpoles):
     _, summary = cartpoles
     doctored = json.loads(json.dumps(summary))

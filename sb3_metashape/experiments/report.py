@@ -1,12 +1,13 @@
 """``REPORT.md``: whether the scale can rank methods (its reference gates), the summary as a table, a plain
-statement of where OURS does not beat a baseline, and what the meta-learned priors learned (their prior quality)."""
+statement of where OURS does not beat a baseline, whether OURS + PEARL / MQL beat PEARL / MQL (Figure 4c), and what the
+meta-learned priors learned (their prior quality)."""
 
 from __future__ import annotations
 
 from typing import Any
 
 from sb3_metashape.experiments.prior_quality import METRICS
-from sb3_metashape.experiments.stats import REFERENCE, describe_interval, ours_beats
+from sb3_metashape.experiments.stats import REFERENCE, describe_interval, ours_beats, separates
 
 __all__ = ["LIMITS", "method_label", "render_report"]
 
@@ -44,6 +45,19 @@ def _verdicts(methods: dict[str, Any]) -> list[str]:
         else:
             lines.append(f"- **OURS does not beat {method_label(name)}**{limit}: P(OURS > {method_label(name)}) = {p}, "
                          "the 95% CI includes 0.5 (no significant difference).")
+    return lines
+
+
+def _combinations_text(combinations: list[dict[str, Any]]) -> list[str]:
+    """The Figure 4c claim, one row per combination: P(OURS + X > X) on the AUC."""
+    lines = ["", "## OURS + X against X (Figure 4c)", "",
+             "The paper's claim: OURS' shaping in meta-testing improves each context method. P on the AUC, rliable's.", "",
+             "| combination | over | P(combination > method) [95% CI] | result |", "|---|---|---|---|"]
+    for row in combinations:
+        p = row["probability_of_improvement"]
+        result = "beats it" if separates(p) else ("is beaten" if p["ci_high"] < 0.5 else "no significant difference")
+        lines.append(f"| {method_label(row['method'])} | {method_label(row['over'])} | {describe_interval(p)} "
+                     f"| {result} |")
     return lines
 
 
@@ -187,6 +201,8 @@ def render_report(summary: dict[str, Any]) -> str:
         verdicts = _verdicts(methods)
         lines += verdicts or ["OURS beats every other method here: the 95% CI of P(OURS > method) lies above 0.5 "
                               "for all of them."]
+    if summary.get("combinations"):
+        lines += _combinations_text(summary["combinations"])
     if "figure2" in summary:
         correlation = summary["figure2"]
         lines += ["", "## Figure 2: what is learned", "",

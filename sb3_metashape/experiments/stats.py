@@ -31,10 +31,12 @@ from sb3_metashape.experiments.domains import CASES
 
 __all__ = ["Curves", "collect_curves", "auc", "final_return", "quartiles", "summarize", "describe_interval",
            "separates", "ours_beats", "case_gates", "validate_gates", "evaluate_gates", "can_rank",
-           "value_map_statistics", "REFERENCE", "GATE_METRICS"]
+           "value_map_statistics", "REFERENCE", "COMBINATIONS", "GATE_METRICS"]
 
 #: the method whose improvement over the others is measured
 REFERENCE = "ours"
+#: OURS combined with a context method, and that method alone: the paper's Figure 4c claims each combination beats it
+COMBINATIONS = {"ours_pearl": "pearl", "ours_mql": "mql"}
 
 
 @dataclass(frozen=True)
@@ -148,12 +150,14 @@ def _improvement(pairs: dict[str, tuple[np.ndarray, np.ndarray]], reps: int) -> 
 
 
 def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], config: dict[str, Any]) -> dict[str, Any]:
-    """Per method: the paper's aggregate curves, AUC and final-return statistics, IQM with CIs, P(OURS > method).
+    """Per method: the paper's aggregate curves, AUC and final-return statistics, IQM with CIs, P(OURS > method);
+    and for each of :data:`COMBINATIONS` in the sweep with its method, P(OURS + X > X).
 
     :param curves: each method's curves (all on the same seeds, tasks and checkpoints)
     :param counts: each method's checked counts (``meta_train`` and ``meta_test`` env steps and updates)
     :param config: the sweep's config (``stats.bootstrap_reps``; ``stats.solved_return`` adds CoinRun's solve ratios)
-    :return: ``{"gradient_steps": [...], "reference": "ours", "methods": {name: {...}}}``
+    :return: ``{"gradient_steps": [...], "reference": "ours", "methods": {name: {...}}, "combinations": [...]}``,
+        each combination ``{"method", "over", "probability_of_improvement"}`` (on the AUC)
     """
     from rliable import metrics
 
@@ -185,9 +189,14 @@ def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], conf
             ratios = (c.returns >= solved).mean(axis=1)  # per seed: the fraction of test levels solved
             entry["solve_ratio"] = {"mean": _list(ratios.mean(axis=0)), "std": _list(ratios.std(axis=0))}
         methods[name] = entry
+    pairs = {combined: (aucs[combined], aucs[alone]) for combined, alone in COMBINATIONS.items()
+             if combined in curves and alone in curves}
+    combinations = [{"method": combined, "over": COMBINATIONS[combined], "probability_of_improvement": p}
+                    for combined, p in _improvement(pairs, reps).items()]
     first = next(iter(curves.values()))
     return {"gradient_steps": first.gradient_steps.tolist(), "reference": REFERENCE,
-            "aggregation": "solve_ratio" if solved is not None else "median_iqr", "methods": methods}
+            "aggregation": "solve_ratio" if solved is not None else "median_iqr", "methods": methods,
+            "combinations": combinations}
 
 
 def separates(improvement: dict[str, float]) -> bool:
