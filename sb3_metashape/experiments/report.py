@@ -7,7 +7,7 @@ from __future__ import annotations
 from typing import Any
 
 from sb3_metashape.experiments.prior_quality import METRICS
-from sb3_metashape.experiments.stats import REFERENCE, describe_interval, ours_beats, separates
+from sb3_metashape.experiments.stats import REFERENCE, describe_interval, is_beaten, ours_beats, separates
 
 __all__ = ["LIMITS", "method_label", "render_report"]
 
@@ -39,7 +39,7 @@ def _verdicts(methods: dict[str, Any]) -> list[str]:
             continue
         p = describe_interval(improvement)
         limit = " (a limit, not a baseline)" if name in LIMITS else ""
-        if improvement["ci_high"] < 0.5:
+        if is_beaten(improvement):
             lines.append(f"- **{method_label(name)}{limit} beats OURS**: P(OURS > {method_label(name)}) = {p}, "
                          "the whole 95% CI lies below 0.5.")
         else:
@@ -55,7 +55,7 @@ def _combinations_text(combinations: list[dict[str, Any]]) -> list[str]:
              "| combination | over | P(combination > method) [95% CI] | result |", "|---|---|---|---|"]
     for row in combinations:
         p = row["probability_of_improvement"]
-        result = "beats it" if separates(p) else ("is beaten" if p["ci_high"] < 0.5 else "no significant difference")
+        result = "beats it" if separates(p) else ("is beaten" if is_beaten(p) else "no significant difference")
         lines.append(f"| {method_label(row['method'])} | {method_label(row['over'])} | {describe_interval(p)} "
                      f"| {result} |")
     return lines

@@ -30,7 +30,7 @@ from sb3_metashape.experiments.config import ConfigError
 from sb3_metashape.experiments.domains import CASES
 
 __all__ = ["Curves", "collect_curves", "auc", "final_return", "quartiles", "summarize", "describe_interval",
-           "separates", "ours_beats", "case_gates", "validate_gates", "evaluate_gates", "can_rank",
+           "separates", "is_beaten", "ours_beats", "case_gates", "validate_gates", "evaluate_gates", "can_rank",
            "value_map_statistics", "REFERENCE", "COMBINATIONS", "GATE_METRICS"]
 
 #: the method whose improvement over the others is measured
@@ -202,6 +202,11 @@ def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], conf
 def separates(improvement: dict[str, float]) -> bool:
     """Whether X beats Y: the 95% CI of P(X > Y) lies above 0.5."""
     return improvement["ci_low"] > 0.5
+
+
+def is_beaten(improvement: dict[str, float]) -> bool:
+    """Whether Y beats X: the 95% CI of P(X > Y) lies below 0.5."""
+    return improvement["ci_high"] < 0.5
 
 
 def ours_beats(improvement: dict[str, float] | None) -> bool | None:
