@@ -95,5 +95,5 @@ def test_random_network_in_the_wrapper():
     check_env(env)
     obs, _ = env.reset(seed=0)
     next_obs, reward, terminated, _, info = env.step(1)
-    phi = prior(np.stack([obs, next_obs]))
+    phi = [prior.value(o) for o in (obs, next_obs)]  # what the wrapper asks; a batch agrees only to float32 rounding
     assert not terminated and reward == info["original_reward"] + 0.9 * phi[1] - phi[0]
