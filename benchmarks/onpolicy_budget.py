@@ -9,8 +9,10 @@ Each (on-policy method, seed) meta-trains once, to the largest multiple of the `
 saving its model as the run passes each multiple: these methods have no schedule that depends on the run's length,
 so the model saved at m x is the model a run of m x ends with. OURS meta-trains at 1x. Every saved model is then
 meta-tested by the runner's ``meta_test`` on the seed's first ``--n-tasks`` meta-test tasks (POLICY-BASED MAML and
-NORML in the adaptation case, LIRPG-META in the shaping case; OURS in both; NO SHAPING in the shaping case). Every job
-writes a file when it finishes and is not run again. Writes ``results.json`` under ``--out`` and, with ``--report
+NORML in the adaptation case, LIRPG-META in the shaping case; OURS in both; NO SHAPING in the shaping case), with the
+config's meta-test settings (POLICY-BASED MAML's and NORML's own step size too, ``test.method_agents``, tuned at 1x).
+Every job writes a file when it finishes, with the key of the runner's job of the same settings, and is not run again
+while that key holds. Writes ``results.json`` under ``--out`` and, with ``--report
 DIR``, ``DIR/README.md`` (the table) and ``DIR/onpolicy_budget.png``.
 """
 
@@ -32,6 +34,7 @@ from sb3_metashape.experiments.config import load_config
 from sb3_metashape.experiments.domains import get_domain
 from sb3_metashape.experiments.evaluation import meta_test
 from sb3_metashape.experiments.methods import MODEL_FILE, get_method
+from sb3_metashape.experiments.runner import META_TEST, Job
 from sb3_metashape.experiments.stats import Curves, auc
 
 DOMAIN = "cartpoles"
@@ -97,13 +100,23 @@ def _mkdir(folder: Path) -> Path:
     return folder
 
 
+def settings_key(method: str, case: str, seed: int, task_index: int, scale: str) -> str:
+    """The key of the runner's meta-test job with these settings (what the row depends on besides the model)."""
+    return Job(META_TEST, DOMAIN, method, seed, load_config(DOMAIN, scale), case=case, task_index=task_index).key
+
+
+def _is_current(path: Path, key: str) -> bool:
+    return path.exists() and json.loads(path.read_text()).get("key") == key
+
+
 def meta_test_job(method: str, case: str, seed: int, multiple: int, task_index: int, scale: str, meta: Path | None,
-             path: Path) -> dict[str, Any]:
+                  path: Path) -> dict[str, Any]:
     """Meta-test one saved model (or NO SHAPING) on one task; the row, also written to ``path``."""
     set_torch_threads(1)
     ctx, _, _ = _context(seed, scale)
     curve = meta_test(get_method(method), ctx, case, task_index, None if meta is None else meta / f"{multiple}x")
     row = {"method": method, "case": case, "seed": seed, "multiple": multiple, "task": task_index,
+           "key": settings_key(method, case, seed, task_index, scale),
            "env_steps": curve["env_steps"], "updates": curve["updates"], "start_return": curve["returns"][0],
            "final_return": curve["returns"][-1],
            "auc": float(auc(Curves(np.asarray(curve["gradient_steps"]), np.asarray(curve["returns"])[None, None],
@@ -151,7 +164,7 @@ def main() -> None:
                         folder = args.out / "test" / method / case / f"seed{seed}" / f"{multiple}x"
                         jobs += [(method, case, seed, multiple, task, args.scale, meta, folder / f"task{task}.json")
                                  for task in tasks]
-        todo = [job for job in jobs if not job[-1].exists()]
+        todo = [job for job in jobs if not _is_current(job[-1], settings_key(*job[:3], job[4], job[5]))]
         futures = [pool.submit(meta_test_job, *job) for job in todo]
         for future in futures:
             row = future.result()

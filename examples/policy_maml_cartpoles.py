@@ -1,5 +1,7 @@
 """POLICY-BASED MAML (MAML-RL) on CartPoles: meta-train, then policy-gradient steps on unseen tasks from theta and
-from a random init, with the data collection of the runner's CartPoles agent (one update per 4 env steps).
+from a random init, with the data collection of the runner's CartPoles agent (one update per 4 env steps) and its
+meta-test step size (``test.method_agents.policy_maml`` of the CartPoles ``small`` config, chosen by
+``sb3-metashape tune --method policy_maml``).
 
     python examples/policy_maml_cartpoles.py                     # a few minutes on 2 CPU cores
     python examples/policy_maml_cartpoles.py --meta-timesteps 400000
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 from before_after import parse_args, print_before_after
 from sb3_metashape.common.threads import set_torch_threads
+from sb3_metashape.experiments.config import load_config
 from sb3_metashape.meta_test import PolicyGradient
 from sb3_metashape.policy_maml import PolicyMAML
 from sb3_metashape.tasks import CartPoles
@@ -26,11 +29,12 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     meta.save(args.out / "policy_maml.zip")
 
+    step_size = load_config("cartpoles", "small")["test"]["method_agents"]["policy_maml"]["learning_rate"]
     print_before_after(test, ("random init", "from theta"), lambda task: (
-        PolicyGradient("MlpPolicy", task.make_env(), learning_rate=meta.inner_learning_rate, n_steps=4,
-                       learning_starts=200, policy_kwargs=dict(meta.policy_kwargs), seed=args.seed),
-        PolicyGradient.from_meta(args.out / "policy_maml.zip", task.make_env(), n_steps=4, learning_starts=200,
-                                 seed=args.seed),
+        PolicyGradient("MlpPolicy", task.make_env(), learning_rate=step_size, n_steps=4, learning_starts=200,
+                       policy_kwargs=dict(meta.policy_kwargs), seed=args.seed),
+        PolicyGradient.from_meta(args.out / "policy_maml.zip", task.make_env(), learning_rate=step_size, n_steps=4,
+                                 learning_starts=200, seed=args.seed),
     ), args.test_timesteps, args.seed)
 
 

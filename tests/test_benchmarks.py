@@ -368,6 +368,15 @@ def test_onpolicy_budget_saves_each_multiple_and_resumes(onpolicy_budget, tmp_pa
     onpolicy_budget.main()
     assert json.loads((out / "results.json").read_text())["rows"] == record["rows"]
 
+    monkeypatch.undo()  # a row of other meta-test settings (its key) is run again, and only that one
+    monkeypatch.setattr(sys, "argv", argv)
+    rows = sorted((out / "test").rglob("task*.json"))
+    stale, kept = rows[0], {path: path.stat().st_mtime_ns for path in rows[1:]}
+    stale.write_text(json.dumps({**json.loads(stale.read_text()), "key": "other settings"}))
+    onpolicy_budget.main()
+    assert json.loads(stale.read_text())["key"] != "other settings"
+    assert {path: path.stat().st_mtime_ns for path in rows[1:]} == kept
+
 
 # --- benchmarks/coinrun_speed.py ---------------------------------------------------------------------------------
 @pytest.fixture(scope="module")

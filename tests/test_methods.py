@@ -98,3 +98,25 @@ def test_shaping_network_gives_the_stock_agent_its_own_network():
     assert isinstance(agent.q_net.features_extractor, FlattenExtractor)
     widths = [m.out_features for m in agent.q_net.q_net if hasattr(m, "out_features")]
     assert widths == [48, 16, 4]
+
+
+def test_a_methods_own_agent_settings_reach_its_agent_only(tmp_path):
+    """``test.method_agents.policy_maml.learning_rate`` is the step size of POLICY-BASED MAML's meta-test SGD steps;
+    without it the meta-trained inner step size is; OURS' agent keeps the shared settings."""
+    from sb3_metashape.experiments.config import merge
+    from sb3_metashape.experiments.evaluation import make_agent
+
+    ctx = get_domain("cartpoles").context(CONFIG, 0)
+    train, test = ctx.distribution.split(6, 1, seed=0)
+    for name in ("policy_maml", "ours"):
+        (tmp_path / name).mkdir()
+        METHODS[name].meta_train(ctx, train, tmp_path / name)
+    inner = make_agent(METHODS["policy_maml"], ctx, "adaptation", test[0].index, tmp_path / "policy_maml")
+    assert inner.learning_rate == 0.1  # PolicyMAML's inner_learning_rate
+    own = merge(CONFIG, {"test": {"method_agents": {"policy_maml": {"learning_rate": 0.003}}}})
+    ctx = get_domain("cartpoles").context(own, 0)
+    agent = make_agent(METHODS["policy_maml"], ctx, "adaptation", test[0].index, tmp_path / "policy_maml")
+    assert agent.learning_rate == 0.003 and agent.lr_schedule(1.0) == 0.003
+    ours = make_agent(METHODS["ours"], ctx, "adaptation", test[0].index, tmp_path / "ours")
+    assert ours.learning_rate == make_agent(METHODS["ours"], get_domain("cartpoles").context(CONFIG, 0),
+                                            "adaptation", test[0].index, tmp_path / "ours").learning_rate != 0.003

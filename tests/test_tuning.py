@@ -181,3 +181,73 @@ def test_command_line(smoke, tmp_path, capsys):
     assert "see" in capsys.readouterr().err
     assert main(["tune", "--domain", "cartpoles-continuous", "--out", str(tmp_path), "--no-progress"]) == 1
     assert "no tune section" in capsys.readouterr().err
+
+
+def test_a_method_tuning_meta_trains_once_per_seed_where_the_sweep_looks(tmp_path):
+    """``--method``: the grid is merged over ``test.method_agents.<method>`` only, on the sweep's horizon and the
+    NO SHAPING tuning's tasks; one meta-train job per seed, shared by the candidates, is the sweep's own job (same id,
+    key and folder) when both are given the same meta folder."""
+    config = load_config("cartpoles", "small")
+    candidates, jobs, tasks = tuning.plan_tuning("cartpoles", config, method="policy_maml", meta_out=tmp_path)
+    grid = config["tune"]["methods"]["policy_maml"]["grid"]["learning_rate"]
+    assert [c.overrides for c in candidates] == [{"learning_rate": value} for value in grid]
+    assert tasks == tuning.plan_tuning("cartpoles", config)[2]
+    trainers = [job for job in jobs if job.kind == META_TRAIN]
+    assert jobs[: len(trainers)] == trainers and [job.seed for job in trainers] == sorted(tasks)
+    sweep, _ = plan("cartpoles", "adaptation", config, sorted(tasks), ["policy_maml"], meta_out=tmp_path)
+    assert [(j.id, j.key, j.folder(tmp_path / "a")) for j in trainers] == \
+        [(j.id, j.key, j.folder(tmp_path / "b")) for j in sweep if j.kind == META_TRAIN]
+    testers = jobs[len(trainers):]
+    assert len(testers) == len(candidates) * sum(len(t) for t in tasks.values())
+    assert all(job.case == "adaptation" and job.method == "policy_maml" and job.dependency is trainers[
+        sorted(tasks).index(job.seed)] and (job.seed, job.task_index) in {(s, k) for s in tasks for k in tasks[s]}
+        for job in testers)
+
+    def without_own(test):
+        return {key: value for key, value in test.items() if key != "method_agents"}
+
+    for c in candidates:
+        assert c.config["test"]["method_agents"]["policy_maml"] == c.overrides == c.settings
+        assert without_own(c.config["test"]) == without_own(config["test"])  # the sweep's agent and horizon
+        assert c.settings_key == "test.method_agents.policy_maml"
+    assert len({c.id for c in candidates}) == len(candidates)
+
+
+def test_a_method_tuning_needs_an_adaptation_method_with_a_grid():
+    config = load_config("cartpoles", "small")
+    with pytest.raises(ConfigError, match="lirpg_meta has no adaptation agent"):
+        tuning.plan_tuning("cartpoles", config, method="lirpg_meta")
+    with pytest.raises(ConfigError, match="no tune.methods.ours.grid"):
+        tuning.plan_tuning("cartpoles", config, method="ours")
+    with pytest.raises(ConfigError, match="unknown method"):
+        tuning.plan_tuning("cartpoles", config, method="no_such_method")
+
+
+def test_a_methods_own_settings_are_in_its_meta_test_keys_only():
+    config = load_config("cartpoles", "small")
+    before, _ = plan("cartpoles", "adaptation", config, [0], ["ours", "policy_maml"])
+    changed = merge(config, {"test": {"method_agents": {"policy_maml": {"learning_rate": 0.123}}}})
+    after, _ = plan("cartpoles", "adaptation", changed, [0], ["ours", "policy_maml"])
+    assert [job.id for job in before] == [job.id for job in after]
+    for old, new in zip(before, after):
+        assert (old.key != new.key) == (old.kind == META_TEST and old.method == "policy_maml"), old.id
+    for entry in ({"lirpg_meta": {"learning_rate": 0.1}}, {"policy_maml": 0.1}, {"no_such_method": {}}):
+        with pytest.raises(ValueError, match="test.method_agents"):
+            plan("cartpoles", "adaptation", merge(config, {"test": {"method_agents": entry}}), [0], ["ours"])
+
+
+def test_smoke_method_tuning_moves_the_agent_and_resumes(tmp_path, monkeypatch):
+    """Two step sizes of POLICY-BASED MAML's meta-test give different curves from the same meta-training (which
+    runs once per seed and is not run again on resume)."""
+    record = tuning.tune("cartpoles", "smoke", tmp_path, workers=1, progress=False, method="policy_maml")
+    assert record["method"] == "policy_maml" and record["case"] == "adaptation"
+    assert record["settings_key"] == "test.method_agents.policy_maml"
+    assert sorted(c["agent"]["learning_rate"] for c in record["candidates"]) == [0.01, 0.1]
+    first, second = ([t["auc"] for t in c["per_task"]] for c in record["candidates"])
+    assert first != second
+    assert all((tmp_path / f"seed{seed}" / "meta" / "policy_maml" / "model.zip").exists() for seed in (0, 1))
+    table = (tmp_path / "TUNING.md").read_text()
+    assert "--method policy_maml" in table and "As `test.method_agents.policy_maml`:" in table
+    monkeypatch.setattr(runner, "execute_job", lambda *args: pytest.fail("a finished job ran again"))
+    assert tuning.tune("cartpoles", "smoke", tmp_path, workers=1, progress=False,
+                       method="policy_maml")["candidates"] == record["candidates"]

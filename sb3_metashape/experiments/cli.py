@@ -73,16 +73,21 @@ def build_parser() -> argparse.ArgumentParser:
                      "of a domain meta-train once when given the same one")
     _job_options(run)
     tune = commands.add_parser(
-        "tune", help="choose the shared meta-test agent's settings by a grid search (NO SHAPING, meta-training "
-        "tasks only)",
-        description="Meta-test NO SHAPING with every candidate of the config's tune.grid on the first meta-training "
-        "tasks of each seed's split, rank the candidates by mean AUC (then final return), and write tuning.json, "
-        "TUNING.md and tuning_curves.png (docs/tuning.md). Finished jobs in --out are not run again.")
+        "tune", help="choose the shared meta-test agent's settings (or an adaptation method's own) by a grid search "
+        "on meta-training tasks only",
+        description="Meta-test NO SHAPING with every candidate of the config's tune.grid (with --method, that "
+        "method, meta-trained once per seed, with every candidate of tune.methods.<method>.grid) on the first "
+        "meta-training tasks of each seed's split, rank the candidates by mean AUC (then final return), and write "
+        "tuning.json, TUNING.md and tuning_curves.png (docs/tuning.md). Finished jobs in --out are not run again.")
     tune.add_argument("--domain", required=True, choices=DOMAIN_NAMES)
     tune.add_argument("--scale", default="smoke", choices=SCALES, help="a block of the domain's config file")
     tune.add_argument("--seeds", type=parse_seeds, help="seeds whose meta-training tasks are used, e.g. 0-2 "
                       "(default: the config's tune.seeds)")
     tune.add_argument("--out", required=True, help="output folder, one per domain and scale")
+    tune.add_argument("--method", default="no_shaping", help="no_shaping (default: the shared test.agent) or an "
+                      "adaptation method whose own test.method_agents settings tune.methods.<method>.grid chooses")
+    tune.add_argument("--meta-out", help="folder of --method's meta-training jobs (default: --out); give the sweep's "
+                      "--meta-out and the sweep reuses them")
     _job_options(tune)
     quality = commands.add_parser(
         "prior-quality", help="how close prior files come to the reference values (V* on mazes) on a seed's test "
@@ -137,8 +142,9 @@ def main(argv: list[str] | None = None) -> int:
             from sb3_metashape.experiments.tuning import tune
 
             record = tune(args.domain, args.scale, args.out, args.seeds, args.workers, args.backend,
-                          args.ray_address, args.torch_threads, args.verbose, args.progress, args.config_file)
-            done = (f"{args.domain} ({args.scale}): {len(record['candidates'])} candidates, best "
+                          args.ray_address, args.torch_threads, args.verbose, args.progress, args.config_file,
+                          args.method, args.meta_out)
+            done = (f"{args.domain} ({args.scale}, {args.method}): {len(record['candidates'])} candidates, best "
                     f"{record['candidates'][0]['id']}; see {args.out}/TUNING.md")
         else:
             from sb3_metashape.experiments.sweep import reproduce

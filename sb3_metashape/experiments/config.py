@@ -14,7 +14,8 @@ resolved config are:
   meta-trained network's architecture);
 - ``random_noise_scale``: standard deviation of RANDOM NOISE SHAPING;
 - ``stats``: ``bootstrap_reps`` and, for CoinRun, ``solved_return`` (a level counts as solved at this return);
-- ``tune``: the grid search that chooses ``test.agent`` (:mod:`~sb3_metashape.experiments.tuning`);
+- ``tune``: the grid searches that choose ``test.agent`` and ``test.method_agents``
+  (:mod:`~sb3_metashape.experiments.tuning`);
 - ``gates``: the reference comparisons a sweep must pass before it ranks methods, per case
   (:func:`~sb3_metashape.experiments.stats.evaluate_gates`).
 """
@@ -39,8 +40,9 @@ REQUIRED = {
     "test": ("agent", "total_gradient_steps", "eval_interval", "n_eval_episodes"),
     "stats": ("bootstrap_reps",),
 }
-#: optional keys of ``test``: the shaping case's stock network (``{policy, policy_kwargs}``)
-OPTIONAL_TEST_KEYS = ("shaping_network",)
+#: optional keys of ``test``: the shaping case's stock network (``{policy, policy_kwargs}``) and the adaptation
+#: methods' own agent arguments (``{method: {argument: value}}``)
+OPTIONAL_TEST_KEYS = ("shaping_network", "method_agents")
 
 
 class ConfigError(ValueError):

@@ -16,7 +16,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 
 from sb3_metashape.experiments.domains import Context
-from sb3_metashape.experiments.methods import Method, policy_kwargs
+from sb3_metashape.experiments.methods import Method, method_agent_kwargs, policy_kwargs
 from sb3_metashape.lirpg import IntrinsicRewardWrapper
 from sb3_metashape.shaping.wrappers import PotentialShapingWrapper
 
@@ -86,7 +86,7 @@ def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder:
     env = ctx.domain.make_test_env(task_index, ctx.config.get("distribution"))
     if case == "adaptation":
         assert method.adapt is not None, f"{method.name} has no adaptation case"
-        return method.adapt(ctx, folder, env)
+        return method.adapt(ctx, folder, env, method_agent_kwargs(ctx.config, method.name))
     if method.potential is not None:
         potential, gamma = method.potential(ctx, folder, ctx.distribution.task(task_index))
         env = PotentialShapingWrapper(env, potential, gamma)

@@ -47,7 +47,7 @@ from sb3_metashape.tasks import GridMazes, Task, TaskSet
 from sb3_metashape.tasks.meta_batch import MetaBatchVecEnv
 
 __all__ = ["Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "OraclePotential", "PolicyGradientMetaTraining",
-           "get_method", "meta_test_agent_kwargs", "policy_kwargs"]
+           "get_method", "meta_test_agent_kwargs", "method_agent_kwargs", "policy_kwargs"]
 
 MODEL_FILE = "model.zip"
 PRIOR_FILE = "prior.pt"
@@ -65,7 +65,7 @@ class MetaTrained:
 MetaTrainFn = Callable[[Context, TaskSet, Path], MetaTrained]
 PotentialFn = Callable[[Context, Path | None, Task], tuple[Potential, float]]
 RewardFn = Callable[[Context, Path | None, Task], IntrinsicReward]
-AdaptFn = Callable[[Context, Path | None, gym.Env], BaseAlgorithm]
+AdaptFn = Callable[[Context, Path | None, gym.Env, dict[str, Any]], BaseAlgorithm]
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,9 @@ class Method:
     :param meta_train: how it meta-trains (``None``: it does not)
     :param potential: shaping-only case: the potential for the stock agent (``None`` with ``"shaping"`` in
         ``cases``: no shaping)
-    :param adapt: adaptation case: the agent that learns the new task from the meta-trained network
+    :param adapt: adaptation case: the agent that learns the new task from the meta-trained network, given the
+        method's own agent arguments (``test.method_agents.<name>``, :func:`method_agent_kwargs`), which win over those
+        it derives from ``test.agent``
     :param reward: shaping-only case: a learned reward that replaces the task's for the stock agent (LIRPG-META);
         ``None``: the task's reward (shaped by ``potential`` where there is one)
     :param cases: the meta-testing cases it takes part in
@@ -239,33 +241,39 @@ def meta_test_agent_kwargs(ctx: Context) -> dict[str, Any]:
     return {**agent, "seed": ctx.seed, "device": "cpu"}
 
 
+def method_agent_kwargs(config: dict[str, Any], name: str) -> dict[str, Any]:
+    """Method ``name``'s own arguments of its adaptation agent (``test.method_agents.<name>``; none by default),
+    e.g. the step size of POLICY-BASED MAML's policy-gradient steps, chosen by ``sb3-metashape tune --method``."""
+    return dict(config["test"].get("method_agents", {}).get(name, {}))
+
+
 def policy_kwargs(ctx: Context) -> dict[str, Any]:
     """Network of an agent built from scratch: the distribution's defaults updated by ``test.agent.policy_kwargs``."""
     return {**ctx.distribution.policy_kwargs, **ctx.config["test"]["agent"].get("policy_kwargs", {})}
 
 
 def _from_theta(cls: type[MetaTestDQN]) -> AdaptFn:
-    def adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicyAlgorithm:
+    def adapt(ctx: Context, folder: Path | None, env: gym.Env, own: dict[str, Any]) -> OffPolicyAlgorithm:
         assert folder is not None
-        return cls.from_meta(folder / MODEL_FILE, env, **meta_test_agent_kwargs(ctx))
+        return cls.from_meta(folder / MODEL_FILE, env, **{**meta_test_agent_kwargs(ctx), **own})
 
     return adapt
 
 
 def _from_random_init(**kwargs: Any) -> AdaptFn:
-    def adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicyAlgorithm:
+    def adapt(ctx: Context, folder: Path | None, env: gym.Env, own: dict[str, Any]) -> OffPolicyAlgorithm:
         return AdaptiveShapingDQN(ctx.domain.policy, env, gamma=ctx.distribution.gamma,
-                                  policy_kwargs=policy_kwargs(ctx), **kwargs,
-                                  **meta_test_agent_kwargs(ctx))
+                                  policy_kwargs=policy_kwargs(ctx), **{**kwargs, **meta_test_agent_kwargs(ctx), **own})
 
     return adapt
 
 
-def _rainbow_adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicyAlgorithm:
+def _rainbow_adapt(ctx: Context, folder: Path | None, env: gym.Env, own: dict[str, Any]) -> OffPolicyAlgorithm:
     """Rainbow keeps learning the new task from its naive-averaging weights, with the shared collection settings."""
     assert folder is not None
     agent = {k: v for k, v in meta_test_agent_kwargs(ctx).items()
              if k in ("learning_starts", "train_freq", "gradient_steps", "batch_size", "buffer_size", "seed")}
+    agent.update(own)
     if isinstance(agent.get("train_freq"), int):
         agent["train_freq"] = (agent["train_freq"], "step")
     model = Rainbow.load(folder / MODEL_FILE, env=env, device="cpu", **agent)
@@ -273,9 +281,10 @@ def _rainbow_adapt(ctx: Context, folder: Path | None, env: gym.Env) -> OffPolicy
     return model
 
 
-def _policy_gradient_adapt(ctx: Context, folder: Path | None, env: gym.Env) -> BaseAlgorithm:
+def _policy_gradient_adapt(ctx: Context, folder: Path | None, env: gym.Env, own: dict[str, Any]) -> BaseAlgorithm:
     """Policy-gradient steps from POLICY-BASED MAML's or NORML's theta, one per ``train_freq / gradient_steps`` env
-    steps of the shared agent settings, after the same ``learning_starts``."""
+    steps of the shared agent settings, after the same ``learning_starts``; the step size is the method's own
+    ``learning_rate`` (``own``) where it has one, else the meta-trained inner step size."""
     assert folder is not None
     agent = meta_test_agent_kwargs(ctx)
     train_freq, gradient_steps = agent["train_freq"], agent.get("gradient_steps", 1)
@@ -284,7 +293,7 @@ def _policy_gradient_adapt(ctx: Context, folder: Path | None, env: gym.Env) -> B
                          f"train_freq {train_freq!r} and gradient_steps {gradient_steps!r}")
     return PolicyGradient.from_meta(folder / MODEL_FILE, env, n_steps=train_freq // gradient_steps,
                                     learning_starts=agent["learning_starts"], seed=agent["seed"],
-                                    device=agent["device"])
+                                    device=agent["device"], **own)
 
 
 # --- the registry -------------------------------------------------------------------------------------------------

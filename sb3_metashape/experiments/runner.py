@@ -43,7 +43,7 @@ from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
 
 __all__ = ["META_TRAIN", "META_TEST", "Job", "JobError", "Split", "Backend", "InProcessBackend", "LocalPoolBackend",
-           "RayBackend", "make_backend", "plan", "run_jobs", "execute_job", "checkpoints"]
+           "RayBackend", "check_method_agents", "make_backend", "plan", "run_jobs", "execute_job", "checkpoints"]
 
 META_TRAIN = "meta_train"
 META_TEST = "meta_test"
@@ -115,8 +115,10 @@ class Job:
             inputs[section] = config.get(section)
         if self.kind == META_TRAIN:
             inputs.update(meta=config["meta"], rainbow=config.get("rainbow"), train=list(self.train_indices))
-        else:
-            inputs.update(case=self.case, task=self.task_index, test=config["test"],
+        else:  # of test.method_agents, only this method's own entry (another method's agent does not change it)
+            test = {key: value for key, value in config["test"].items() if key != "method_agents"}
+            own = config["test"].get("method_agents", {}).get(self.method)
+            inputs.update(case=self.case, task=self.task_index, test=test if own is None else {**test, "own": own},
                           random_noise_scale=config.get("random_noise_scale"),
                           meta_train=self.dependency.key if self.dependency else None)
         return hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:20]
@@ -154,7 +156,8 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int], metho
     :param methods: the methods to meta-test (all must apply to the domain and case)
     :param meta_out: the folder of the meta-train jobs (``None``: the sweep's output folder); give the sweeps of
         both cases of a domain the same one, and they meta-train once
-    :raises ValueError: a method that does not take part in ``case`` on ``domain``
+    :raises ValueError: a method that does not take part in ``case`` on ``domain``, or ``test.method_agents`` naming
+        one that has no adaptation agent on ``domain``
     """
     spec = get_domain(domain)
     if case not in spec.cases:
@@ -162,6 +165,7 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int], metho
     for name in methods:
         if not get_method(name).applies_to(domain, case):
             raise ValueError(f"method {name!r} does not take part in {domain}/{case}")
+    check_method_agents(domain, config)
     distribution = spec.make_distribution(config.get("distribution"))
     split_config = config["split"]
     trainers: list[Job] = []
@@ -183,6 +187,25 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int], metho
             testers += [Job(META_TEST, domain, name, seed, config, case=case, task_index=index,
                             dependency=meta_jobs.get(artifact) if artifact else None) for index in split.test]
     return trainers + testers, splits
+
+
+def check_method_agents(domain: str, config: dict[str, Any]) -> None:
+    """Refuse a ``test.method_agents`` entry for a method without an adaptation agent on ``domain`` (its settings
+    would be silently unused).
+
+    :raises ValueError: such an entry, or one that is not a mapping of arguments
+    """
+    entries = config["test"].get("method_agents", {})
+    if not isinstance(entries, dict):
+        raise ValueError("test.method_agents must map method names to mappings of agent arguments")
+    for name, arguments in entries.items():
+        try:
+            takes_part = get_method(name).applies_to(domain, "adaptation")
+        except ValueError:
+            takes_part = False
+        if not takes_part or not isinstance(arguments, dict):
+            raise ValueError(f"test.method_agents.{name}: needs a method with an adaptation agent on {domain} and a "
+                             f"mapping of its arguments, got {arguments!r}")
 
 
 # --- executing one job (in whichever process the backend chose) ---------------------------------------------

@@ -18,6 +18,14 @@ copied into the config's ``test.agent`` by hand, with a comment naming the table
 
 The adaptation agents (:mod:`~sb3_metashape.experiments.methods`) read the same ``test.agent`` block, so one tuning
 per domain sets the agent of both cases.
+
+A method's own meta-test settings (``test.method_agents.<method>``, e.g. the step size of POLICY-BASED MAML's
+policy-gradient steps, which DQN's settings do not give) are tuned by the same procedure with ``method``
+(``sb3-metashape tune --method``): the grid is ``tune.methods.<method>.grid``, merged over
+``test.method_agents.<method>``; each seed meta-trains the method once (a runner meta-train job, shared by the
+candidates; with ``meta_out``, the sweep's own meta-training folder, so the sweep reuses it), and each candidate
+meta-tests it in the adaptation case on the same meta-training tasks, over the sweep's horizon (``test``'s, since the
+step size is chosen for the horizon it meta-tests at). The chosen values go into ``test.method_agents.<method>``.
 """
 
 from __future__ import annotations
@@ -34,7 +42,8 @@ import numpy as np
 from sb3_metashape.experiments import stats
 from sb3_metashape.experiments.config import ConfigError, load_config, merge
 from sb3_metashape.experiments.domains import get_domain
-from sb3_metashape.experiments.runner import META_TEST, Job, make_backend, run_jobs
+from sb3_metashape.experiments.methods import get_method
+from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, Job, make_backend, run_jobs
 from sb3_metashape.common.files import atomic_write_text
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
@@ -53,21 +62,36 @@ TUNING_FILE = "tuning.json"
 TABLE_FILE = "TUNING.md"
 FIGURE_FILE = "tuning_curves.png"
 _HORIZON = ("total_gradient_steps", "eval_interval", "n_eval_episodes")
-_KEYS = frozenset({"grid", "seeds", "tasks_per_seed", *_HORIZON})
+_KEYS = frozenset({"grid", "methods", "seeds", "tasks_per_seed", *_HORIZON})
 
 
 class Candidate:
     """One setting of the grid: the values it sets (``overrides``) and the config its jobs run with.
 
-    :param overrides: the grid's values of this candidate, merged over ``test.agent``
+    :param overrides: the grid's values of this candidate, merged over ``test.agent`` (``method``'s:
+        ``test.method_agents.<method>``)
     :param config: the resolved config (``test.agent`` and the horizon are the candidate's)
+    :param method: the method whose meta-test settings are tuned
     """
 
-    def __init__(self, overrides: dict[str, Any], config: dict[str, Any]) -> None:
+    def __init__(self, overrides: dict[str, Any], config: dict[str, Any], method: str = METHOD) -> None:
         self.overrides = overrides
         self.config = config
-        digest = hashlib.sha256(json.dumps(config["test"], sort_keys=True).encode()).hexdigest()
+        self.method = method
+        keyed = config["test"] if method == METHOD else {"method": method, "test": config["test"]}
+        digest = hashlib.sha256(json.dumps(keyed, sort_keys=True).encode()).hexdigest()
         self.id = digest[:10]  # its folder, candidates/<id>: the same settings and horizon give the same jobs
+
+    @property
+    def settings_key(self) -> str:
+        """Where the tuned settings go in the config."""
+        return "test.agent" if self.method == METHOD else f"test.method_agents.{self.method}"
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        """The candidate's whole block at :attr:`settings_key`."""
+        test = self.config["test"]
+        return test["agent"] if self.method == METHOD else test["method_agents"][self.method]
 
     @property
     def prefix(self) -> str:
@@ -118,22 +142,45 @@ def _check_settings(domain: str, overrides: list[dict[str, Any]]) -> None:
         raise ConfigError(f"tune.grid: {agent.__name__} takes no {unknown}")
 
 
-def plan_tuning(domain: str, config: dict[str, Any],
-                seeds: list[int] | None = None) -> tuple[list[Candidate], list[Job], dict[int, tuple[int, ...]]]:
-    """The candidates, their jobs (candidate by candidate) and each seed's tuning tasks.
+def _method_grid(domain: str, section: dict[str, Any], method: str) -> dict[str, list[Any]]:
+    """``tune.methods.<method>.grid``, for a method with an adaptation agent on ``domain``."""
+    try:
+        takes_part = get_method(method).applies_to(domain, "adaptation")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+    if not takes_part:
+        raise ConfigError(f"{method} has no adaptation agent on {domain}, so no meta-test settings of its own to tune")
+    grid = (section.get("methods") or {}).get(method, {}).get("grid")
+    if grid is None:
+        raise ConfigError(f"the {domain} config has no tune.methods.{method}.grid at this scale (docs/tuning.md)")
+    return grid
+
+
+def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = None, method: str = METHOD,
+                meta_out: str | Path | None = None) -> tuple[list[Candidate], list[Job], dict[int, tuple[int, ...]]]:
+    """The candidates, their jobs (``method``'s meta-training per seed first, then candidate by candidate) and each
+    seed's tuning tasks.
 
     :param domain: domain name
     :param config: the resolved config (with a ``tune`` section)
     :param seeds: the seeds whose splits give the tasks (default: ``tune.seeds``, else 0-2)
+    :param method: whose meta-test settings are tuned: NO SHAPING's (``test.agent``) or an adaptation method's
+        (``test.method_agents.<method>``)
+    :param meta_out: the folder of ``method``'s meta-train jobs (``None``: the tuning's output folder); a sweep given
+        the same ``--meta-out`` reuses them
     :raises ConfigError: no or a bad ``tune`` section, or too few meta-training tasks to draw from
     """
     section = _tune_section(config, domain)
     seeds = list(section.get("seeds", [0, 1, 2]) if seeds is None else seeds)
     per_seed = int(section.get("tasks_per_seed", 2))
-    overrides = expand_grid(section["grid"])
-    _check_settings(domain, overrides)
-    horizon = {key: section[key] for key in _HORIZON if key in section}
-    candidates = [Candidate(o, merge(config, {"test": {"agent": o, **horizon}})) for o in overrides]
+    if method == METHOD:
+        overrides = expand_grid(section["grid"])
+        _check_settings(domain, overrides)
+        horizon = {key: section[key] for key in _HORIZON if key in section}
+        candidates = [Candidate(o, merge(config, {"test": {"agent": o, **horizon}})) for o in overrides]
+    else:  # the sweep's horizon: the settings are chosen for the horizon they meta-test at
+        overrides = expand_grid(_method_grid(domain, section, method))
+        candidates = [Candidate(o, merge(config, {"test": {"method_agents": {method: o}}}), method) for o in overrides]
     distribution = get_domain(domain).make_distribution(config.get("distribution"))
     n_train, n_test = config["split"]["n_train"], config["split"]["n_test"]
     splits = {s: distribution.split(n_train, n_test, seed=s) for s in sorted({*seeds, *SWEEP_SEEDS})}
@@ -145,9 +192,17 @@ def plan_tuning(domain: str, config: dict[str, Any],
             raise ConfigError(f"seed {seed}: {len(allowed)} meta-training tasks that no seed meta-tests on, "
                               f"tune.tasks_per_seed is {per_seed}")
         tasks[seed] = tuple(allowed[:per_seed])
-    jobs = [Job(META_TEST, domain, METHOD, seed, c.config, case=CASE, task_index=index, prefix=c.prefix)
-            for c in candidates for seed in seeds for index in tasks[seed]]
-    return candidates, jobs, tasks
+    if method == METHOD:
+        return candidates, [Job(META_TEST, domain, METHOD, seed, c.config, case=CASE, task_index=index,
+                                prefix=c.prefix) for c in candidates for seed in seeds for index in tasks[seed]], tasks
+    artifact = get_method(method).artifact_key
+    trainers = {seed: Job(META_TRAIN, domain, artifact, seed, config,  # candidates differ only in test: one each
+                          train_indices=tuple(task.index for task in splits[seed][0]),
+                          home=None if meta_out is None else str(meta_out)) for seed in seeds}
+    testers = [Job(META_TEST, domain, method, seed, c.config, case="adaptation", task_index=index,
+                   dependency=trainers[seed], prefix=c.prefix)
+               for c in candidates for seed in seeds for index in tasks[seed]]
+    return candidates, [*trainers.values(), *testers], tasks
 
 
 def reaches_fraction(steps: list[int], curve: list[float], fraction: float = PLATEAU_FRACTION) -> int | None:
@@ -171,7 +226,7 @@ def _score(candidate: Candidate, results: dict[str, dict[str, Any]], jobs: list[
                  "final_return": round(float(finals[i, j]), 6)}
                 for i, seed in enumerate(curves.seeds) for j, index in enumerate(curves.task_indices[i])]
     return {
-        "id": candidate.id, "overrides": candidate.overrides, "agent": candidate.config["test"]["agent"],
+        "id": candidate.id, "overrides": candidate.overrides, "agent": candidate.settings,
         "per_task": per_task,
         "auc": {"mean": round(float(aucs.mean()), 6), "median": round(float(np.median(aucs)), 6)},
         "final_return": {"mean": round(float(finals.mean()), 6), "median": round(float(np.median(finals)), 6)},
@@ -199,16 +254,20 @@ def render_tuning(record: dict[str, Any]) -> str:
     """``TUNING.md``: the ranked table of ``record`` (``tuning.json``), the chosen settings and the horizon."""
     chosen = record["candidates"][0]
     horizon = record["horizon"]
+    tuned = record["method"] != METHOD
+    who = (f"{record['method']}'s adaptation agent, from each seed's meta-trained model," if tuned
+           else f"NO SHAPING ({record['agent']} on the raw task)")
     lines = [
-        f"# Tuning the meta-test agent: {record['domain']} ({record['scale']})", "",
+        f"# Tuning the meta-test agent: {record['domain']} ({record['scale']})"
+        + (f", {record['method']}'s own settings" if tuned else ""), "",
         f"Produced by `{record['command']}` (sb3-metashape {record['package_version']}; "
         f"{record['wall_time_s']:.0f} s of job time, summed over jobs).", "",
-        f"NO SHAPING ({record['agent']} on the raw task) on meta-training tasks only: seeds "
+        f"{who} on meta-training tasks only: seeds "
         f"{_seeds_text(record['seeds'])}, tasks {', '.join(f'{s}: {list(t)}' for s, t in record['tasks'].items())} "
         f"(seed: task indices). Horizon: {horizon['total_gradient_steps']} gradient steps, evaluated every "
-        f"{horizon['eval_interval']} on {horizon['n_eval_episodes']} episodes. Every candidate is `test.agent` "
-        "with the values in its row. Ranked by the mean AUC over tasks (the average original return over the "
-        "horizon, the sweep's metric), ties by the mean final return. \"80% at\" is the first gradient step at which "
+        f"{horizon['eval_interval']} on {horizon['n_eval_episodes']} episodes. Every candidate is "
+        f"`{record['settings_key']}` with the values in its row. Ranked by the mean AUC over tasks (the average "
+        "original return over the horizon, the sweep's metric), ties by the mean final return. \"80% at\" is the first gradient step at which "
         "the candidate's median curve (over tasks) has risen 80% of the way from its first to its final value (-: it "
         "ends no higher than it starts).", "",
         "| rank | settings | AUC mean | AUC median | final mean | final median | 80% at | env steps | job time (s) |",
@@ -227,7 +286,8 @@ def render_tuning(record: dict[str, Any]) -> str:
         course = f"rises from {first:.2f} to {final:.2f}; it is 80% of the way at gradient step {step}"
     lines += [
         "", "## Chosen", "",
-        f"Candidate `{chosen['id']}`: {_label(chosen['overrides'])}. Its median curve {course}. As `test.agent`:", "",
+        f"Candidate `{chosen['id']}`: {_label(chosen['overrides'])}. Its median curve {course}. As "
+        f"`{record['settings_key']}`:", "",
         "```yaml", *(f"{key}: {_show(value)}" for key, value in chosen["agent"].items()), "```", "",
         f"Curves: [{FIGURE_FILE}]({FIGURE_FILE}); every candidate's per-task numbers: [{TUNING_FILE}]({TUNING_FILE}).",
         "",
@@ -253,7 +313,8 @@ def _figure(record: dict[str, Any], path: Path) -> Path:
                 label=f"{c['rank']}. {_label(c['overrides'])}{' (chosen)' if chosen else ''}")
     ax.set_xlabel("gradient steps")
     ax.set_ylabel("return (mean over tuning tasks)")
-    ax.set_title(f"{record['domain']} ({record['scale']}): NO SHAPING, tuning candidates by rank")
+    ax.set_title(f"{record['domain']} ({record['scale']}, {record['case']}): {record['method']}, tuning candidates by "
+                 "rank")
     ax.grid(alpha=0.3)
     handles, labels = ax.get_legend_handles_labels()
     ax.legend(handles[::-1], labels[::-1], fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
@@ -262,8 +323,10 @@ def _figure(record: dict[str, Any], path: Path) -> Path:
 
 def tune(domain: str, scale: str = "smoke", out: str | Path = "tune", seeds: list[int] | None = None,
          workers: int | None = None, backend: str = "local", ray_address: str | None = None, torch_threads: int = 1,
-         verbose: int = 0, progress: bool = True, config_file: str | Path | None = None) -> dict[str, Any]:
-    """Run (or resume) the tuning of ``domain``'s meta-test agent at ``scale`` and write its table.
+         verbose: int = 0, progress: bool = True, config_file: str | Path | None = None, method: str = METHOD,
+         meta_out: str | Path | None = None) -> dict[str, Any]:
+    """Run (or resume) the tuning of ``domain``'s meta-test agent (or of ``method``'s own settings) at ``scale`` and
+    write its table.
 
     :param domain: domain name (its config's ``tune`` section at ``scale`` gives the grid)
     :param scale: ``smoke``, ``small`` or ``paper``
@@ -276,25 +339,31 @@ def tune(domain: str, scale: str = "smoke", out: str | Path = "tune", seeds: lis
     :param verbose: 1: a line per finished job; 2: also SB3's logs
     :param progress: show the progress bar over jobs
     :param config_file: a config file instead of the packaged one
+    :param method: ``no_shaping`` (the shared ``test.agent``) or an adaptation method (``test.method_agents.<method>``)
+    :param meta_out: the folder of ``method``'s meta-train jobs (default: ``out``), e.g. the sweep's ``--meta-out``
     :return: the record written to ``tuning.json`` (candidates best first)
     """
     set_torch_threads(torch_threads)
     config = load_config(domain, scale, config_file)
-    candidates, jobs, tasks = plan_tuning(domain, config, seeds)
+    candidates, jobs, tasks = plan_tuning(domain, config, seeds, method, meta_out)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with make_backend(backend, workers, torch_threads, verbose, ray_address) as runner:
         results = run_jobs(jobs, out, runner, progress, verbose, f"tune {domain}")
     seeds = sorted(tasks)
     command = (f"sb3-metashape tune --domain {domain} --scale {scale} --out {out} --seeds {_seeds_text(seeds)}"
+               + (f" --method {method}" if method != METHOD else "") + (f" --meta-out {meta_out}" if meta_out else "")
                + (f" --workers {workers}" if workers else "") + (f" --config {config_file}" if config_file else ""))
     horizon = candidates[0].config["test"]
+    tuned = method != METHOD
     record = {
-        "domain": domain, "scale": scale, "case": CASE, "method": METHOD,
-        "agent": get_domain(domain).shaping_agent.__name__, "command": command, "package_version": __version__,
+        "domain": domain, "scale": scale, "case": "adaptation" if tuned else CASE, "method": method,
+        "agent": f"the adaptation agent of {method}" if tuned else get_domain(domain).shaping_agent.__name__,
+        "settings_key": candidates[0].settings_key, "command": command, "package_version": __version__,
         "seeds": seeds, "tasks": {seed: list(t) for seed, t in tasks.items()},
-        "horizon": {key: horizon[key] for key in _HORIZON}, "grid": config["tune"]["grid"],
-        "base_agent": config["test"]["agent"],
+        "horizon": {key: horizon[key] for key in _HORIZON},
+        "grid": config["tune"]["methods"][method]["grid"] if tuned else config["tune"]["grid"],
+        "base_agent": config["test"].get("method_agents", {}).get(method, {}) if tuned else config["test"]["agent"],
         "selection": "mean AUC over tasks, then mean final return",
         "wall_time_s": round(sum(r["wall_time_s"] for r in results.values()), 1),
         "candidates": rank([_score(c, results, jobs, tasks) for c in candidates]),

@@ -52,6 +52,8 @@ smoke:                        # the whole pipeline in a minute or two; numbers m
     tasks_per_seed: 1
     total_gradient_steps: 40
     eval_interval: 20
+    methods:                  # sb3-metashape tune --method policy_maml: 2 candidates x 2 tasks
+      policy_maml: {grid: {learning_rate: [0.1, 0.01]}}
 
 small:                        # all methods, 5 seeds: ~30 min per case on 2 cores
   distribution: {max_episode_steps: 200}
@@ -63,6 +65,10 @@ small:                        # all methods, 5 seeds: ~30 min per case on 2 core
     eval_interval: 250
     n_eval_episodes: 3
     agent: {exploration_fraction: 0.6}   # of this horizon's env steps: the tuned schedule (0.3 of 10000 steps' budget)
+    method_agents:            # the SGD step size of the policy-gradient meta-test steps, chosen by `sb3-metashape
+      policy_maml: {learning_rate: 0.003}   # tune --method <name> --scale small`:
+      norml: {learning_rate: 0.00001}       # (NORML: the grid's smallest; its ranking falls with the step size)
+                                            # docs/results/tuning/cartpoles-<name>/TUNING.md
   stats: {bootstrap_reps: 2000}
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
     shaping:                  # the stock agent learns the raw task within the horizon: final return >= 80% of 200
@@ -79,6 +85,11 @@ small:                        # all methods, 5 seeds: ~30 min per case on 2 core
     tasks_per_seed: 2
     total_gradient_steps: 10000   # a probe (lr 1e-3, target every 500) reached 200 only after 7-9k gradient steps
     eval_interval: 500
+    methods:                  # sb3-metashape tune --method <name> (docs/tuning.md): the step size of the
+      policy_maml:            # policy-gradient meta-test steps (test.method_agents), on the sweep's horizon
+        grid: {learning_rate: [0.1, 0.01, 0.003, 0.001, 0.0003, 0.0001]}
+      norml:                  # below 0.0001 too: 0.0001, the smallest of the first grid, came first
+        grid: {learning_rate: [0.1, 0.01, 0.003, 0.001, 0.0003, 0.0001, 0.00003, 0.00001]}
 
 paper:                        # paper: 500 meta-train tasks, 200 meta-iterations of 10 tasks, 40 meta-test tasks
   split: {n_train: 500, n_test: 40}
