@@ -11,8 +11,8 @@ so the model saved at m x is the model a run of m x ends with. OURS meta-trains 
 meta-tested by the runner's ``meta_test`` on the seed's first ``--n-tasks`` meta-test tasks (POLICY-BASED MAML and
 NORML in the adaptation case, LIRPG-META in the shaping case; OURS in both; NO SHAPING in the shaping case), with the
 config's meta-test settings (POLICY-BASED MAML's and NORML's own step size too, ``test.method_agents``, tuned at 1x).
-Every job writes a file when it finishes, with the key of the runner's job of the same settings, and is not run again
-while that key holds. Writes ``results.json`` under ``--out`` and, with ``--report
+Every job writes a file when it finishes, with a key of its meta-test settings (the runner's job key, the model left
+out), and is not run again while that key holds. Writes ``results.json`` under ``--out`` and, with ``--report
 DIR``, ``DIR/README.md`` (the table) and ``DIR/onpolicy_budget.png``.
 """
 
@@ -101,7 +101,15 @@ def _mkdir(folder: Path) -> Path:
 
 
 def settings_key(method: str, case: str, seed: int, task_index: int, scale: str) -> str:
-    """The key of the runner's meta-test job with these settings (what the row depends on besides the model)."""
+    """The key of the runner's meta-test job with these settings and no meta-training (what the row depends on besides
+    the model).
+
+    :param method: registry name
+    :param case: ``"adaptation"`` or ``"shaping"``
+    :param seed: the seed
+    :param task_index: the meta-test task
+    :param scale: the config block
+    """
     return Job(META_TEST, DOMAIN, method, seed, load_config(DOMAIN, scale), case=case, task_index=task_index).key
 
 

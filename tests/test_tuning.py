@@ -184,14 +184,20 @@ def test_command_line(smoke, tmp_path, capsys):
 
 
 def test_a_method_tuning_meta_trains_once_per_seed_where_the_sweep_looks(tmp_path):
-    """``--method``: the grid is merged over ``test.method_agents.<method>`` only, on the sweep's horizon and the
-    NO SHAPING tuning's tasks; one meta-train job per seed, shared by the candidates, is the sweep's own job (same id,
-    key and folder) when both are given the same meta folder."""
+    """``--method``: the grid is merged over ``test.method_agents.<method>`` only, on the sweep's horizon, on tasks
+    held out from the seed's meta-training and from every seed's meta-testing; one meta-train job per seed, shared by
+    the candidates, is the sweep's own job (same id, key and folder) when both are given the same meta folder."""
     config = load_config("cartpoles", "small")
     candidates, jobs, tasks = tuning.plan_tuning("cartpoles", config, method="policy_maml", meta_out=tmp_path)
     grid = config["tune"]["methods"]["policy_maml"]["grid"]["learning_rate"]
     assert [c.overrides for c in candidates] == [{"learning_rate": value} for value in grid]
-    assert tasks == tuning.plan_tuning("cartpoles", config)[2]
+    distribution = get_domain("cartpoles").make_distribution(config.get("distribution"))
+    splits = {s: distribution.split(50, 6, seed=s) for s in range(5)}
+    every_test_task = {t.index for _, test in splits.values() for t in test}
+    for seed, chosen in tasks.items():
+        longer = [t.index for t in distribution.split(50, 6 + 10, seed=seed)[1]][6:]
+        assert list(chosen) == [k for k in longer if k not in every_test_task][:2]
+        assert not set(chosen) & ({t.index for t in splits[seed][0]} | every_test_task)
     trainers = [job for job in jobs if job.kind == META_TRAIN]
     assert jobs[: len(trainers)] == trainers and [job.seed for job in trainers] == sorted(tasks)
     sweep, _ = plan("cartpoles", "adaptation", config, sorted(tasks), ["policy_maml"], meta_out=tmp_path)
@@ -213,8 +219,13 @@ def test_a_method_tuning_meta_trains_once_per_seed_where_the_sweep_looks(tmp_pat
     assert len({c.id for c in candidates}) == len(candidates)
 
 
-def test_a_method_tuning_needs_an_adaptation_method_with_a_grid():
+def test_a_method_tuning_needs_an_adaptation_method_with_a_grid(tmp_path):
     config = load_config("cartpoles", "small")
+    with pytest.raises(ConfigError, match="unknown keys \\['seeds'\\]"):
+        tuning.plan_tuning("cartpoles", merge(config, {"tune": {"methods": {"norml": {"seeds": [0]}}}}),
+                           method="norml")
+    with pytest.raises(ConfigError, match="does not meta-train"):
+        tuning.plan_tuning("cartpoles", config, meta_out=tmp_path)
     with pytest.raises(ConfigError, match="lirpg_meta has no adaptation agent"):
         tuning.plan_tuning("cartpoles", config, method="lirpg_meta")
     with pytest.raises(ConfigError, match="no tune.methods.ours.grid"):
@@ -223,14 +234,30 @@ def test_a_method_tuning_needs_an_adaptation_method_with_a_grid():
         tuning.plan_tuning("cartpoles", config, method="no_such_method")
 
 
+def test_a_method_tuning_of_a_method_that_does_not_meta_train_has_no_meta_job():
+    config = merge(load_config("mazes", "smoke"), {"tune": {"methods": {"random_noise": {"grid": {"batch_size": [8]}}}}})
+    _, jobs, _ = tuning.plan_tuning("mazes", config, method="random_noise")
+    assert jobs and all(job.kind == META_TEST and job.dependency is None for job in jobs)
+
+
 def test_a_methods_own_settings_are_in_its_meta_test_keys_only():
+    """A config without ``test.method_agents`` keys every job as before it existed; an entry changes only its
+    method's adaptation jobs, and an empty one none."""
     config = load_config("cartpoles", "small")
-    before, _ = plan("cartpoles", "adaptation", config, [0], ["ours", "policy_maml"])
-    changed = merge(config, {"test": {"method_agents": {"policy_maml": {"learning_rate": 0.123}}}})
-    after, _ = plan("cartpoles", "adaptation", changed, [0], ["ours", "policy_maml"])
+    bare = {**config, "test": {k: v for k, v in config["test"].items() if k != "method_agents"}}
+    methods = ["ours", "policy_maml"]
+    before, _ = plan("cartpoles", "adaptation", bare, [0], methods)
+    changed = merge(bare, {"test": {"method_agents": {"policy_maml": {"learning_rate": 0.123}, "ours": {}}}})
+    after, _ = plan("cartpoles", "adaptation", changed, [0], methods)
     assert [job.id for job in before] == [job.id for job in after]
     for old, new in zip(before, after):
         assert (old.key != new.key) == (old.kind == META_TEST and old.method == "policy_maml"), old.id
+    ours = merge(bare, {"test": {"method_agents": {"ours": {"learning_rate": 0.1}}}})
+    for case, moves in (("shaping", False), ("adaptation", True)):
+        old, new = (plan("cartpoles", case, c, [0], ["ours"])[0][-1] for c in (bare, ours))
+        assert (old.key != new.key) == moves, case
+    assert [x.id for x in tuning.plan_tuning("cartpoles", bare)[0]] == \
+        [x.id for x in tuning.plan_tuning("cartpoles", changed)[0]]
     for entry in ({"lirpg_meta": {"learning_rate": 0.1}}, {"policy_maml": 0.1}, {"no_such_method": {}}):
         with pytest.raises(ValueError, match="test.method_agents"):
             plan("cartpoles", "adaptation", merge(config, {"test": {"method_agents": entry}}), [0], ["ours"])

@@ -262,8 +262,8 @@ def _from_theta(cls: type[MetaTestDQN]) -> AdaptFn:
 
 def _from_random_init(**kwargs: Any) -> AdaptFn:
     def adapt(ctx: Context, folder: Path | None, env: gym.Env, own: dict[str, Any]) -> OffPolicyAlgorithm:
-        return AdaptiveShapingDQN(ctx.domain.policy, env, gamma=ctx.distribution.gamma,
-                                  policy_kwargs=policy_kwargs(ctx), **{**kwargs, **meta_test_agent_kwargs(ctx), **own})
+        agent = {"gamma": ctx.distribution.gamma, "policy_kwargs": policy_kwargs(ctx), **meta_test_agent_kwargs(ctx)}
+        return AdaptiveShapingDQN(ctx.domain.policy, env, **kwargs, **{**agent, **own})
 
     return adapt
 
@@ -291,9 +291,9 @@ def _policy_gradient_adapt(ctx: Context, folder: Path | None, env: gym.Env, own:
     if not isinstance(train_freq, int) or gradient_steps < 1 or train_freq % gradient_steps:
         raise ValueError(f"policy-gradient meta-testing needs a whole number of env steps per update; test.agent has "
                          f"train_freq {train_freq!r} and gradient_steps {gradient_steps!r}")
-    return PolicyGradient.from_meta(folder / MODEL_FILE, env, n_steps=train_freq // gradient_steps,
-                                    learning_starts=agent["learning_starts"], seed=agent["seed"],
-                                    device=agent["device"], **own)
+    settings = {"n_steps": train_freq // gradient_steps, "learning_starts": agent["learning_starts"],
+                "seed": agent["seed"], "device": agent["device"]}
+    return PolicyGradient.from_meta(folder / MODEL_FILE, env, **{**settings, **own})
 
 
 # --- the registry -------------------------------------------------------------------------------------------------

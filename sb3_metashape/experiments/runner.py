@@ -36,7 +36,7 @@ from tqdm import tqdm
 from sb3_metashape.experiments.config import merge
 from sb3_metashape.experiments.domains import Context, get_domain
 from sb3_metashape.experiments.evaluation import checkpoints, meta_test
-from sb3_metashape.experiments.methods import get_method
+from sb3_metashape.experiments.methods import get_method, method_agent_kwargs
 from sb3_metashape.experiments.results import RESULT_FORMAT, file_digest, read_result, write_result
 from sb3_metashape.tasks import TaskSet
 from sb3_metashape.common.threads import set_torch_threads
@@ -115,10 +115,10 @@ class Job:
             inputs[section] = config.get(section)
         if self.kind == META_TRAIN:
             inputs.update(meta=config["meta"], rainbow=config.get("rainbow"), train=list(self.train_indices))
-        else:  # of test.method_agents, only this method's own entry (another method's agent does not change it)
+        else:  # of test.method_agents, only what this job's agent reads: its method's own entry, in adaptation
             test = {key: value for key, value in config["test"].items() if key != "method_agents"}
-            own = config["test"].get("method_agents", {}).get(self.method)
-            inputs.update(case=self.case, task=self.task_index, test=test if own is None else {**test, "own": own},
+            own = method_agent_kwargs(config, self.method) if self.case == "adaptation" else {}
+            inputs.update(case=self.case, task=self.task_index, test={**test, "own": own} if own else test,
                           random_noise_scale=config.get("random_noise_scale"),
                           meta_train=self.dependency.key if self.dependency else None)
         return hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:20]
@@ -193,6 +193,8 @@ def check_method_agents(domain: str, config: dict[str, Any]) -> None:
     """Refuse a ``test.method_agents`` entry for a method without an adaptation agent on ``domain`` (its settings
     would be silently unused).
 
+    :param domain: domain name
+    :param config: the resolved config
     :raises ValueError: such an entry, or one that is not a mapping of arguments
     """
     entries = config["test"].get("method_agents", {})

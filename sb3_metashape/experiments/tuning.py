@@ -43,7 +43,7 @@ from sb3_metashape.experiments import stats
 from sb3_metashape.experiments.config import ConfigError, load_config, merge
 from sb3_metashape.experiments.domains import get_domain
 from sb3_metashape.experiments.methods import get_method
-from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, Job, make_backend, run_jobs
+from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, Job, check_method_agents, make_backend, run_jobs
 from sb3_metashape.common.files import atomic_write_text
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
@@ -78,8 +78,10 @@ class Candidate:
         self.overrides = overrides
         self.config = config
         self.method = method
-        keyed = config["test"] if method == METHOD else {"method": method, "test": config["test"]}
-        digest = hashlib.sha256(json.dumps(keyed, sort_keys=True).encode()).hexdigest()
+        test = {key: value for key, value in config["test"].items() if key != "method_agents"}
+        if method != METHOD:  # of test.method_agents only this method's own entry, as in a job's key
+            test = {"method": method, "test": {**test, "method_agents": {method: self.settings}}}
+        digest = hashlib.sha256(json.dumps(test, sort_keys=True).encode()).hexdigest()
         self.id = digest[:10]  # its folder, candidates/<id>: the same settings and horizon give the same jobs
 
     @property
@@ -102,29 +104,30 @@ def _show(value: Any) -> str:
     return json.dumps(value) if isinstance(value, (list, dict)) else str(value)
 
 
-def expand_grid(grid: dict[str, list[Any]]) -> list[dict[str, Any]]:
+def expand_grid(grid: dict[str, list[Any]], name: str = "tune.grid") -> list[dict[str, Any]]:
     """The grid's product, the first key varying slowest. A key ``a+b`` sets ``a`` and ``b`` together: each of its
     values is a list of one value per name, e.g. ``train_freq+gradient_steps: [[4, 1], [1, 1]]``.
 
     :param grid: setting (or ``+``-joined settings) -> its values
+    :param name: where the grid is in the config (for the errors)
     :raises ConfigError: an empty grid, a setting without values, a ``+`` value of the wrong length
     """
     if not isinstance(grid, dict) or not grid:
-        raise ConfigError("tune.grid must map settings of test.agent to lists of values")
+        raise ConfigError(f"{name} must map settings to lists of values")
     axes = []
     for key, values in grid.items():
         if not isinstance(values, list) or not values:
-            raise ConfigError(f"tune.grid.{key}: needs a non-empty list of values")
+            raise ConfigError(f"{name}.{key}: needs a non-empty list of values")
         names = key.split("+")
         if len(names) > 1 and any(not isinstance(v, list) or len(v) != len(names) for v in values):
-            raise ConfigError(f"tune.grid.{key}: each value must be a list of {len(names)} values, one per name")
+            raise ConfigError(f"{name}.{key}: each value must be a list of {len(names)} values, one per name")
         axes.append([dict(zip(names, v)) if len(names) > 1 else {key: v} for v in values])
     return [{k: v for part in combination for k, v in part.items()} for combination in itertools.product(*axes)]
 
 
 def _tune_section(config: dict[str, Any], domain: str) -> dict[str, Any]:
     section = config.get("tune")
-    if not isinstance(section, dict) or "grid" not in section:
+    if not isinstance(section, dict) or not {"grid", "methods"} & set(section):
         raise ConfigError(f"the {domain} config has no tune section with a grid at this scale (docs/tuning.md)")
     unknown = set(section) - _KEYS
     if unknown:
@@ -150,10 +153,12 @@ def _method_grid(domain: str, section: dict[str, Any], method: str) -> dict[str,
         raise ConfigError(str(exc)) from exc
     if not takes_part:
         raise ConfigError(f"{method} has no adaptation agent on {domain}, so no meta-test settings of its own to tune")
-    grid = (section.get("methods") or {}).get(method, {}).get("grid")
-    if grid is None:
+    entry = (section.get("methods") or {}).get(method, {})
+    if not isinstance(entry, dict) or "grid" not in entry:
         raise ConfigError(f"the {domain} config has no tune.methods.{method}.grid at this scale (docs/tuning.md)")
-    return grid
+    if set(entry) != {"grid"}:
+        raise ConfigError(f"tune.methods.{method}: unknown keys {sorted(set(entry) - {'grid'})}; allowed: ['grid']")
+    return entry["grid"]
 
 
 def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = None, method: str = METHOD,
@@ -168,39 +173,53 @@ def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = N
         (``test.method_agents.<method>``)
     :param meta_out: the folder of ``method``'s meta-train jobs (``None``: the tuning's output folder); a sweep given
         the same ``--meta-out`` reuses them
-    :raises ConfigError: no or a bad ``tune`` section, or too few meta-training tasks to draw from
+    :raises ConfigError: no or a bad ``tune`` section (or ``test.method_agents``), ``meta_out`` without a method that
+        meta-trains, or too few tasks to draw from
     """
     section = _tune_section(config, domain)
+    try:
+        check_method_agents(domain, config)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
     seeds = list(section.get("seeds", [0, 1, 2]) if seeds is None else seeds)
     per_seed = int(section.get("tasks_per_seed", 2))
     if method == METHOD:
+        if "grid" not in section:
+            raise ConfigError(f"the {domain} config has no tune.grid at this scale (docs/tuning.md)")
         overrides = expand_grid(section["grid"])
         _check_settings(domain, overrides)
         horizon = {key: section[key] for key in _HORIZON if key in section}
         candidates = [Candidate(o, merge(config, {"test": {"agent": o, **horizon}})) for o in overrides]
     else:  # the sweep's horizon: the settings are chosen for the horizon they meta-test at
-        overrides = expand_grid(_method_grid(domain, section, method))
+        overrides = expand_grid(_method_grid(domain, section, method), f"tune.methods.{method}.grid")
         candidates = [Candidate(o, merge(config, {"test": {"method_agents": {method: o}}}), method) for o in overrides]
+    artifact = get_method(method).artifact_key
+    if meta_out is not None and artifact is None:
+        raise ConfigError(f"{method} does not meta-train, so there is no meta-training for --meta-out")
     distribution = get_domain(domain).make_distribution(config.get("distribution"))
     n_train, n_test = config["split"]["n_train"], config["split"]["n_test"]
     splits = {s: distribution.split(n_train, n_test, seed=s) for s in sorted({*seeds, *SWEEP_SEEDS})}
     forbidden = {task.index for _, test in splits.values() for task in test}
     tasks = {}
     for seed in seeds:
-        allowed = [task.index for task in splits[seed][0] if task.index not in forbidden]
+        if method == METHOD:  # the seed's meta-training tasks
+            pool = list(splits[seed][0])
+        else:  # held out from the seed's meta-training too: the tasks a longer test split of the seed would add
+            pool = list(distribution.split(n_train, n_test + per_seed + len(forbidden), seed=seed)[1])[n_test:]
+        allowed = [task.index for task in pool if task.index not in forbidden]
         if len(allowed) < per_seed:
-            raise ConfigError(f"seed {seed}: {len(allowed)} meta-training tasks that no seed meta-tests on, "
+            raise ConfigError(f"seed {seed}: {len(allowed)} tasks that no seed meta-tests on, "
                               f"tune.tasks_per_seed is {per_seed}")
         tasks[seed] = tuple(allowed[:per_seed])
     if method == METHOD:
         return candidates, [Job(META_TEST, domain, METHOD, seed, c.config, case=CASE, task_index=index,
                                 prefix=c.prefix) for c in candidates for seed in seeds for index in tasks[seed]], tasks
-    artifact = get_method(method).artifact_key
     trainers = {seed: Job(META_TRAIN, domain, artifact, seed, config,  # candidates differ only in test: one each
                           train_indices=tuple(task.index for task in splits[seed][0]),
-                          home=None if meta_out is None else str(meta_out)) for seed in seeds}
+                          home=None if meta_out is None else str(meta_out))
+                for seed in seeds if artifact is not None}
     testers = [Job(META_TEST, domain, method, seed, c.config, case="adaptation", task_index=index,
-                   dependency=trainers[seed], prefix=c.prefix)
+                   dependency=trainers.get(seed), prefix=c.prefix)
                for c in candidates for seed in seeds for index in tasks[seed]]
     return candidates, [*trainers.values(), *testers], tasks
 
@@ -254,22 +273,24 @@ def render_tuning(record: dict[str, Any]) -> str:
     """``TUNING.md``: the ranked table of ``record`` (``tuning.json``), the chosen settings and the horizon."""
     chosen = record["candidates"][0]
     horizon = record["horizon"]
-    tuned = record["method"] != METHOD
-    who = (f"{record['method']}'s adaptation agent, from each seed's meta-trained model," if tuned
-           else f"NO SHAPING ({record['agent']} on the raw task)")
+    tuned = record.get("method", METHOD) != METHOD
+    settings_key = record.get("settings_key", "test.agent")
+    who = (f"The adaptation agent of {record['method']}, from each seed's meta-trained model, on tasks held out from "
+           "meta-training and meta-testing (neither the seed's meta-training tasks nor any seed's meta-test task)"
+           if tuned else f"NO SHAPING ({record['agent']} on the raw task) on meta-training tasks only")
     lines = [
         f"# Tuning the meta-test agent: {record['domain']} ({record['scale']})"
         + (f", {record['method']}'s own settings" if tuned else ""), "",
         f"Produced by `{record['command']}` (sb3-metashape {record['package_version']}; "
         f"{record['wall_time_s']:.0f} s of job time, summed over jobs).", "",
-        f"{who} on meta-training tasks only: seeds "
+        f"{who}: seeds "
         f"{_seeds_text(record['seeds'])}, tasks {', '.join(f'{s}: {list(t)}' for s, t in record['tasks'].items())} "
         f"(seed: task indices). Horizon: {horizon['total_gradient_steps']} gradient steps, evaluated every "
         f"{horizon['eval_interval']} on {horizon['n_eval_episodes']} episodes. Every candidate is "
-        f"`{record['settings_key']}` with the values in its row. Ranked by the mean AUC over tasks (the average "
-        "original return over the horizon, the sweep's metric), ties by the mean final return. \"80% at\" is the first gradient step at which "
-        "the candidate's median curve (over tasks) has risen 80% of the way from its first to its final value (-: it "
-        "ends no higher than it starts).", "",
+        f"`{settings_key}` with the values in its row. Ranked by the mean AUC over tasks (the average original "
+        "return over the horizon, the sweep's metric), ties by the mean final return. \"80% at\" is the first "
+        "gradient step at which the candidate's median curve (over tasks) has risen 80% of the way from its first to "
+        "its final value (-: it ends no higher than it starts).", "",
         "| rank | settings | AUC mean | AUC median | final mean | final median | 80% at | env steps | job time (s) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
@@ -287,7 +308,7 @@ def render_tuning(record: dict[str, Any]) -> str:
     lines += [
         "", "## Chosen", "",
         f"Candidate `{chosen['id']}`: {_label(chosen['overrides'])}. Its median curve {course}. As "
-        f"`{record['settings_key']}`:", "",
+        f"`{settings_key}`:", "",
         "```yaml", *(f"{key}: {_show(value)}" for key, value in chosen["agent"].items()), "```", "",
         f"Curves: [{FIGURE_FILE}]({FIGURE_FILE}); every candidate's per-task numbers: [{TUNING_FILE}]({TUNING_FILE}).",
         "",
@@ -313,8 +334,8 @@ def _figure(record: dict[str, Any], path: Path) -> Path:
                 label=f"{c['rank']}. {_label(c['overrides'])}{' (chosen)' if chosen else ''}")
     ax.set_xlabel("gradient steps")
     ax.set_ylabel("return (mean over tuning tasks)")
-    ax.set_title(f"{record['domain']} ({record['scale']}, {record['case']}): {record['method']}, tuning candidates by "
-                 "rank")
+    who = "NO SHAPING" if record["method"] == METHOD else record["method"]
+    ax.set_title(f"{record['domain']} ({record['scale']}, {record['case']}): {who}, tuning candidates by rank")
     ax.grid(alpha=0.3)
     handles, labels = ax.get_legend_handles_labels()
     ax.legend(handles[::-1], labels[::-1], fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))

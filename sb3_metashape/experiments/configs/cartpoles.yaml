@@ -66,9 +66,9 @@ small:                        # all methods, 5 seeds: ~30 min per case on 2 core
     n_eval_episodes: 3
     agent: {exploration_fraction: 0.6}   # of this horizon's env steps: the tuned schedule (0.3 of 10000 steps' budget)
     method_agents:            # the SGD step size of the policy-gradient meta-test steps, chosen by `sb3-metashape
-      policy_maml: {learning_rate: 0.003}   # tune --method <name> --scale small`:
-      norml: {learning_rate: 0.00001}       # (NORML: the grid's smallest; its ranking falls with the step size)
-                                            # docs/results/tuning/cartpoles-<name>/TUNING.md
+      policy_maml: {learning_rate: 0.01}    # tune --method <name> --scale small`:
+      norml: {learning_rate: 0.00001}       # docs/results/tuning/cartpoles-<name>/TUNING.md (NORML: the grid's
+                                            # smallest; its ranking rises as the step shrinks)
   stats: {bootstrap_reps: 2000}
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
     shaping:                  # the stock agent learns the raw task within the horizon: final return >= 80% of 200
