@@ -180,7 +180,8 @@ def main() -> None:
     rows = [json.loads(job[-1].read_text()) for job in jobs]
     record = {"command": "python benchmarks/onpolicy_budget.py " + " ".join(_argv(args)), "seeds": seeds,
               "multiples": multiples, "n_tasks": args.n_tasks, "scale": args.scale,
-              "meta": load_config(DOMAIN, args.scale)["meta"], "rows": rows}
+              "meta": load_config(DOMAIN, args.scale)["meta"],
+              "method_agents": load_config(DOMAIN, args.scale)["test"].get("method_agents", {}), "rows": rows}
     atomic_write_text(args.out / "results.json", json.dumps(record, indent=1))
     if args.report is not None:
         write_report(record, args.report)
@@ -213,7 +214,9 @@ def write_report(record: dict[str, Any], folder: Path) -> None:
              f"Produced by `{record['command']}`.", "",
              f"Median [IQR] over seeds {record['seeds']} x the first {record['n_tasks']} meta-test tasks of each seed. "
              f"Multiples of the `{record['scale']}` meta budget `{json.dumps(record['meta'])}`; OURS and NO SHAPING at "
-             "1x (NO SHAPING does not meta-train). Meta-testing: the runner's, the same counts for every method.", "",
+             "1x (NO SHAPING does not meta-train). Meta-testing: the runner's, the same counts for every method, with "
+             f"the methods' own settings `test.method_agents` = `{json.dumps(record.get('method_agents', {}))}` at "
+             "every multiple.", "",
              "Start: the return before the first meta-test update.", "",
              "| method | case | meta budget | meta env steps | start | final return | AUC |", "|---|---|---|---|---|---|---|"]
     for (method, case, multiple), rows in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0], kv[0][2])):
