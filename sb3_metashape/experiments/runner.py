@@ -36,7 +36,7 @@ from tqdm import tqdm
 from sb3_metashape.experiments.config import merge
 from sb3_metashape.experiments.domains import Context, get_domain
 from sb3_metashape.experiments.evaluation import checkpoints, meta_test
-from sb3_metashape.experiments.methods import get_method, method_agent_kwargs
+from sb3_metashape.experiments.methods import METHODS, get_method, method_agent_kwargs
 from sb3_metashape.experiments.results import RESULT_FORMAT, file_digest, read_result, write_result
 from sb3_metashape.tasks import TaskSet
 from sb3_metashape.common.threads import set_torch_threads
@@ -201,11 +201,7 @@ def check_method_agents(domain: str, config: dict[str, Any]) -> None:
     if not isinstance(entries, dict):
         raise ValueError("test.method_agents must map method names to mappings of agent arguments")
     for name, arguments in entries.items():
-        try:
-            takes_part = get_method(name).applies_to(domain, "adaptation")
-        except ValueError:
-            takes_part = False
-        if not takes_part or not isinstance(arguments, dict):
+        if name not in METHODS or not METHODS[name].applies_to(domain, "adaptation") or not isinstance(arguments, dict):
             raise ValueError(f"test.method_agents.{name}: needs a method with an adaptation agent on {domain} and a "
                              f"mapping of its arguments, got {arguments!r}")
 
