@@ -55,9 +55,9 @@ smoke:                        # the whole pipeline in a minute or two; numbers m
     methods:                  # sb3-metashape tune --method policy_maml: 2 candidates x 2 tasks
       policy_maml: {grid: {learning_rate: [0.1, 0.01]}}
 
-small:                        # all methods, 5 seeds: ~30 min per case on 2 cores
+small:                        # all methods, 5 seeds: ~30-40 min per case on 2 cores
   distribution: {max_episode_steps: 200}
-  split: {n_train: 50, n_test: 6}
+  split: {n_train: 50, n_test: 3}   # 15 meta-test tasks in all: what fits every default method in ~45 min per case
   meta: {total_timesteps: 20000, steps_per_task: 100, gradient_steps: 25, batch_size: 32, buffer_size: 5000,
          target_update_interval: 1000}
   test:                       # the tuned NO SHAPING's median curve is 80% of the way at 3000 gradient steps and ~190
@@ -68,7 +68,7 @@ small:                        # all methods, 5 seeds: ~30 min per case on 2 core
     method_agents:            # the SGD step size of the policy-gradient meta-test steps, chosen by `sb3-metashape
       policy_maml: {learning_rate: 0.01}    # tune --method <name> --scale small`:
       norml: {learning_rate: 0.00001}       # docs/results/tuning/cartpoles-<name>/TUNING.md (NORML: the grid's
-                                            # smallest; its ranking rises as the step shrinks)
+                                            # smallest; below 1e-3 its ranking rises as the step shrinks)
   stats: {bootstrap_reps: 2000}
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
     shaping:                  # the stock agent learns the raw task within the horizon: final return >= 80% of 200

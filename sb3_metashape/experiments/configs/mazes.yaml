@@ -54,8 +54,8 @@ smoke:                        # 5x5 mazes: the whole pipeline in a minute or two
     total_gradient_steps: 20
     eval_interval: 10
 
-small:                        # all methods, seeds 0-4, 3 unseen maps per seed (docs/results/small/mazes-*)
-  split: {n_train: 1000, n_test: 3}
+small:                        # all methods, seeds 0-4, 2 unseen maps per seed (docs/results/small/mazes-*)
+  split: {n_train: 1000, n_test: 2}   # 10 maps in all: what fits every default method in ~2 h per case
   meta: {total_timesteps: 200000, steps_per_task: 50, gradient_steps: 10, batch_size: 32, buffer_size: 5000,
          target_update_interval: 2000}   # the paper's meta block for 400 of its 1000 iterations (4000 meta-updates):
                                          # OURS' V_theta reaches a median Spearman of 0.84 with V* (docs/results/prior_budget/)
