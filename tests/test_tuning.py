@@ -192,10 +192,11 @@ def test_a_method_tuning_meta_trains_once_per_seed_where_the_sweep_looks(tmp_pat
     grid = config["tune"]["methods"]["policy_maml"]["grid"]["learning_rate"]
     assert [c.overrides for c in candidates] == [{"learning_rate": value} for value in grid]
     distribution = get_domain("cartpoles").make_distribution(config.get("distribution"))
-    splits = {s: distribution.split(50, 6, seed=s) for s in range(5)}
+    n_train, n_test = config["split"]["n_train"], config["split"]["n_test"]
+    splits = {s: distribution.split(n_train, n_test, seed=s) for s in range(5)}
     every_test_task = {t.index for _, test in splits.values() for t in test}
     for seed, chosen in tasks.items():
-        longer = [t.index for t in distribution.split(50, 6 + 10, seed=seed)[1]][6:]
+        longer = [t.index for t in distribution.split(n_train, n_test + 10, seed=seed)[1]][n_test:]
         assert list(chosen) == [k for k in longer if k not in every_test_task][:2]
         assert not set(chosen) & ({t.index for t in splits[seed][0]} | every_test_task)
     trainers = [job for job in jobs if job.kind == META_TRAIN]
