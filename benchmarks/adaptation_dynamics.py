@@ -150,9 +150,9 @@ def run_job(variant: str, seed: int, task_index: int, scale: str, meta: str, out
     cls = probed(variant_class, reference, config["test"]["eval_interval"])
     agents = []
 
-    def adapt(ctx_: Any, folder: Path | None, env: Any) -> Any:
+    def adapt(ctx_: Any, folder: Path | None, env: Any, own: dict[str, Any]) -> Any:
         agents.append(cls.from_meta(Path(meta) / f"seed{seed}" / "meta" / "ours" / MODEL_FILE, env,
-                                    **variant_kwargs, **meta_test_agent_kwargs(ctx_)))
+                                    **variant_kwargs, **{**meta_test_agent_kwargs(ctx_), **own}))
         return agents[-1]
 
     result = meta_test(Method(variant, None, None, adapt, ("adaptation",)), ctx, "adaptation", task_index, None)

@@ -264,6 +264,25 @@ def test_probe_reads_the_heads_on_the_reference_states(adaptation_dynamics):
     assert row["mae"] == pytest.approx(np.abs(value.numpy() - reference.values).mean(), rel=1e-5)
 
 
+def test_a_variant_meta_tests_from_the_runners_theta_end_to_end(adaptation_dynamics, tmp_path):
+    """``run_job`` (what the benchmark's command runs per job) on a smoke meta-training of the runner: the runner's
+    curve at every checkpoint, with a probe row at each evaluation, written to the variant's folder."""
+    import json
+
+    from sb3_metashape.experiments.config import load_config
+    from sb3_metashape.experiments.runner import META_TRAIN, execute_job, plan
+
+    config = load_config("cartpoles", "smoke")
+    jobs, splits = plan("cartpoles", "adaptation", config, [0], ["ours"], meta_out=tmp_path / "meta")
+    execute_job(next(job for job in jobs if job.kind == META_TRAIN), tmp_path / "meta")
+    task = splits[0].test[0]
+    record = adaptation_dynamics.run_job("alg2", 0, task, "smoke", str(tmp_path / "meta"), str(tmp_path / "out"))
+    steps = list(range(0, config["test"]["total_gradient_steps"] + 1, config["test"]["eval_interval"]))
+    assert record["gradient_steps"] == steps and len(record["returns"]) == len(steps)
+    assert len(record["probes"]) >= 1 and {"mean_value", "mae"} <= set(record["probes"][0])
+    assert json.loads((tmp_path / "out" / "alg2" / f"seed0_task{task}.json").read_text()) == record
+
+
 # --- benchmarks/cartpoles_shaping_ablation.py --------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def shaping_ablation():
