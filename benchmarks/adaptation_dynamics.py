@@ -47,7 +47,7 @@ from sb3_metashape.experiments.cli import parse_seeds
 from sb3_metashape.experiments.config import load_config
 from sb3_metashape.experiments.domains import get_domain
 from sb3_metashape.experiments.evaluation import meta_test
-from sb3_metashape.experiments.methods import MODEL_FILE, Method, meta_test_agent_kwargs
+from sb3_metashape.experiments.methods import MODEL_FILE, Adaptation, Method, meta_test_agent_kwargs
 from sb3_metashape.experiments.prior_quality import ReferenceValues, meta_test_tasks, reference_values, task_quality
 from sb3_metashape.experiments.stats import quartiles
 from sb3_metashape.meta_test.vanilla_maml import VanillaMAMLDQN
@@ -155,7 +155,8 @@ def run_job(variant: str, seed: int, task_index: int, scale: str, meta: str, out
                                     **variant_kwargs, **{**meta_test_agent_kwargs(ctx_), **own}))
         return agents[-1]
 
-    result = meta_test(Method(variant, None, None, adapt, ("adaptation",)), ctx, "adaptation", task_index, None)
+    result = meta_test(Method(variant, None, None, Adaptation(cls, adapt), ("adaptation",)), ctx, "adaptation",
+                       task_index, None)
     record = {"variant": variant, "seed": seed, "task_index": task_index, **result, "probes": agents[0].probes}
     path = Path(out) / variant / f"seed{seed}_task{task_index}.json"
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -264,6 +264,19 @@ def test_a_methods_own_settings_are_in_its_meta_test_keys_only():
             plan("cartpoles", "adaptation", merge(config, {"test": {"method_agents": entry}}), [0], ["ours"])
 
 
+@pytest.mark.parametrize("method, agent", [("policy_maml", "PolicyGradient"), ("rainbow_naive_averaging", "Rainbow"),
+                                           ("ours", "AdaptiveShapingDQN"), ("mql", "MQLMetaTestDQN")])
+def test_a_methods_own_argument_its_agent_does_not_take_is_refused_before_any_job(method, agent):
+    """A typo in ``test.method_agents.<method>`` is named with the agent's class when the sweep is planned (Rainbow's
+    ``load`` would take it silently); the agent's own arguments and those of its base classes pass."""
+    config = load_config("cartpoles", "small")
+    with pytest.raises(ValueError, match=rf"test.method_agents.{method}: {agent} takes no \['learnin_rate'\]"):
+        plan("cartpoles", "adaptation", merge(config, {"test": {"method_agents": {method: {"learnin_rate": 0.1}}}}),
+             [0], [method])
+    valid = {"learning_rate": 0.1, "batch_size": 32} if method != "policy_maml" else {"learning_rate": 0.1}
+    plan("cartpoles", "adaptation", merge(config, {"test": {"method_agents": {method: valid}}}), [0], [method])
+
+
 def test_smoke_method_tuning_moves_the_agent_and_resumes(tmp_path, monkeypatch):
     """Two step sizes of POLICY-BASED MAML's meta-test give different curves from the same meta-training (which
     runs once per seed and is not run again on resume)."""

@@ -7,6 +7,7 @@ for a stock SB3 agent) or adaptation (an agent that starts from the meta-trained
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,8 +47,9 @@ from sb3_metashape.shaping.wrappers import Potential
 from sb3_metashape.tasks import GridMazes, Task, TaskSet
 from sb3_metashape.tasks.meta_batch import MetaBatchVecEnv
 
-__all__ = ["Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "OraclePotential", "PolicyGradientMetaTraining",
-           "get_method", "meta_test_agent_kwargs", "method_agent_kwargs", "policy_kwargs"]
+__all__ = ["Adaptation", "Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "OraclePotential",
+           "PolicyGradientMetaTraining", "agent_arguments", "get_method", "meta_test_agent_kwargs", "method_agent_kwargs",
+           "policy_kwargs"]
 
 MODEL_FILE = "model.zip"
 PRIOR_FILE = "prior.pt"
@@ -66,6 +68,27 @@ MetaTrainFn = Callable[[Context, TaskSet, Path], MetaTrained]
 PotentialFn = Callable[[Context, Path | None, Task], tuple[Potential, float]]
 RewardFn = Callable[[Context, Path | None, Task], IntrinsicReward]
 AdaptFn = Callable[[Context, Path | None, gym.Env, dict[str, Any]], BaseAlgorithm]
+
+
+def agent_arguments(cls: type) -> set[str]:
+    """The argument names of ``cls``'s constructors, over its base classes (SB3's pass theirs on with ``**kwargs``)."""
+    return {name for klass in cls.__mro__ if "__init__" in vars(klass)
+            for name in inspect.signature(klass.__init__).parameters}
+
+
+@dataclass(frozen=True)
+class Adaptation:
+    """How an adaptation method builds its meta-test agent on a new task.
+
+    :param agent: the agent's class: ``test.method_agents.<name>`` may set only arguments of its constructor
+    :param build: ``(ctx, folder, env, own) -> agent``, ``own`` being the method's own agent arguments
+    """
+
+    agent: type[BaseAlgorithm]
+    build: AdaptFn
+
+    def __call__(self, ctx: Context, folder: Path | None, env: gym.Env, own: dict[str, Any]) -> BaseAlgorithm:
+        return self.build(ctx, folder, env, own)
 
 
 @dataclass(frozen=True)
@@ -91,7 +114,7 @@ class Method:
     name: str
     meta_train: MetaTrainFn | None
     potential: PotentialFn | None
-    adapt: AdaptFn | None
+    adapt: Adaptation | None
     cases: tuple[str, ...]
     domains: frozenset[str] | None = None
     meta_train_as: str | None = None
@@ -252,20 +275,20 @@ def policy_kwargs(ctx: Context) -> dict[str, Any]:
     return {**ctx.distribution.policy_kwargs, **ctx.config["test"]["agent"].get("policy_kwargs", {})}
 
 
-def _from_theta(cls: type[MetaTestDQN]) -> AdaptFn:
+def _from_theta(cls: type[MetaTestDQN]) -> Adaptation:
     def adapt(ctx: Context, folder: Path | None, env: gym.Env, own: dict[str, Any]) -> OffPolicyAlgorithm:
         assert folder is not None
         return cls.from_meta(folder / MODEL_FILE, env, **{**meta_test_agent_kwargs(ctx), **own})
 
-    return adapt
+    return Adaptation(cls, adapt)
 
 
-def _from_random_init(**kwargs: Any) -> AdaptFn:
+def _from_random_init(**kwargs: Any) -> Adaptation:
     def adapt(ctx: Context, folder: Path | None, env: gym.Env, own: dict[str, Any]) -> OffPolicyAlgorithm:
         agent = {"gamma": ctx.distribution.gamma, "policy_kwargs": policy_kwargs(ctx), **meta_test_agent_kwargs(ctx)}
         return AdaptiveShapingDQN(ctx.domain.policy, env, **kwargs, **{**agent, **own})
 
-    return adapt
+    return Adaptation(AdaptiveShapingDQN, adapt)
 
 
 def _rainbow_adapt(ctx: Context, folder: Path | None, env: gym.Env, own: dict[str, Any]) -> OffPolicyAlgorithm:
@@ -296,6 +319,9 @@ def _policy_gradient_adapt(ctx: Context, folder: Path | None, env: gym.Env, own:
     return PolicyGradient.from_meta(folder / MODEL_FILE, env, **{**settings, **own})
 
 
+_POLICY_GRADIENT = Adaptation(PolicyGradient, _policy_gradient_adapt)
+
+
 # --- the registry -------------------------------------------------------------------------------------------------
 MAZES = frozenset({"mazes"})
 DISCRETE = frozenset({"cartpoles", "mazes", "coinrun"})
@@ -307,17 +333,17 @@ METHODS: dict[str, Method] = {m.name: m for m in [
     Method("naive_averaging", MultiTaskMetaTraining(NaiveAveragingDQN), _prior_potential,
            _from_theta(AdaptiveShapingDQN), CASES,
            description="one replay buffer for all tasks, plain Q-learning (Konidaris & Barto; Snel & Whiteson)"),
-    Method("rainbow_naive_averaging", _rainbow_meta_train, _rainbow_potential, _rainbow_adapt, CASES,
-           description="naive averaging with a Rainbow agent"),
+    Method("rainbow_naive_averaging", _rainbow_meta_train, _rainbow_potential, Adaptation(Rainbow, _rainbow_adapt),
+           CASES, description="naive averaging with a Rainbow agent"),
     Method("mddqn", MultiTaskMetaTraining(MetaDQN, {"dueling": False}), _prior_potential,
            _from_theta(AdaptiveShapingDQN), CASES,
            description="MetaDQN without the dueling head: V = max_a Q, A = Q - V"),
     Method("vanilla_maml", None, None, _from_theta(VanillaMAMLDQN), ("adaptation",), meta_train_as="ours",
            description="Q-learning from OURS' theta without shaping"),
-    Method("policy_maml", PolicyGradientMetaTraining(PolicyMAML), None, _policy_gradient_adapt, ("adaptation",),
+    Method("policy_maml", PolicyGradientMetaTraining(PolicyMAML), None, _POLICY_GRADIENT, ("adaptation",),
            DISCRETE, config_section="policy_maml",
            description="MAML-RL: REINFORCE inner step, TRPO outer step through it (Finn, Abbeel and Levine 2017)"),
-    Method("norml", PolicyGradientMetaTraining(NoRML), None, _policy_gradient_adapt, ("adaptation",), DISCRETE,
+    Method("norml", PolicyGradientMetaTraining(NoRML), None, _POLICY_GRADIENT, ("adaptation",), DISCRETE,
            config_section="policy_maml",
            description="POLICY-BASED MAML with a learned advantage A(s, a, s') in the inner step (Yang et al. 2019)"),
     Method("lirpg_meta", PolicyGradientMetaTraining(LIRPGMeta), None, None, ("shaping",), DISCRETE,

@@ -36,7 +36,7 @@ from tqdm import tqdm
 from sb3_metashape.experiments.config import merge
 from sb3_metashape.experiments.domains import Context, get_domain
 from sb3_metashape.experiments.evaluation import checkpoints, meta_test
-from sb3_metashape.experiments.methods import METHODS, get_method, method_agent_kwargs
+from sb3_metashape.experiments.methods import METHODS, agent_arguments, get_method, method_agent_kwargs
 from sb3_metashape.experiments.results import RESULT_FORMAT, file_digest, read_result, write_result
 from sb3_metashape.tasks import TaskSet
 from sb3_metashape.common.threads import set_torch_threads
@@ -191,11 +191,11 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int], metho
 
 def check_method_agents(domain: str, config: dict[str, Any]) -> None:
     """Refuse a ``test.method_agents`` entry for a method without an adaptation agent on ``domain`` (its settings
-    would be silently unused).
+    would be silently unused), or with an argument its agent's constructor does not take (before any job runs).
 
     :param domain: domain name
     :param config: the resolved config
-    :raises ValueError: such an entry, or one that is not a mapping of arguments
+    :raises ValueError: such an entry, one that is not a mapping of arguments, or an unknown argument
     """
     entries = config["test"].get("method_agents", {})
     if not isinstance(entries, dict):
@@ -204,6 +204,10 @@ def check_method_agents(domain: str, config: dict[str, Any]) -> None:
         if name not in METHODS or not METHODS[name].applies_to(domain, "adaptation") or not isinstance(arguments, dict):
             raise ValueError(f"test.method_agents.{name}: needs a method with an adaptation agent on {domain} and a "
                              f"mapping of its arguments, got {arguments!r}")
+        agent = METHODS[name].adapt.agent  # type: ignore[union-attr]
+        unknown = sorted(set(arguments) - agent_arguments(agent))
+        if unknown:
+            raise ValueError(f"test.method_agents.{name}: {agent.__name__} takes no {unknown}")
 
 
 # --- executing one job (in whichever process the backend chose) ---------------------------------------------

@@ -31,7 +31,6 @@ step size is chosen for the horizon it meta-tests at). The chosen values go into
 from __future__ import annotations
 
 import hashlib
-import inspect
 import itertools
 import json
 from pathlib import Path
@@ -42,7 +41,7 @@ import numpy as np
 from sb3_metashape.experiments import stats
 from sb3_metashape.experiments.config import ConfigError, load_config, merge
 from sb3_metashape.experiments.domains import get_domain
-from sb3_metashape.experiments.methods import get_method
+from sb3_metashape.experiments.methods import agent_arguments, get_method
 from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, Job, check_method_agents, make_backend, run_jobs
 from sb3_metashape.common.files import atomic_write_text
 from sb3_metashape.common.threads import set_torch_threads
@@ -138,9 +137,7 @@ def _tune_section(config: dict[str, Any], domain: str) -> dict[str, Any]:
 def _check_settings(domain: str, overrides: list[dict[str, Any]]) -> None:
     """Refuse a grid setting the stock agent does not take (before any job runs)."""
     agent = get_domain(domain).shaping_agent
-    accepted = {name for cls in agent.__mro__ if "__init__" in vars(cls)
-                for name in inspect.signature(cls.__init__).parameters}
-    unknown = sorted({key for candidate in overrides for key in candidate} - accepted)
+    unknown = sorted({key for candidate in overrides for key in candidate} - agent_arguments(agent))
     if unknown:
         raise ConfigError(f"tune.grid: {agent.__name__} takes no {unknown}")
 
