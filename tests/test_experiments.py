@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sb3_metashape.experiments import runner, sweep
+from sb3_metashape.experiments import backends, runner, sweep
 from sb3_metashape.experiments.cli import main, parse_seeds
 from sb3_metashape.experiments.config import SCALES, ConfigError, config_path, load_config
 from sb3_metashape.experiments.domains import DOMAIN_NAMES, get_domain
@@ -264,7 +264,7 @@ def test_cartpoles_smoke_end_to_end(cartpoles):
 
 def test_rerun_skips_every_finished_job(cartpoles, monkeypatch):
     out, summary = cartpoles
-    monkeypatch.setattr(runner, "execute_job", lambda *args: pytest.fail("a finished job ran again"))
+    monkeypatch.setattr(backends, "execute_job", lambda *args: pytest.fail("a finished job ran again"))
     assert reproduce(out)["methods"] == summary["methods"]
 
 
@@ -278,11 +278,11 @@ def test_interrupted_sweep_resumes_to_the_same_summary(cartpoles, tmp_path, monk
             raise RuntimeError("simulated crash")
         return real(*args)
 
-    monkeypatch.setattr(runner, "execute_job", crash_after_five)
+    monkeypatch.setattr(backends, "execute_job", crash_after_five)
     with pytest.raises(JobError, match="simulated crash"):
         reproduce(tmp_path)
     assert len(result_files(tmp_path)) == 5
-    monkeypatch.setattr(runner, "execute_job", real)
+    monkeypatch.setattr(backends, "execute_job", real)
     assert reproduce(tmp_path)["methods"] == cartpoles[1]["methods"]
 
 
@@ -478,7 +478,7 @@ def test_both_cases_share_one_meta_training_in_meta_out(tmp_path, monkeypatch):
     trained = (meta / "seed0" / "meta" / "ours" / "result.json").read_bytes()
     executed = []
     real = runner.execute_job
-    monkeypatch.setattr(runner, "execute_job", lambda job, *args: executed.append(job.kind) or real(job, *args))
+    monkeypatch.setattr(backends, "execute_job", lambda job, *args: executed.append(job.kind) or real(job, *args))
     adaptation = reproduce(tmp_path / "adaptation", case="adaptation", methods=["ours", "vanilla_maml"],
                            meta_out=meta)
     assert executed and set(executed) == {META_TEST}

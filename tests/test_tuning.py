@@ -6,7 +6,7 @@ import json
 import pytest
 import yaml
 
-from sb3_metashape.experiments import runner, tuning
+from sb3_metashape.experiments import backends, runner, tuning
 from sb3_metashape.experiments.cli import main
 from sb3_metashape.experiments.config import ConfigError, config_path, load_config, merge
 from sb3_metashape.experiments.domains import get_domain
@@ -163,13 +163,13 @@ def test_smoke_tuning_writes_its_table_and_resumes(smoke, monkeypatch):
     assert (out / "tuning_curves.png").stat().st_size > 1000
     assert all(job.result_path(out).exists() for job in jobs)
 
-    monkeypatch.setattr(runner, "execute_job", lambda *args: pytest.fail("a finished job ran again"))
+    monkeypatch.setattr(backends, "execute_job", lambda *args: pytest.fail("a finished job ran again"))
     again = tuning.tune("cartpoles", "smoke", out, workers=1, progress=False)
     assert again["candidates"] == record["candidates"]
 
     monkeypatch.undo()
     ran, real = [], runner.execute_job
-    monkeypatch.setattr(runner, "execute_job", lambda job, *args: ran.append(job.id) or real(job, *args))
+    monkeypatch.setattr(backends, "execute_job", lambda job, *args: ran.append(job.id) or real(job, *args))
     jobs[3].result_path(out).unlink()
     tuning.tune("cartpoles", "smoke", out, workers=1, progress=False)
     assert ran == [jobs[3].id]
@@ -289,6 +289,6 @@ def test_smoke_method_tuning_moves_the_agent_and_resumes(tmp_path, monkeypatch):
     assert all((tmp_path / f"seed{seed}" / "meta" / "policy_maml" / "model.zip").exists() for seed in (0, 1))
     table = (tmp_path / "TUNING.md").read_text()
     assert "--method policy_maml" in table and "As `test.method_agents.policy_maml`:" in table
-    monkeypatch.setattr(runner, "execute_job", lambda *args: pytest.fail("a finished job ran again"))
+    monkeypatch.setattr(backends, "execute_job", lambda *args: pytest.fail("a finished job ran again"))
     assert tuning.tune("cartpoles", "smoke", tmp_path, workers=1, progress=False,
                        method="policy_maml")["candidates"] == record["candidates"]

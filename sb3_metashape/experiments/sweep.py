@@ -21,7 +21,8 @@ from sb3_metashape.experiments.domains import get_domain
 from sb3_metashape.experiments.methods import METHODS
 from sb3_metashape.experiments.report import render_report
 from sb3_metashape.experiments.results import check_counts
-from sb3_metashape.experiments.runner import META_TRAIN, Job, Split, make_backend, plan, run_jobs
+from sb3_metashape.experiments.backends import make_backend
+from sb3_metashape.experiments.runner import META_TRAIN, Job, Split, plan, run_jobs
 from sb3_metashape.common.files import atomic_write_text
 from sb3_metashape.shaping.wrappers import Potential
 from sb3_metashape.common.threads import set_torch_threads

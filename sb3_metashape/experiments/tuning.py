@@ -42,7 +42,8 @@ from sb3_metashape.experiments import stats
 from sb3_metashape.experiments.config import ConfigError, load_config, merge
 from sb3_metashape.experiments.domains import get_domain
 from sb3_metashape.experiments.methods import agent_arguments, get_method
-from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, Job, check_method_agents, make_backend, run_jobs
+from sb3_metashape.experiments.backends import make_backend
+from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, Job, check_method_agents, run_jobs
 from sb3_metashape.common.files import atomic_write_text
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
