@@ -273,6 +273,9 @@ def test_a_methods_own_argument_its_agent_does_not_take_is_refused_before_any_jo
     with pytest.raises(ValueError, match=rf"test.method_agents.{method}: {agent} takes no \['learnin_rate'\]"):
         plan("cartpoles", "adaptation", merge(config, {"test": {"method_agents": {method: {"learnin_rate": 0.1}}}}),
              [0], [method])
+    with pytest.raises(ValueError, match=r"takes no \['kwargs'\]"):  # the name of **kwargs is not an argument
+        plan("cartpoles", "adaptation", merge(config, {"test": {"method_agents": {method: {"kwargs": {}}}}}), [0],
+             [method])
     valid = {"learning_rate": 0.1, "batch_size": 32} if method != "policy_maml" else {"learning_rate": 0.1}
     plan("cartpoles", "adaptation", merge(config, {"test": {"method_agents": {method: valid}}}), [0], [method])
 

@@ -71,9 +71,11 @@ AdaptFn = Callable[[Context, Path | None, gym.Env, dict[str, Any]], BaseAlgorith
 
 
 def agent_arguments(cls: type) -> set[str]:
-    """The argument names of ``cls``'s constructors, over its base classes (SB3's pass theirs on with ``**kwargs``)."""
+    """The argument names of ``cls``'s constructors, over its base classes (SB3's pass theirs on with ``**kwargs``);
+    not ``self`` nor the names of ``*args`` and ``**kwargs``."""
     return {name for klass in cls.__mro__ if "__init__" in vars(klass)
-            for name in inspect.signature(klass.__init__).parameters}
+            for name, parameter in inspect.signature(klass.__init__).parameters.items()
+            if name != "self" and parameter.kind not in (parameter.VAR_POSITIONAL, parameter.VAR_KEYWORD)}
 
 
 @dataclass(frozen=True)
