@@ -8,8 +8,13 @@ import pytest
 import torch as th
 from torch import nn
 
+from stable_baselines3.common.utils import set_random_seed
+
 from sb3_metashape.experiments.config import load_config, merge
+from sb3_metashape.experiments.domains import get_domain
+from sb3_metashape.experiments.methods import CHECKPOINT_FILE, MODEL_FILE, PolicyGradientMetaTraining
 from sb3_metashape.experiments.runner import META_TRAIN, Job
+from sb3_metashape.lirpg import LIRPGMeta
 from sb3_metashape.meta_test import PolicyGradient
 from sb3_metashape.policy_maml import NoRML, PolicyMAML
 from sb3_metashape.policy_maml.maml_rl import (
@@ -20,7 +25,7 @@ from sb3_metashape.policy_maml.maml_rl import (
     inner_step,
     trpo_step,
 )
-from sb3_metashape.tasks import CartPoles, TaskSampler
+from sb3_metashape.tasks import CartPoles, TaskSampler, TaskSet
 
 from bandits import TwoArmedBandits
 
@@ -276,3 +281,55 @@ def test_a_loaded_model_goes_on_learning(tmp_path):
     loaded = PolicyMAML.load(tmp_path / "policy_maml.zip", device="cpu")
     loaded.learn(60, reset_num_timesteps=False)
     assert (loaded.num_timesteps, loaded._n_updates) == (120, 2)
+
+
+@pytest.mark.parametrize("cls", [NoRML, LIRPGMeta])
+def test_an_interrupted_meta_training_resumes_to_the_model_an_uninterrupted_one_ends_with(tmp_path, monkeypatch, cls):
+    config = load_config("cartpoles", "smoke")  # 600 env steps: 10 iterations of 3 tasks x 20 steps
+    ctx = get_domain("cartpoles").context(config, seed=0)
+    train = TaskSet(ctx.distribution, [ctx.distribution.task(k) for k in range(4)], name="train")
+    training = PolicyGradientMetaTraining(cls, checkpoint_iterations=3)
+    set_random_seed(0)  # as the runner does at a job's start
+    reference = training.model(ctx, train).learn(config["meta"]["total_timesteps"])
+
+    save = PolicyGradientMetaTraining.save_checkpoint
+    written: list[int] = []
+
+    def save_then_stop(model, path):  # the machine goes away after the second checkpoint
+        save(model, path)
+        written.append(model.num_timesteps)
+        if len(written) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(PolicyGradientMetaTraining, "save_checkpoint", staticmethod(save_then_stop))
+    set_random_seed(0)
+    with pytest.raises(KeyboardInterrupt):
+        training(ctx, train, tmp_path)
+    assert written == [180, 360] and (tmp_path / CHECKPOINT_FILE).is_file() and not (tmp_path / MODEL_FILE).exists()
+    set_random_seed(7)  # a new process: other random states until the checkpoint's are restored
+    trained = training(ctx, train, tmp_path)
+    assert written == [180, 360, 540]  # the resumed run went on from 360
+    assert (trained.env_steps, trained.updates) == (reference.num_timesteps, reference._n_updates) == (600, 20)
+    assert not (tmp_path / CHECKPOINT_FILE).exists()
+    resumed = cls.load(tmp_path / MODEL_FILE, device="cpu")
+    for mine, theirs in ((resumed.policy, reference.policy), (getattr(resumed, cls.learned_module),
+                                                               getattr(reference, cls.learned_module))):
+        for name, value in theirs.state_dict().items():
+            assert th.equal(mine.state_dict()[name], value), name
+
+
+def test_a_job_resumes_only_its_own_checkpoint(tmp_path):
+    """A checkpoint left by a job of other inputs (another config, the same folder) is not resumed: the runner
+    removes it before the job starts, and the job meta-trains from the start."""
+    from sb3_metashape.experiments.runner import execute_job, plan
+
+    config = load_config("cartpoles", "smoke")
+    jobs, _ = plan("cartpoles", "adaptation", config, [0], ["policy_maml"])
+    job = next(job for job in jobs if job.kind == META_TRAIN)
+    folder = job.folder(tmp_path)
+    folder.mkdir(parents=True)
+    (folder / ".key").write_text("the key of another config")
+    (folder / CHECKPOINT_FILE).write_bytes(b"not a checkpoint of this job")
+    result = execute_job(job, tmp_path)
+    assert (result["env_steps"], result["updates"]) == (600, 20)
+    assert (folder / ".key").read_text() == job.key and not (folder / CHECKPOINT_FILE).exists()

@@ -8,6 +8,8 @@ for a stock SB3 agent) or adaptation (an agent that starts from the meta-trained
 from __future__ import annotations
 
 import inspect
+import io
+import random
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,9 +17,11 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
+from sb3_metashape.common.files import atomic_write_bytes
 from sb3_metashape.context import MQLDQN, PEARLDQN
 from sb3_metashape.meta_test import (
     AdaptiveShapingDQN,
@@ -52,6 +56,8 @@ __all__ = ["Adaptation", "Method", "MetaTrained", "METHODS", "MultiTaskMetaTrain
            "policy_kwargs"]
 
 MODEL_FILE = "model.zip"
+#: a long meta-training's state while it runs (hidden: not an artifact of the job)
+CHECKPOINT_FILE = ".checkpoint.pt"
 PRIOR_FILE = "prior.pt"
 
 
@@ -191,10 +197,18 @@ class PolicyGradientMetaTraining:
     of the config's ``meta`` section (one TRPO step per update) and their own settings from its ``policy_maml``
     section.
 
+    On mazes one such meta-training takes hours, so it resumes: every ``checkpoint_iterations`` iterations it writes
+    the model and the random states to :data:`CHECKPOINT_FILE` in the job's folder, and a job that finds one goes on
+    from it. The resumed run ends with the model an uninterrupted one would have (the value head's step size is
+    constant, so splitting ``learn`` changes no schedule). The runner removes a checkpoint of other inputs
+    (:func:`~sb3_metashape.experiments.runner.execute_job`).
+
     :param cls: ``PolicyMAML``, ``NoRML`` or ``LIRPGMeta``
+    :param checkpoint_iterations: meta-iterations between checkpoints
     """
 
     cls: type[PolicyMAML]
+    checkpoint_iterations: int = 20
 
     def model(self, ctx: Context, train: TaskSet) -> PolicyMAML:
         """The untrained model of ``ctx``'s seed on the meta-training tasks ``train``."""
@@ -204,9 +218,37 @@ class PolicyGradientMetaTraining:
                         **ctx.config.get("policy_maml", {}))
 
     def __call__(self, ctx: Context, train: TaskSet, folder: Path) -> MetaTrained:
-        model = self.model(ctx, train).learn(ctx.config["meta"]["total_timesteps"])
+        total = ctx.config["meta"]["total_timesteps"]
+        checkpoint = folder / CHECKPOINT_FILE
+        model = self.resume(checkpoint, train) if checkpoint.exists() else self.model(ctx, train)
+        chunk = self.checkpoint_iterations * model.meta_batch_size * model.steps_per_task
+        while model.num_timesteps < total:
+            model.learn(min(chunk, total - model.num_timesteps), reset_num_timesteps=model.num_timesteps == 0)
+            if model.num_timesteps < total:
+                self.save_checkpoint(model, checkpoint)
         model.save(folder / MODEL_FILE)
+        checkpoint.unlink(missing_ok=True)
         return MetaTrained(folder, model.num_timesteps, model._n_updates)
+
+    @staticmethod
+    def save_checkpoint(model: PolicyMAML, path: Path) -> None:
+        """Write ``model`` and the torch, numpy and ``random`` states to ``path`` at once (one atomic file)."""
+        saved = io.BytesIO()
+        model.save(saved)
+        state = {"model": saved.getvalue(), "torch": th.get_rng_state(), "numpy": np.random.get_state(),
+                 "random": random.getstate()}
+        buffer = io.BytesIO()
+        th.save(state, buffer)
+        atomic_write_bytes(path, buffer.getvalue())
+
+    def resume(self, path: Path, train: TaskSet) -> PolicyMAML:
+        """The model of the checkpoint at ``path``, on ``train``, with the random states it was written with."""
+        state = th.load(path, weights_only=False)
+        model = self.cls.load(io.BytesIO(state["model"]), task_sampler=train, device="cpu")
+        th.set_rng_state(state["torch"])  # after load: loading seeds the generators again
+        np.random.set_state(state["numpy"])
+        random.setstate(state["random"])
+        return model
 
 
 # --- shaping-only potentials ---------------------------------------------------------------------------------

@@ -38,6 +38,7 @@ from sb3_metashape.experiments.evaluation import checkpoints, meta_test
 from sb3_metashape.experiments.methods import METHODS, agent_arguments, get_method, method_agent_kwargs
 from sb3_metashape.experiments.results import RESULT_FORMAT, file_digest, read_result, write_result
 from sb3_metashape.tasks import TaskSet
+from sb3_metashape.common.files import atomic_write_text
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
 
@@ -213,6 +214,19 @@ def check_method_agents(domain: str, config: dict[str, Any]) -> None:
 
 
 # --- executing one job (in whichever process the backend chose) ---------------------------------------------
+def _claim(folder: Path, key: str) -> None:
+    """Make ``folder`` the folder of the job with ``key``: the hidden files there (a resumable meta-training's
+    checkpoint) of a job with other inputs are removed first, so that a job resumes only its own."""
+    stamp = folder / ".key"
+    if stamp.is_file() and stamp.read_text() == key:
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    for path in folder.glob(".*"):
+        if path.is_file():
+            path.unlink()
+    atomic_write_text(stamp, key)
+
+
 def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int = 0) -> dict[str, Any]:
     """Run ``job`` and write its result file atomically (artifacts first, the result last).
 
@@ -232,7 +246,7 @@ def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int 
     if job.kind == META_TRAIN:
         assert method.meta_train is not None, f"{method.name} does not meta-train"
         folder = job.folder(out)
-        folder.mkdir(parents=True, exist_ok=True)
+        _claim(folder, job.key)
         distribution = ctx.distribution
         train = TaskSet(distribution, [distribution.task(k) for k in job.train_indices],
                         name=f"{distribution.name}-train{job.seed}")

@@ -73,6 +73,11 @@ small:                        # all methods, seeds 0-4, 2 unseen maps per seed (
     tasks_per_seed: 2
     total_gradient_steps: 5000  # the small horizon
     eval_interval: 500
+    methods:                  # sb3-metashape tune --method <name> (docs/tuning.md): the step size of the
+      policy_maml:            # policy-gradient meta-test steps (test.method_agents), on the sweep's horizon;
+        grid: {learning_rate: [0.1, 0.01, 0.001, 0.0001, 0.00001]}   # decades over CartPoles' two choices
+      norml:
+        grid: {learning_rate: [0.1, 0.01, 0.001, 0.0001, 0.00001]}
 
 paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tasks, 40 test maps
   split: {n_train: 1000, n_test: 40}
