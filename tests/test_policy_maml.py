@@ -333,3 +333,12 @@ def test_a_job_resumes_only_its_own_checkpoint(tmp_path):
     result = execute_job(job, tmp_path)
     assert (result["env_steps"], result["updates"]) == (600, 20)
     assert (folder / ".key").read_text() == job.key and not (folder / CHECKPOINT_FILE).exists()
+
+
+def test_a_corrupt_checkpoint_is_refused_with_its_path(tmp_path):
+    config = load_config("cartpoles", "smoke")
+    ctx = get_domain("cartpoles").context(config, seed=0)
+    train = TaskSet(ctx.distribution, [ctx.distribution.task(k) for k in range(4)], name="train")
+    (tmp_path / CHECKPOINT_FILE).write_bytes(b"half a checkpoint")
+    with pytest.raises(ValueError, match=r"\.checkpoint\.pt is not a readable checkpoint of a PolicyMAML .*delete it"):
+        PolicyGradientMetaTraining(PolicyMAML)(ctx, train, tmp_path)

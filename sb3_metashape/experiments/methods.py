@@ -242,9 +242,16 @@ class PolicyGradientMetaTraining:
         atomic_write_bytes(path, buffer.getvalue())
 
     def resume(self, path: Path, train: TaskSet) -> PolicyMAML:
-        """The model of the checkpoint at ``path``, on ``train``, with the random states it was written with."""
-        state = th.load(path, weights_only=False)
-        model = self.cls.load(io.BytesIO(state["model"]), task_sampler=train, device="cpu")
+        """The model of the checkpoint at ``path``, on ``train``, with the random states it was written with.
+
+        :raises ValueError: ``path`` is not a readable checkpoint of ``cls``
+        """
+        try:
+            state = th.load(path, weights_only=False)
+            model = self.cls.load(io.BytesIO(state["model"]), task_sampler=train, device="cpu")
+        except Exception as exc:
+            raise ValueError(f"{path} is not a readable checkpoint of a {self.cls.__name__} meta-training ({exc!r}); "
+                             "delete it to meta-train from the start") from exc
         th.set_rng_state(state["torch"])  # after load: loading seeds the generators again
         np.random.set_state(state["numpy"])
         random.setstate(state["random"])
