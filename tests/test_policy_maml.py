@@ -283,9 +283,11 @@ def test_a_loaded_model_goes_on_learning(tmp_path):
     assert (loaded.num_timesteps, loaded._n_updates) == (120, 2)
 
 
-@pytest.mark.parametrize("cls", [NoRML, LIRPGMeta])
-def test_an_interrupted_meta_training_resumes_to_the_model_an_uninterrupted_one_ends_with(tmp_path, monkeypatch, cls):
-    config = load_config("cartpoles", "smoke")  # 600 env steps: 10 iterations of 3 tasks x 20 steps
+@pytest.mark.parametrize("cls, total, counts", [(NoRML, 600, (600, 20)), (LIRPGMeta, 630, (660, 22))])
+def test_an_interrupted_meta_training_resumes_to_the_model_an_uninterrupted_one_ends_with(tmp_path, monkeypatch, cls,
+                                                                                          total, counts):
+    # iterations of 3 tasks x 20 env steps; 630 is not a whole number of them (learn ends the 11th)
+    config = merge(load_config("cartpoles", "smoke"), {"meta": {"total_timesteps": total}})
     ctx = get_domain("cartpoles").context(config, seed=0)
     train = TaskSet(ctx.distribution, [ctx.distribution.task(k) for k in range(4)], name="train")
     training = PolicyGradientMetaTraining(cls, checkpoint_iterations=3)
@@ -309,7 +311,7 @@ def test_an_interrupted_meta_training_resumes_to_the_model_an_uninterrupted_one_
     set_random_seed(7)  # a new process: other random states until the checkpoint's are restored
     trained = training(ctx, train, tmp_path)
     assert written == [180, 360, 540]  # the resumed run went on from 360
-    assert (trained.env_steps, trained.updates) == (reference.num_timesteps, reference._n_updates) == (600, 20)
+    assert (trained.env_steps, trained.updates) == (reference.num_timesteps, reference._n_updates) == counts
     assert not (tmp_path / CHECKPOINT_FILE).exists()
     resumed = cls.load(tmp_path / MODEL_FILE, device="cpu")
     for mine, theirs in ((resumed.policy, reference.policy), (getattr(resumed, cls.learned_module),
@@ -342,3 +344,13 @@ def test_a_corrupt_checkpoint_is_refused_with_its_path(tmp_path):
     (tmp_path / CHECKPOINT_FILE).write_bytes(b"half a checkpoint")
     with pytest.raises(ValueError, match=r"\.checkpoint\.pt is not a readable checkpoint of a PolicyMAML .*delete it"):
         PolicyGradientMetaTraining(PolicyMAML)(ctx, train, tmp_path)
+
+
+def test_a_jobs_own_folder_keeps_its_checkpoint_and_loses_the_leftovers_of_a_killed_write(tmp_path):
+    from sb3_metashape.experiments.runner import _claim
+
+    (tmp_path / ".key").write_text("k")
+    (tmp_path / CHECKPOINT_FILE).write_bytes(b"the job's own")
+    (tmp_path / f".{CHECKPOINT_FILE}.0123.tmp").write_bytes(b"half written when the machine went away")
+    _claim(tmp_path, "k")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [CHECKPOINT_FILE, ".key"]

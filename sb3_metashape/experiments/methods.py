@@ -217,13 +217,22 @@ class PolicyGradientMetaTraining:
         return self.cls(ctx.domain.policy, train, seed=ctx.seed, device="cpu", **shared,
                         **ctx.config.get("policy_maml", {}))
 
+    def __post_init__(self) -> None:
+        if self.checkpoint_iterations < 1:
+            raise ValueError(f"checkpoint_iterations must be >= 1, got {self.checkpoint_iterations}")
+
     def __call__(self, ctx: Context, train: TaskSet, folder: Path) -> MetaTrained:
         total = ctx.config["meta"]["total_timesteps"]
         checkpoint = folder / CHECKPOINT_FILE
         model = self.resume(checkpoint, train) if checkpoint.exists() else self.model(ctx, train)
+        if callable(model.learning_rate):
+            raise ValueError("a learning-rate schedule would change when learn is split at the checkpoints")
         chunk = self.checkpoint_iterations * model.meta_batch_size * model.steps_per_task
         while model.num_timesteps < total:
-            model.learn(min(chunk, total - model.num_timesteps), reset_num_timesteps=model.num_timesteps == 0)
+            before = model.num_timesteps
+            model.learn(min(chunk, total - before), reset_num_timesteps=before == 0)
+            if model.num_timesteps == before:
+                raise RuntimeError(f"{self.cls.__name__}.learn stopped without an iteration at {before} env steps")
             if model.num_timesteps < total:
                 self.save_checkpoint(model, checkpoint)
         model.save(folder / MODEL_FILE)
@@ -232,11 +241,12 @@ class PolicyGradientMetaTraining:
 
     @staticmethod
     def save_checkpoint(model: PolicyMAML, path: Path) -> None:
-        """Write ``model`` and the torch, numpy and ``random`` states to ``path`` at once (one atomic file)."""
+        """Write ``model``, its task generator's state and the torch, numpy and ``random`` states to ``path`` at once
+        (one atomic file)."""
         saved = io.BytesIO()
         model.save(saved)
-        state = {"model": saved.getvalue(), "torch": th.get_rng_state(), "numpy": np.random.get_state(),
-                 "random": random.getstate()}
+        state = {"model": saved.getvalue(), "tasks": model._task_rng.bit_generator.state,
+                 "torch": th.get_rng_state(), "numpy": np.random.get_state(), "random": random.getstate()}
         buffer = io.BytesIO()
         th.save(state, buffer)
         atomic_write_bytes(path, buffer.getvalue())
@@ -249,12 +259,13 @@ class PolicyGradientMetaTraining:
         try:
             state = th.load(path, weights_only=False)
             model = self.cls.load(io.BytesIO(state["model"]), task_sampler=train, device="cpu")
+            model._task_rng.bit_generator.state = state["tasks"]  # not left to the pickled copy in SB3's data
+            th.set_rng_state(state["torch"])  # after load: loading seeds the generators again
+            np.random.set_state(state["numpy"])
+            random.setstate(state["random"])
         except Exception as exc:
             raise ValueError(f"{path} is not a readable checkpoint of a {self.cls.__name__} meta-training ({exc!r}); "
                              "delete it to meta-train from the start") from exc
-        th.set_rng_state(state["torch"])  # after load: loading seeds the generators again
-        np.random.set_state(state["numpy"])
-        random.setstate(state["random"])
         return model
 
 

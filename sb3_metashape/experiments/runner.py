@@ -216,15 +216,16 @@ def check_method_agents(domain: str, config: dict[str, Any]) -> None:
 # --- executing one job (in whichever process the backend chose) ---------------------------------------------
 def _claim(folder: Path, key: str) -> None:
     """Make ``folder`` the folder of the job with ``key``: the hidden files there (a resumable meta-training's
-    checkpoint) of a job with other inputs are removed first, so that a job resumes only its own."""
+    checkpoint) of a job with other inputs are removed first, so that a job resumes only its own; so are the
+    temporary files of a write that was killed."""
     stamp = folder / ".key"
-    if stamp.is_file() and stamp.read_text() == key:
-        return
+    own = stamp.is_file() and stamp.read_text() == key
     folder.mkdir(parents=True, exist_ok=True)
-    for path in folder.glob(".*"):
+    for path in folder.glob(".*.tmp" if own else ".*"):
         if path.is_file():
-            path.unlink()
-    atomic_write_text(stamp, key)
+            path.unlink(missing_ok=True)
+    if not own:
+        atomic_write_text(stamp, key)
 
 
 def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int = 0) -> dict[str, Any]:
