@@ -64,6 +64,9 @@ small:                        # all methods, seeds 0-4, 2 unseen maps per seed (
     eval_interval: 500
     n_eval_episodes: 3        # random starts: average a few episodes
     shaping_network: {policy: MlpPolicy}   # shaping only: stock DQN with SB3's MLP on the flattened frame; V_theta stays the CNN
+    method_agents:            # the SGD step size of the policy-gradient meta-test steps, chosen by `sb3-metashape
+      policy_maml: {learning_rate: 0.01}    # tune --method <name> --scale small --seeds 0` (seed 0 only: its
+      norml: {learning_rate: 0.00001}       # meta-training takes ~2 h): docs/results/tuning/mazes-<name>/TUNING.md
   tune:                       # sb3-metashape tune (docs/tuning.md): NO SHAPING (stock DQN, MLP) on meta-training mazes only
     grid:                     # 2 x 2 x 2 = 8 candidates over test.agent
       learning_rate: [0.0005, 0.001]
