@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
 import numpy as np
 import torch as th
@@ -71,12 +72,13 @@ def main() -> None:
     print(f"{len(states)} states; a uniform policy has entropy {math.log(n_actions):.2f} "
           f"and largest probability {1 / n_actions:.2f}")
     print("| method | theta | mean entropy | mean largest probability |\n|---|---|---|---|")
-    for name, cls in METHODS.items():
-        path = f"{args.meta_out}/seed{args.seed}/meta/{name}/{MODEL_FILE}"
-        try:
-            trained = cls.load(path, task_sampler=train, device="cpu")
-        except FileNotFoundError:
-            continue
+    found = {name: Path(args.meta_out) / f"seed{args.seed}" / "meta" / name / MODEL_FILE for name in METHODS}
+    found = {name: path for name, path in found.items() if path.exists()}
+    if not found:
+        raise SystemExit(f"no meta-trained {' or '.join(METHODS)} model for seed {args.seed} under {args.meta_out}")
+    for name, path in found.items():
+        cls = METHODS[name]
+        trained = cls.load(path, task_sampler=train, device="cpu")
         set_random_seed(args.seed)
         fresh = PolicyGradientMetaTraining(cls).model(ctx, train)
         for label, model in (("meta-trained", trained), ("fresh init", fresh)):
