@@ -20,7 +20,7 @@ from sb3_metashape.experiments.config import SCALES, ConfigError, config_path, l
 from sb3_metashape.experiments.domains import DOMAIN_NAMES, get_domain
 from sb3_metashape.experiments.report import method_label, render_report
 from sb3_metashape.experiments.results import CountsMismatchError, ResultFileError
-from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, JobError, plan
+from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, PRIOR_QUALITY, JobError, plan
 from sb3_metashape.experiments.stats import Curves, auc, ours_beats, summarize
 
 def reproduce(out: Path, domain: str = "cartpoles", case: str = "shaping", **kwargs):
@@ -83,7 +83,9 @@ def test_paper_scale_has_the_papers_numbers():
     def iterations(meta):
         return meta["total_timesteps"] // (meta["meta_batch_size"] * meta["steps_per_task"])
 
-    expected = {"cartpoles": (500, 40, 200), "mazes": (1000, 40, 1000), "coinrun": (2000, 1000, 1500)}
+    # the paper's task counts and meta-iterations; CartPoles meta-tests 8 of its 40 tasks per seed (what its sweeps
+    # afford on this machine, docs/experiments.md)
+    expected = {"cartpoles": (500, 8, 200), "mazes": (1000, 40, 1000), "coinrun": (2000, 1000, 1500)}
     for domain, (n_train, n_test, n_iterations) in expected.items():
         config = load_config(domain, "paper")
         assert (config["split"]["n_train"], config["split"]["n_test"]) == (n_train, n_test)
@@ -142,13 +144,17 @@ def test_plan_shares_the_split_and_schedules_meta_training_first():
     config = load_config("cartpoles", "smoke")
     jobs, splits = plan("cartpoles", "adaptation", config, [0, 1], ["ours", "vanilla_maml", "naive_averaging"])
     kinds = [job.kind for job in jobs]
-    assert kinds == sorted(kinds, key=lambda k: k != META_TRAIN)  # every meta-train job before any meta-test job
+    order = [META_TRAIN, PRIOR_QUALITY, META_TEST]  # meta-training first, then the jobs that read it
+    assert kinds == sorted(kinds, key=order.index)
     assert sorted(j.method for j in jobs if j.kind == META_TRAIN and j.seed == 0) == ["naive_averaging", "ours"]
+    assert sorted(j.method for j in jobs if j.kind == PRIOR_QUALITY and j.seed == 0) == ["naive_averaging", "ours"]
     for job in jobs:
         split = splits[job.seed]
         if job.kind == META_TEST:
             assert job.task_index in split.test
             assert job.dependency.method == ("ours" if job.method == "vanilla_maml" else job.method)
+        elif job.kind == PRIOR_QUALITY:  # every meta-learned potential, on its seed's test tasks
+            assert job.test_indices == split.test and job.dependency.method == job.method
         else:
             assert job.train_indices == split.train
     assert not set(splits[0].train) & set(splits[0].test) and splits[0] != splits[1]
@@ -298,6 +304,12 @@ class _FakeJob:
     def load(self, out):
         return {"job": self.id, "loaded": True}
 
+    def has_artifacts(self, out, record):
+        return True
+
+    def reads(self, record, dependency_record):
+        return True
+
 
 class _InlineBackend:
     """Runs each job at submission, one slot, and records the order; ``fail`` names jobs that raise."""
@@ -417,7 +429,7 @@ def test_corrupt_or_stale_results_are_refused_by_name(cartpoles, tmp_path):
         reproduce(out)
     shutil.copy(cartpoles[0] / "seed0/meta/ours/result.json", path)
     (out / "seed0/meta/mddqn/prior.pt").write_bytes(b"not a prior")
-    with pytest.raises(ResultFileError, match="prior.pt is missing or changed"):
+    with pytest.raises(ResultFileError, match="prior.pt changed"):
         reproduce(out)
     shutil.copy(cartpoles[0] / "seed0/meta/mddqn/prior.pt", out / "seed0/meta/mddqn/prior.pt")
     config = tmp_path / "other.yaml"
@@ -486,3 +498,96 @@ def test_both_cases_share_one_meta_training_in_meta_out(tmp_path, monkeypatch):
     assert not list(tmp_path.glob("shaping/seed0/meta")) and not list(tmp_path.glob("adaptation/seed0/meta"))
     assert shaping["methods"]["ours"]["counts"]["meta_train"] == adaptation["methods"]["ours"]["counts"]["meta_train"]
     assert json.loads((tmp_path / "adaptation" / "run.json").read_text())["meta_out"] == str(meta)
+
+
+# --- a sweep in shards over sessions that do not share a disk ---------------------------------------------------
+SHARD_METHODS = ["ours", "no_shaping"]
+
+
+def _artifacts(*folders):
+    return sorted(p for folder in folders for name in ("model.zip", "prior.pt") for p in folder.rglob(name))
+
+
+def _comparable(summary):
+    """A summary less what differs between two runs of the same jobs: wall times and where the folders are."""
+    return {key: value for key, value in summary.items() if key not in ("wall_time_s", "run", "rebuilds")}
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """Seeds 0 and 1 of a CartPoles smoke sweep in one call, its meta-training beside it as the docs lay it out."""
+    out = tmp_path_factory.mktemp("uninterrupted")
+    return reproduce(out / "shaping", seeds=[0, 1], methods=SHARD_METHODS, meta_out=out / "meta")
+
+
+@pytest.fixture
+def sharded(tmp_path, monkeypatch):
+    """The same sweep as two shards, seed 0 then seed 1, every model and prior file deleted after each, as a new
+    session's clone would lack them; yields the two folders and a list of the jobs each later call executes."""
+    records, meta = tmp_path / "shaping", tmp_path / "meta"
+    for seed in (0, 1):
+        reproduce(records, seeds=[seed], methods=SHARD_METHODS, meta_out=meta)
+        for path in _artifacts(records, meta):
+            path.unlink()
+    executed = []
+    real = runner.execute_job
+    monkeypatch.setattr(backends, "execute_job", lambda job, *args: executed.append(job.id) or real(job, *args))
+    yield records, meta, executed
+
+
+def test_shards_with_their_artifacts_gone_run_no_job_again_and_sum_up_to_one_run(uninterrupted, sharded):
+    records, meta, executed = sharded
+    summary = reproduce(records, seeds=[0, 1], meta_out=meta)  # the folder's methods
+    assert executed == [] and not _artifacts(records, meta)
+    assert _comparable(summary) == _comparable(uninterrupted)
+    assert summary["coverage"] == {"seeds": [0, 1], "protocol_seeds": [0, 1, 2, 3, 4], "complete": False,
+                                   "incomplete": {}}
+    assert (records / "REPORT.md").read_text().startswith(
+        "**Partial sweep**: seeds 0-1 of the protocol's 0-4 are in")
+    with pytest.raises(sweep.SweepFolderError, match="same --methods"):
+        reproduce(records, seeds=[0], methods=["ours"], meta_out=meta)
+
+
+def test_a_shard_whose_records_are_deleted_runs_again_on_its_own(uninterrupted, sharded):
+    records, meta, executed = sharded
+    for path in [*records.glob("seed1/**/*.json"), *meta.glob("seed1/**/*.json")]:
+        path.unlink()
+    partial = json.loads((records / "run.json").read_text())
+    assert reproduce(records, seeds=[0], meta_out=meta)["coverage"]["incomplete"] == {1: {"recorded": 0, "jobs": 6}}
+    assert executed == [] and partial["seeds"] == [0, 1]
+    summary = reproduce(records, seeds=[1], meta_out=meta)
+    assert executed and all(job_id.startswith("seed1/") for job_id in executed)
+    assert len(executed) == 1 + 1 + 2 * 2  # OURS' meta-training and its prior quality, 2 methods x 2 tasks
+    assert _comparable(summary) == _comparable(uninterrupted)
+
+
+def test_a_rebuilt_meta_training_that_matches_its_record_keeps_the_jobs_recorded_from_it(uninterrupted, sharded):
+    records, meta, executed = sharded
+    pending = sorted(records.glob("seed0/test/shaping/ours/*.json"))[0]
+    pending.unlink()  # a job that needs OURS' artifacts of seed 0, which are gone
+    summary = reproduce(records, seeds=[0], meta_out=meta)
+    assert executed == ["seed0/meta/ours", f"seed0/test/shaping/ours/{pending.stem}"]
+    assert [entry["rebuilds"][0]["weights_matched"] for entry in summary["rebuilds"]] == [True]
+    assert "weights matched that record" in (records / "REPORT.md").read_text()
+    assert _comparable(summary) == _comparable(uninterrupted)
+
+
+def test_a_rebuilt_meta_training_that_differs_from_its_record_runs_every_job_that_read_it_again(uninterrupted,
+                                                                                                sharded):
+    """As on another CPU: the record names other weights (here: doctored, with the jobs recorded from them)."""
+    records, meta, executed = sharded
+    readers = [*records.glob("seed0/test/shaping/ours/*.json"), meta / "seed0/prior_quality/ours.json"]
+    for path in [meta / "seed0/meta/ours/result.json", *readers]:
+        record = json.loads(path.read_text())
+        weights = record["weights" if path.name == "result.json" else "meta_train_weights"]
+        weights["prior.pt"] = "0" * 64
+        path.write_text(json.dumps(record))
+    pending = readers.pop(0)
+    pending.unlink()
+    summary = reproduce(records, seeds=[0], meta_out=meta)
+    assert executed[0] == "seed0/meta/ours"
+    assert sorted(executed[1:]) == sorted(["seed0/prior_quality/ours", *(f"seed0/test/shaping/ours/{p.stem}"
+                                                                         for p in [pending, *readers[:-1]])])
+    assert [entry["rebuilds"][0]["weights_matched"] for entry in summary["rebuilds"]] == [False]
+    assert "the seed uses one prior" in (records / "REPORT.md").read_text()
+    assert _comparable(summary) == _comparable(uninterrupted)

@@ -152,7 +152,7 @@ def report(gates: list) -> str:
 
 def test_report_first_line_when_a_gate_fails():
     text = report([bar("a"), bar("b", name="b_learns")])
-    first = text.splitlines()[0]
+    first = text.splitlines()[2]  # after the line of the seeds that are in
     assert first.startswith("**This scale cannot rank methods**") and "`b_learns` (failed)" in first
     assert "a_learns" not in first
     assert "| `b_learns` | share of B's tasks with final return >= 80; passes if >= 0.5 | 0.00 [0.00, 0.00] | " \
@@ -161,14 +161,15 @@ def test_report_first_line_when_a_gate_fails():
 
 
 def test_report_first_line_when_a_gate_is_skipped():
-    first = report([bar("a"), bar("oracle", name="oracle_solves")]).splitlines()[0]
+    first = report([bar("a"), bar("oracle", name="oracle_solves")]).splitlines()[2]
     assert first.startswith("**This scale cannot rank methods**")
     assert "`oracle_solves` (skipped: oracle did not run in this sweep)" in first
 
 
 def test_report_first_line_when_all_gates_pass():
     text = report([bar("a"), comparison("a", "b")])
-    assert text.splitlines()[0].startswith("The references separate: all 2 reference gates")
+    assert text.splitlines()[2].startswith("The references separate: all 2 reference gates")
+    assert text.splitlines()[0] == "Seeds 0."  # a summary without coverage (not a sweep's)
     assert ("| `a_beats_b` | P(A > B) on the AUC; passes if its 95% CI lies above 0.5 | 1.00 [1.00, 1.00] "
             "| pass |") in text
     assert text.index("## Reference gates") < text.index("# sb3-metashape: cartpoles") < text.index("## Results")
@@ -176,7 +177,7 @@ def test_report_first_line_when_all_gates_pass():
 
 def test_report_first_line_without_gates():
     text = report([])
-    assert text.splitlines()[0] == ("**This scale cannot rank methods**: no reference gates are declared for "
+    assert text.splitlines()[2] == ("**This scale cannot rank methods**: no reference gates are declared for "
                                     "cartpoles/shaping at scale small (docs/experiments.md#gates).")
     assert "## Reference gates" not in text
 
@@ -194,6 +195,8 @@ def test_a_smoke_sweep_writes_its_gates(tmp_path):
     finals = np.array([result["curve"]["returns"][-1] for result in results])
     assert len(finals) == 2 and gate["probability"] == np.mean(finals >= 80)
     assert gate["passed"] is (gate["probability"] >= 0.5) and summary["can_rank"] is gate["passed"]
-    first = (tmp_path / "REPORT.md").read_text().splitlines()[0]
+    coverage, _, first = (tmp_path / "REPORT.md").read_text().splitlines()[:3]
+    assert coverage == ("**Partial sweep**: seeds 0 of the protocol's 0-4 are in; every number below is over these "
+                        "seeds only.")
     assert first.startswith("The references separate") if summary["can_rank"] else \
         first.startswith("**This scale cannot rank methods**")

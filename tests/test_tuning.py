@@ -6,10 +6,12 @@ import json
 import pytest
 import yaml
 
-from sb3_metashape.experiments import backends, runner, tuning
+from sb3_metashape.experiments import backends, runner, sweep, tuning
 from sb3_metashape.experiments.cli import main
 from sb3_metashape.experiments.config import ConfigError, config_path, load_config, merge
 from sb3_metashape.experiments.domains import get_domain
+from sb3_metashape.experiments.evaluation import make_agent
+from sb3_metashape.experiments.methods import get_method
 from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, plan
 
 
@@ -89,7 +91,7 @@ def test_job_ids_do_not_collide_and_the_sweeps_ids_are_unchanged():
     assert all(job.id.startswith(f"candidates/{job.prefix.split('/')[1]}/seed{job.seed}/test/shaping/no_shaping/")
                for job in jobs)
     sweep_jobs, splits = plan("cartpoles", "shaping", config, [0], ["ours", "no_shaping"])
-    assert [job.id for job in sweep_jobs] == ["seed0/meta/ours"] + [
+    assert [job.id for job in sweep_jobs] == ["seed0/meta/ours", "seed0/prior_quality/ours"] + [
         f"seed0/test/shaping/{name}/task{k}" for name in ("ours", "no_shaping") for k in splits[0].test]
     assert all(job.prefix == "" for job in sweep_jobs) and sweep_jobs[0].kind == META_TRAIN
 
@@ -228,16 +230,25 @@ def test_a_method_tuning_needs_an_adaptation_method_with_a_grid(tmp_path):
     with pytest.raises(ConfigError, match="does not meta-train"):
         tuning.plan_tuning("cartpoles", config, meta_out=tmp_path)
     with pytest.raises(ConfigError, match="lirpg_meta has no adaptation agent"):
-        tuning.plan_tuning("cartpoles", config, method="lirpg_meta")
-    with pytest.raises(ConfigError, match="no tune.methods.ours.grid"):
+        tuning.plan_tuning("cartpoles", config, method="lirpg_meta", case="adaptation")
+    with pytest.raises(ConfigError, match=r"ours takes part in the cases \['shaping', 'adaptation'\].*--case"):
         tuning.plan_tuning("cartpoles", config, method="ours")
+    with pytest.raises(ConfigError, match="a case needs a method"):
+        tuning.plan_tuning("cartpoles", config, case="shaping")
+    # without a grid of its own a method takes tune.grid, whose data per gradient step every method shares
+    with pytest.raises(ConfigError, match=r"tune.grid: .*\['gradient_steps', 'train_freq'\] are the same for every"):
+        tuning.plan_tuning("cartpoles", config, method="ours", case="adaptation")
+    typo = merge(config, {"tune": {"methods": {"ours": {"grid": {"learning_rat": [0.1]}}}}})
+    with pytest.raises(ConfigError, match=r"tune.methods.ours.grid: test.shaping_agents.ours: DQN takes no "):
+        tuning.plan_tuning("cartpoles", typo, method="ours", case="shaping")
     with pytest.raises(ConfigError, match="unknown method"):
         tuning.plan_tuning("cartpoles", config, method="no_such_method")
 
 
 def test_a_method_tuning_of_a_method_that_does_not_meta_train_has_no_meta_job():
-    config = merge(load_config("mazes", "smoke"), {"tune": {"methods": {"random_noise": {"grid": {"batch_size": [8]}}}}})
-    _, jobs, _ = tuning.plan_tuning("mazes", config, method="random_noise")
+    config = merge(load_config("mazes", "smoke"),
+                   {"tune": {"methods": {"random_noise": {"grid": {"target_update_interval": [50]}}}}})
+    _, jobs, _ = tuning.plan_tuning("mazes", config, method="random_noise", case="adaptation")
     assert jobs and all(job.kind == META_TEST and job.dependency is None for job in jobs)
 
 
@@ -254,14 +265,18 @@ def test_a_methods_own_settings_are_in_its_meta_test_keys_only():
     for old, new in zip(before, after):
         assert (old.key != new.key) == (old.kind == META_TEST and old.method == "policy_maml"), old.id
     ours = merge(bare, {"test": {"method_agents": {"ours": {"learning_rate": 0.1}}}})
+    shaped = merge(bare, {"test": {"shaping_agents": {"ours": {"learning_rate": 0.1}}}})
     for case, moves in (("shaping", False), ("adaptation", True)):
-        old, new = (plan("cartpoles", case, c, [0], ["ours"])[0][-1] for c in (bare, ours))
-        assert (old.key != new.key) == moves, case
+        old, new, other = (plan("cartpoles", case, c, [0], ["ours"])[0][-1] for c in (bare, ours, shaped))
+        assert (old.key != new.key) == moves and (old.key != other.key) == (not moves), case
     assert [x.id for x in tuning.plan_tuning("cartpoles", bare)[0]] == \
         [x.id for x in tuning.plan_tuning("cartpoles", changed)[0]]
     for entry in ({"lirpg_meta": {"learning_rate": 0.1}}, {"policy_maml": 0.1}, {"no_such_method": {}}):
         with pytest.raises(ValueError, match="test.method_agents"):
             plan("cartpoles", "adaptation", merge(config, {"test": {"method_agents": entry}}), [0], ["ours"])
+    with pytest.raises(ValueError, match="test.shaping_agents.vanilla_maml: needs a method of the shaping case"):
+        plan("cartpoles", "shaping", merge(config, {"test": {"shaping_agents": {"vanilla_maml": {}}}}), [0],
+             ["ours"])
 
 
 @pytest.mark.parametrize("method, agent", [("policy_maml", "PolicyGradient"), ("rainbow_naive_averaging", "Rainbow"),
@@ -276,7 +291,11 @@ def test_a_methods_own_argument_its_agent_does_not_take_is_refused_before_any_jo
     with pytest.raises(ValueError, match=r"takes no \['kwargs'\]"):  # the name of **kwargs is not an argument
         plan("cartpoles", "adaptation", merge(config, {"test": {"method_agents": {method: {"kwargs": {}}}}}), [0],
              [method])
-    valid = {"learning_rate": 0.1, "batch_size": 32} if method != "policy_maml" else {"learning_rate": 0.1}
+    with pytest.raises(ValueError, match=r"\[.learning_starts.\] are the same for every method"):
+        plan("cartpoles", "adaptation", merge(config, {"test": {"method_agents": {method: {"learning_starts": 32}}}}),
+             [0], [method])
+    valid = {"learning_rate": 0.1, "target_update_interval": 500} if method != "policy_maml" else \
+        {"learning_rate": 0.1}
     plan("cartpoles", "adaptation", merge(config, {"test": {"method_agents": {method: valid}}}), [0], [method])
 
 
@@ -295,3 +314,74 @@ def test_smoke_method_tuning_moves_the_agent_and_resumes(tmp_path, monkeypatch):
     monkeypatch.setattr(backends, "execute_job", lambda *args: pytest.fail("a finished job ran again"))
     assert tuning.tune("cartpoles", "smoke", tmp_path, workers=1, progress=False,
                        method="policy_maml")["candidates"] == record["candidates"]
+
+
+def _config_with(tmp_path, name: str, smoke: dict) -> str:
+    """The packaged CartPoles config with ``smoke`` merged into its smoke block, as file ``name``."""
+    data = yaml.safe_load(config_path("cartpoles").read_text())
+    data["smoke"] = merge(data["smoke"], smoke)
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data))
+    return str(path)
+
+
+def test_a_shaping_methods_own_tuning_reads_the_sweeps_meta_training_on_held_out_tasks(tmp_path):
+    """``--method ours --case shaping``: the grid is merged over ``test.shaping_agents.ours`` (the stock agent's
+    settings with OURS' prior, over ``test.agent``); the candidates meta-test the sweep's own meta-training on the
+    held-out tasks of a method tuning."""
+    config = merge(load_config("cartpoles", "small"),
+                   {"tune": {"methods": {"ours": {"grid": {"learning_rate": [0.001, 0.0001], "n_steps": [1, 3]}}}}})
+    candidates, jobs, tasks = tuning.plan_tuning("cartpoles", config, method="ours", case="shaping", meta_out=tmp_path)
+    _, _, held_out = tuning.plan_tuning("cartpoles", config, method="policy_maml")
+    assert tasks == held_out and len(candidates) == 4
+    for c in candidates:
+        assert c.config["test"]["shaping_agents"]["ours"] == c.overrides == c.settings
+        assert c.config["test"]["agent"] == config["test"]["agent"] and c.settings_key == "test.shaping_agents.ours"
+    trainers = [job for job in jobs if job.kind == META_TRAIN]
+    sweep, _ = plan("cartpoles", "shaping", config, sorted(tasks), ["ours"], meta_out=tmp_path)
+    assert [(j.id, j.key) for j in trainers] == [(j.id, j.key) for j in sweep if j.kind == META_TRAIN]
+    testers = jobs[len(trainers):]
+    assert len(testers) == 4 * sum(len(t) for t in tasks.values())
+    assert all(job.case == "shaping" and job.dependency in trainers for job in testers)
+    no_shaping, no_jobs, _ = tuning.plan_tuning("cartpoles", merge(config, {"tune": {"methods": {
+        "no_shaping": config["tune"]["methods"]["ours"]}}}), method="no_shaping")
+    assert {c.id for c in no_shaping}.isdisjoint(c.id for c in candidates) and all(
+        job.dependency is None and job.case == "shaping" for job in no_jobs)
+
+
+def test_smoke_tuning_of_a_shaping_methods_own_settings_moves_its_agent_only(tmp_path):
+    """Two n-step settings of the stock agent shaped by OURS give different curves; the sweep with the chosen entry
+    in ``test.shaping_agents`` moves OURS' shaping jobs and no other, and the shared mode drops it."""
+    grid = _config_with(tmp_path, "grid.yaml", {"tune": {"methods": {"ours": {"grid": {"n_steps": [1, 3]}}}}})
+    record = tuning.tune("cartpoles", "smoke", tmp_path / "tune", workers=1, progress=False, config_file=grid,
+                         method="ours", case="shaping", meta_out=tmp_path / "meta")
+    assert record["settings_key"] == "test.shaping_agents.ours" and record["case"] == "shaping"
+    first, second = ([t["auc"] for t in c["per_task"]] for c in record["candidates"])
+    assert first != second
+    table = (tmp_path / "tune" / "TUNING.md").read_text()
+    assert "--method ours --case shaping" in table and "As `test.shaping_agents.ours`:" in table
+    assert "DQN shaped by ours" in table
+    chosen = _config_with(tmp_path, "chosen.yaml", {"test": {"shaping_agents": {"ours": {"n_steps": 3}}}})
+    summaries = {mode: sweep.reproduce("cartpoles", "shaping", "smoke", seeds=[0], methods=["ours", "no_shaping"],
+                                       out=tmp_path / mode, workers=1, progress=False, config_file=chosen,
+                                       meta_out=tmp_path / "meta", agent_settings=mode)
+                 for mode in ("per-method", "shared")}
+    per_method, shared = summaries["per-method"], summaries["shared"]
+    assert per_method["methods"]["no_shaping"] == shared["methods"]["no_shaping"]
+
+    def keys(mode, name):
+        return {json.loads(p.read_text())["key"] for p in (tmp_path / mode / "seed0/test/shaping" / name).iterdir()}
+
+    assert keys("per-method", "no_shaping") == keys("shared", "no_shaping")
+    assert keys("per-method", "ours").isdisjoint(keys("shared", "ours"))
+    job = next(j for j in plan("cartpoles", "shaping", load_config("cartpoles", "smoke", chosen), [0], ["ours"],
+                               meta_out=tmp_path / "meta")[0] if j.kind == META_TEST)
+    agent = make_agent(get_method("ours"), job.context(), "shaping", job.task_index, job.dependency.folder(tmp_path))
+    assert agent.n_steps == 3 and agent.learning_rate == load_config("cartpoles", "smoke")["test"]["agent"][
+        "learning_rate"]
+    assert per_method["run"]["agents"]["own"] == {"ours": {"n_steps": 3}} and shared["run"]["agents"]["own"] == {}
+    assert "| OURS | n_steps 3 |" in (tmp_path / "per-method" / "REPORT.md").read_text()
+    assert "One setting for all (`--agent-settings shared`)" in (tmp_path / "shared" / "REPORT.md").read_text()
+    with pytest.raises(sweep.SweepFolderError, match="shared agent settings"):
+        sweep.reproduce("cartpoles", "shaping", "smoke", seeds=[0], out=tmp_path / "shared", workers=1,
+                        progress=False, config_file=chosen, meta_out=tmp_path / "meta")

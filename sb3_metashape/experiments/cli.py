@@ -10,7 +10,7 @@ import sys
 import time
 import traceback
 
-from sb3_metashape.experiments.config import SCALES
+from sb3_metashape.experiments.config import AGENT_SETTINGS, SCALES
 from sb3_metashape.experiments.domains import CASES, DOMAIN_NAMES
 
 __all__ = ["PRIOR_QUALITY_DOMAINS", "build_parser", "main", "parse_seeds"]
@@ -61,31 +61,40 @@ def build_parser() -> argparse.ArgumentParser:
         "reproduce", help="run (or resume) one sweep: a domain, a case, a scale, seeds and methods",
         description="Meta-train every method on each seed, meta-test it on the seed's test tasks, check that all "
         "methods used the same env interactions and updates, and write summary.json, REPORT.md and figures/. "
-        "Finished jobs in --out are not run again.")
+        "Finished jobs in --out are not run again. --seeds is the shard: the report covers every seed recorded in "
+        "--out, and a shard run on a clone that holds only the records runs only the jobs they lack.")
     run.add_argument("--domain", required=True, choices=DOMAIN_NAMES)
     run.add_argument("--case", default="shaping", choices=CASES, help="meta-test case (default: shaping)")
     run.add_argument("--scale", default="smoke", choices=SCALES, help="a block of the domain's config file")
-    run.add_argument("--seeds", type=parse_seeds, default=list(range(5)), help="e.g. 0-4 (default) or 0,2")
+    run.add_argument("--seeds", type=parse_seeds, default=list(range(5)),
+                     help="the seeds to run now, e.g. 0-4 (default) or 0,2")
     run.add_argument("--methods", nargs="+", metavar="METHOD",
-                     help="methods, space- or comma-separated (default: all that take part in the domain and case)")
+                     help="methods, space- or comma-separated (default: the folder's, else all that take part in the "
+                     "domain and case)")
     run.add_argument("--out", required=True, help="output folder, one per domain and case")
     run.add_argument("--meta-out", help="folder of the meta-training jobs (default: --out); the sweeps of both cases "
                      "of a domain meta-train once when given the same one")
+    run.add_argument("--agent-settings", choices=AGENT_SETTINGS, default=AGENT_SETTINGS[0],
+                     help="per-method (default): each method's own meta-test settings of the case over test.agent; "
+                     "shared: test.agent for every method")
     _job_options(run)
     tune = commands.add_parser(
-        "tune", help="choose the shared meta-test agent's settings (or an adaptation method's own) by a grid search "
-        "on meta-training tasks only",
-        description="Meta-test NO SHAPING with every candidate of the config's tune.grid (with --method, that "
-        "method, meta-trained once per seed, with every candidate of tune.methods.<method>.grid) on the first "
-        "meta-training tasks of each seed's split, rank the candidates by mean AUC (then final return), and write "
-        "tuning.json, TUNING.md and tuning_curves.png (docs/tuning.md). Finished jobs in --out are not run again.")
+        "tune", help="choose the shared meta-test agent's settings (or a method's own) by a grid search on tasks no "
+        "sweep tests on",
+        description="Meta-test NO SHAPING with every candidate of the config's tune.grid on the first meta-training "
+        "tasks of each seed's split (with --method, that method in --case, meta-trained once per seed, with every "
+        "candidate of tune.methods.<method>.grid, else of tune.grid, on tasks held out from meta-training and "
+        "meta-testing), rank the candidates by mean AUC (then final return), and write tuning.json, TUNING.md and "
+        "tuning_curves.png (docs/tuning.md). Finished jobs in --out are not run again.")
     tune.add_argument("--domain", required=True, choices=DOMAIN_NAMES)
     tune.add_argument("--scale", default="smoke", choices=SCALES, help="a block of the domain's config file")
-    tune.add_argument("--seeds", type=parse_seeds, help="seeds whose meta-training tasks are used, e.g. 0-2 "
+    tune.add_argument("--seeds", type=parse_seeds, help="seeds whose splits give the tasks, e.g. 0-2 "
                       "(default: the config's tune.seeds)")
-    tune.add_argument("--out", required=True, help="output folder, one per domain and scale")
-    tune.add_argument("--method", default="no_shaping", help="no_shaping (default: the shared test.agent) or an "
-                      "adaptation method whose own test.method_agents settings tune.methods.<method>.grid chooses")
+    tune.add_argument("--out", required=True, help="output folder, one per domain, scale and method")
+    tune.add_argument("--method", help="a method whose own settings are tuned (test.shaping_agents.<method> or "
+                      "test.method_agents.<method>); default: the shared test.agent, on NO SHAPING")
+    tune.add_argument("--case", choices=CASES, help="the case of --method's settings (default: the one case it "
+                      "takes part in)")
     tune.add_argument("--meta-out", help="folder of --method's meta-training jobs (default: --out); give the sweep's "
                       "--meta-out and the sweep reuses them")
     _job_options(tune)
@@ -143,17 +152,21 @@ def main(argv: list[str] | None = None) -> int:
 
             record = tune(args.domain, args.scale, args.out, args.seeds, args.workers, args.backend,
                           args.ray_address, args.torch_threads, args.verbose, args.progress, args.config_file,
-                          args.method, args.meta_out)
-            done = (f"{args.domain} ({args.scale}, {args.method}): {len(record['candidates'])} candidates, best "
+                          args.method, args.meta_out, args.case)
+            done = (f"{args.domain} ({args.scale}, {record['settings_key']}): {len(record['candidates'])} candidates, "
+                    f"best "
                     f"{record['candidates'][0]['id']}; see {args.out}/TUNING.md")
         else:
+            from sb3_metashape.experiments.report import seeds_text
             from sb3_metashape.experiments.sweep import reproduce
 
             summary = reproduce(args.domain, args.case, args.scale, args.seeds,
                                 _methods(args.methods) if args.methods else None, args.out, args.workers,
                                 args.backend, args.ray_address, args.torch_threads, args.verbose, args.progress,
-                                args.config_file, args.meta_out)
-            done = (f"{args.domain}/{args.case} ({args.scale}): {len(summary['methods'])} methods; "
+                                args.config_file, args.meta_out, args.agent_settings)
+            coverage = summary["coverage"]
+            done = (f"{args.domain}/{args.case} ({args.scale}): {len(summary['methods'])} methods, seeds "
+                    f"{seeds_text(coverage['seeds'])} in ({'complete' if coverage['complete'] else 'partial'}); "
                     f"see {args.out}/REPORT.md")
     except (ValueError, RuntimeError, FileNotFoundError) as exc:
         # bad config, folder or prior file, stale results, counts mismatch, failed job

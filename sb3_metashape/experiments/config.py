@@ -11,7 +11,8 @@ resolved config are:
 - ``test``: meta-testing: ``agent`` (keyword arguments of every meta-test agent: the domain's stock SB3 agent,
   DQN or DDPG, and the adaptation agents), ``total_gradient_steps``, ``eval_interval``, ``n_eval_episodes``, and
   optionally ``shaping_network`` (``{policy, policy_kwargs}`` of the shaping case's stock agent, when it is not the
-  meta-trained network's architecture);
+  meta-trained network's architecture), ``shaping_agents`` and ``method_agents`` (``{method: {argument: value}}``:
+  a method's own settings over ``test.agent`` in the shaping and the adaptation case, chosen by per-method tuning);
 - ``random_noise_scale``: standard deviation of RANDOM NOISE SHAPING;
 - ``stats``: ``bootstrap_reps`` and, for CoinRun, ``solved_return`` (a level counts as solved at this return);
 - ``tune``: the grid searches that choose ``test.agent`` and ``test.method_agents``
@@ -29,9 +30,12 @@ from typing import Any
 
 import yaml
 
-__all__ = ["ConfigError", "SCALES", "config_path", "load_config", "merge"]
+__all__ = ["AGENT_SETTINGS", "ConfigError", "SCALES", "config_path", "load_config", "merge"]
 
 SCALES = ("smoke", "small", "paper")
+#: how a sweep sets its meta-test agents: each method with its own settings of the case over ``test.agent``
+#: (``test.shaping_agents``, ``test.method_agents``), or one setting for all (``test.agent`` only)
+AGENT_SETTINGS = ("per-method", "shared")
 SECTIONS = frozenset({"distribution", "split", "meta", "rainbow", "policy_maml", "pearl", "mql", "test", "random_noise_scale", "stats",
                       "tune", "gates"})
 REQUIRED = {
@@ -40,9 +44,9 @@ REQUIRED = {
     "test": ("agent", "total_gradient_steps", "eval_interval", "n_eval_episodes"),
     "stats": ("bootstrap_reps",),
 }
-#: optional keys of ``test``: the shaping case's stock network (``{policy, policy_kwargs}``) and the adaptation
-#: methods' own agent arguments (``{method: {argument: value}}``)
-OPTIONAL_TEST_KEYS = ("shaping_network", "method_agents")
+#: optional keys of ``test``: the shaping case's stock network (``{policy, policy_kwargs}``), and each method's own
+#: agent settings (``{method: {argument: value}}``) in the shaping case (over ``test.agent``) and the adaptation case
+OPTIONAL_TEST_KEYS = ("shaping_network", "shaping_agents", "method_agents")
 
 
 class ConfigError(ValueError):

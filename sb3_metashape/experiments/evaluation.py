@@ -79,7 +79,8 @@ class GradientStepEvaluation(BaseCallback):
 def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder: Path | None) -> BaseAlgorithm:
     """The agent that ``method`` meta-tests with on task ``task_index`` in ``case``.
 
-    In the shaping case it is the domain's stock agent with the arguments of ``test.agent`` (``action_noise``: the
+    In the shaping case it is the domain's stock agent with the arguments of ``test.agent`` and, over them, the
+    method's own ``test.shaping_agents.<method>`` (``action_noise``: the
     standard deviation of :func:`gaussian_action_noise`), and the meta-trained network's architecture unless ``test.shaping_network`` (``{policy, policy_kwargs}``) names another: shaping only
     takes any agent, while the prior stays the meta-trained ``V_theta``.
     """
@@ -92,7 +93,7 @@ def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder:
         env = PotentialShapingWrapper(env, potential, gamma)
     if method.reward is not None:  # a learned reward in place of the task's (LIRPG-META)
         env = IntrinsicRewardWrapper(env, method.reward(ctx, folder, ctx.distribution.task(task_index)))
-    kwargs: dict[str, Any] = dict(ctx.config["test"]["agent"])
+    kwargs: dict[str, Any] = {**ctx.config["test"]["agent"], **method_agent_kwargs(ctx.config, method.name, case)}
     if "action_noise" in kwargs:  # the config gives the std of Gaussian exploration noise (DDPG)
         kwargs["action_noise"] = gaussian_action_noise(env.action_space, kwargs["action_noise"])
     network = ctx.config["test"].get("shaping_network")  # the stock agent's own network, e.g. an MLP on maze frames

@@ -1,4 +1,5 @@
-"""The paper's figures as PNG files, drawn from ``summary.json`` (and, for Figure 2, the meta-learned prior).
+"""The paper's figures as PNG files, drawn from ``summary.json`` (and, for Figure 2, the prior-quality record of the
+meta-learned prior).
 
 - Figure 2: the meta-learned ``V_theta`` beside the true ``V*`` on an unseen maze, with the Spearman correlation
   over all test mazes;
@@ -80,18 +81,17 @@ def _save(fig: Any, path: Path) -> Path:
     return path
 
 
-def value_map(prior: Any, task: Task, correlation: dict[str, Any], path: Path) -> Path:
+def value_map(values: list[list[float | None]], task: Task, correlation: dict[str, Any], path: Path) -> Path:
     """Figure 2: ``V_theta`` at every free cell of an unseen maze (left) beside the true ``V*`` (right).
 
-    :param prior: the meta-learned potential (``prior(observations) -> values``)
+    :param values: the meta-learned potential at every cell of ``task`` (``None`` at walls:
+        :func:`~sb3_metashape.experiments.prior_quality.value_grid`)
     :param task: the maze (a GridMazes task not seen in meta-training)
     :param correlation: Spearman statistics over all test mazes (``median``, ``mean``, ``n_maps``:
         :func:`~sb3_metashape.experiments.stats.value_map_statistics`)
     :param path: the PNG to write
     """
-    cells, observations = GridMazes.free_cell_observations(task)
-    learned = np.full(task.params["walls"].shape, np.nan)
-    learned[cells[:, 0], cells[:, 1]] = prior(observations)
+    learned = np.array(values, dtype=np.float64)  # None -> nan
     true = np.where(task.params["walls"], np.nan, GridMazes.optimal_values(task))
     fig, axes = plt.subplots(1, 2, figsize=(8.4, 4.0))
     for ax, values, label in ((axes[0], learned, "meta-learned $V_\\theta$"), (axes[1], true, "true $V^*$")):

@@ -51,9 +51,9 @@ from sb3_metashape.shaping.wrappers import Potential
 from sb3_metashape.tasks import GridMazes, Task, TaskSet
 from sb3_metashape.tasks.meta_batch import MetaBatchVecEnv
 
-__all__ = ["Adaptation", "Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "OraclePotential",
-           "PolicyGradientMetaTraining", "agent_arguments", "get_method", "meta_test_agent_kwargs", "method_agent_kwargs",
-           "policy_kwargs"]
+__all__ = ["Adaptation", "Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "OWN_AGENT_SECTIONS",
+           "OraclePotential", "SHARED_AGENT_SETTINGS", "PolicyGradientMetaTraining", "agent_arguments", "get_method",
+           "meta_test_agent_kwargs", "method_agent_kwargs", "policy_kwargs"]
 
 MODEL_FILE = "model.zip"
 #: a long meta-training's state while it runs (hidden: not an artifact of the job)
@@ -326,10 +326,21 @@ def meta_test_agent_kwargs(ctx: Context) -> dict[str, Any]:
     return {**agent, "seed": ctx.seed, "device": "cpu"}
 
 
-def method_agent_kwargs(config: dict[str, Any], name: str) -> dict[str, Any]:
-    """Method ``name``'s own arguments of its adaptation agent (``test.method_agents.<name>``; none by default),
-    e.g. the step size of POLICY-BASED MAML's policy-gradient steps, chosen by ``sb3-metashape tune --method``."""
-    return dict(config["test"].get("method_agents", {}).get(name, {}))
+#: where a method's own meta-test agent settings live, per case: over ``test.agent`` for the shaping case's stock
+#: agent, and the adaptation agent's own arguments
+OWN_AGENT_SECTIONS = {"shaping": "shaping_agents", "adaptation": "method_agents"}
+#: what every method's meta-test agent shares, whatever its own settings (the paper fixes the data collection per
+#: gradient step; we fix the batch, the replay buffer, the warm-up and the network too)
+SHARED_AGENT_SETTINGS = ("train_freq", "gradient_steps", "batch_size", "buffer_size", "learning_starts",
+                         "policy_kwargs", "gamma")
+
+
+def method_agent_kwargs(config: dict[str, Any], name: str, case: str = "adaptation") -> dict[str, Any]:
+    """Method ``name``'s own settings of its meta-test agent in ``case`` (none by default): in the adaptation case
+    its agent's arguments ``test.method_agents.<name>`` (e.g. the step size of POLICY-BASED MAML's policy-gradient
+    steps), in the shaping case the stock agent's ``test.shaping_agents.<name>``, over ``test.agent``; chosen by
+    ``sb3-metashape tune --method``."""
+    return dict(config["test"].get(OWN_AGENT_SECTIONS[case], {}).get(name, {}))
 
 
 def policy_kwargs(ctx: Context) -> dict[str, Any]:

@@ -25,7 +25,8 @@ the metrics of :func:`task_quality`:
   1000 steps; :func:`controller_rollouts`).
 
 ``sb3-metashape prior-quality PRIOR [PRIOR ...] --domain mazes`` evaluates prior files on a seed's test tasks
-(:func:`prior_file_quality`); a sweep's ``summary.json`` holds the prior quality of its meta-learned methods
+(:func:`prior_file_quality`); a sweep measures each meta-learned prior in a job of its own
+(:data:`~sb3_metashape.experiments.runner.PRIOR_QUALITY`), and its ``summary.json`` pools them
 (:func:`sweep_prior_quality`). See docs/prior_quality.md.
 """
 
@@ -50,7 +51,7 @@ from sb3_metashape.tasks.mazes import goal_distances
 __all__ = ["CONTROLLER_GAINS", "METRICS", "REFERENCES", "DomainReference", "ReferenceValues",
            "cartpole_reference_values", "controller_actions", "controller_rollouts", "format_table",
            "maze_reference_values", "meta_test_tasks", "prior_file_quality", "prior_quality", "reference_values",
-           "summarize_quality", "sweep_prior_quality", "task_quality"]
+           "summarize_quality", "sweep_prior_quality", "task_quality", "value_grid"]
 
 #: the metrics of a task, with the column header tables give them
 METRICS = {"spearman": "Spearman", "pearson": "Pearson", "mae": "MAE", "near_termination_prior": "V near end",
@@ -302,22 +303,33 @@ def prior_quality(prior: Any, tasks: Sequence[Task], domain: str = "mazes",
     return {"domain": domain, "reference": description, "tasks": rows, "summary": summarize_quality(rows)}
 
 
-def sweep_prior_quality(priors: dict[str, dict[int, Any]], test_tasks: dict[int, list[Task]],
-                        domain: str) -> dict[str, Any]:
-    """The prior quality of each method of a sweep: each seed's prior on its seed's test tasks, pooled over seeds.
+def value_grid(prior: Any, task: Task) -> list[list[float | None]]:
+    """The prior's value at every free cell of a maze with the agent there (``None`` at walls), row by row: what
+    Figure 2 draws, as a sweep records it.
 
-    :param priors: each method's prior of each seed
-    :param test_tasks: each seed's meta-test tasks
+    :param prior: a potential ``prior(observations) -> values``
+    :param task: a GridMazes task
+    """
+    cells, observations = GridMazes.free_cell_observations(task)
+    grid = np.full(task.params["walls"].shape, np.nan)
+    grid[cells[:, 0], cells[:, 1]] = _evaluate(prior, observations)
+    return [[None if np.isnan(value) else round(float(value), 6) for value in row] for row in grid]
+
+
+def sweep_prior_quality(records: list[dict[str, Any]], domain: str) -> dict[str, Any]:
+    """The prior quality of each method of a sweep, from its prior-quality records (each seed's prior on its seed's
+    test tasks, :func:`prior_quality`'s rows in ``quality``), pooled over seeds.
+
+    :param records: the records, in the sweep's order
     :param domain: one of :data:`REFERENCES`
     :return: ``domain``, ``reference`` and ``methods``: per method, ``tasks`` (the rows, each with its ``seed``) and
         ``summary``
     """
-    references = {seed: reference_values(tasks, domain) for seed, tasks in test_tasks.items()}
-    methods = {}
-    for name, by_seed in priors.items():
-        rows = [{"seed": seed, **row} for seed, tasks in test_tasks.items()
-                for row in prior_quality(by_seed[seed], tasks, domain, references[seed])["tasks"]]
-        methods[name] = {"tasks": rows, "summary": summarize_quality(rows)}
+    rows: dict[str, list[dict[str, Any]]] = {}
+    for record in sorted(records, key=lambda r: r["seed"]):
+        rows.setdefault(record["method"], []).extend({"seed": record["seed"], **row} for row in record["quality"])
+    methods = {name: {"tasks": rows[name], "summary": summarize_quality(rows[name])}
+               for name in dict.fromkeys(r["method"] for r in records)}
     return {"domain": domain, "reference": _reference(domain).description, "methods": methods}
 
 

@@ -1,6 +1,7 @@
-"""``REPORT.md``: whether the scale can rank methods (its reference gates), the summary as a table, a plain
-statement of where OURS does not beat a baseline, whether OURS + PEARL / MQL beat PEARL / MQL (Figure 4c), and what the
-meta-learned priors learned (their prior quality)."""
+"""``REPORT.md``: which seeds are in (a sweep in shards), whether the scale can rank methods (its reference gates),
+the summary as a table, how the meta-test agents were set, a plain statement of where OURS does not beat a baseline,
+whether OURS + PEARL / MQL beat PEARL / MQL (Figure 4c), and what the meta-learned priors learned (their prior
+quality)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from typing import Any
 from sb3_metashape.experiments.prior_quality import METRICS
 from sb3_metashape.experiments.stats import REFERENCE, describe_interval, is_beaten, ours_beats, separates
 
-__all__ = ["LIMITS", "method_label", "render_report"]
+__all__ = ["LIMITS", "method_label", "render_report", "seeds_text"]
 
 #: methods that are limits, not baselines (OURS is not expected to beat them)
 LIMITS = frozenset({"oracle"})
@@ -61,6 +62,12 @@ def _combinations_text(combinations: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def seeds_text(seeds: list[int]) -> str:
+    """Seeds as ``--seeds`` takes them: ``0-4`` for a run of two or more, else ``0,2``."""
+    contiguous = len(seeds) > 1 and list(seeds) == list(range(seeds[0], seeds[-1] + 1))
+    return f"{seeds[0]}-{seeds[-1]}" if contiguous else ",".join(map(str, seeds))
+
+
 def _values(values: list[int]) -> str:
     return str(values[0]) if len(set(values)) == 1 else f"{', '.join(map(str, values))} (by seed)"
 
@@ -102,7 +109,7 @@ def _gate_result(gate: dict[str, Any]) -> str:
 
 
 def _verdict_line(summary: dict[str, Any]) -> str:
-    """The report's first line: whether this scale can rank methods, and if not which gates stop it."""
+    """The line after the seeds: whether this scale can rank methods, and if not which gates stop it."""
     gates, run = summary.get("gates") or [], summary["run"]
     where = f"{run['domain']}/{run['case']} at scale {run['scale']}"
     if not gates:
@@ -115,6 +122,57 @@ def _verdict_line(summary: dict[str, Any]) -> str:
                for g in gates if g["passed"] is not True]
     return (f"**This scale cannot rank methods**: the reference gate{'s' if len(stopped) > 1 else ''} "
             f"{', '.join(stopped)} of {where} did not pass, so the comparisons below do not rank the methods.")
+
+
+def _coverage_line(summary: dict[str, Any]) -> str:
+    """The report's first line: which seeds are in, and whether the sweep is complete (every protocol seed)."""
+    coverage = summary.get("coverage")
+    if coverage is None:
+        return f"Seeds {seeds_text(summary['run']['seeds'])}."
+    seeds, protocol = seeds_text(coverage["seeds"]), seeds_text(coverage["protocol_seeds"])
+    pending = "; ".join(f"seed {seed}: {entry['recorded']} of {entry['jobs']} jobs recorded"
+                        for seed, entry in coverage["incomplete"].items())
+    pending = f" Not yet in ({pending})." if pending else ""
+    if coverage["complete"]:
+        return f"**Complete sweep**: seeds {seeds} are in (the protocol's {protocol}).{pending}"
+    return (f"**Partial sweep**: seeds {seeds} of the protocol's {protocol} are in; every number below is over "
+            f"these seeds only.{pending}")
+
+
+def _rebuilds_text(rebuilds: list[dict[str, Any]]) -> list[str]:
+    """The meta-trainings that ran again because their artifacts were gone, and whether they matched their record."""
+    lines = ["", "## Meta-trainings run again", "",
+             "Their artifacts were gone (another session's clone holds the records only), and a job that reads them "
+             "had to run. The runs are deterministic on one machine, not across CPUs.", ""]
+    for entry in rebuilds:
+        for rebuild in entry["rebuilds"]:
+            outcome = ("its weights matched that record, so the jobs recorded from the old artifacts stand"
+                       if rebuild["weights_matched"] else
+                       "its weights differ from that record, so every recorded job that read the old artifacts ran "
+                       "again with the new ones: the seed uses one prior")
+            lines.append(f"- {method_label(entry['method'])}, seed {entry['seed']}: run again after the record of "
+                         f"{rebuild['finished_at']} on {rebuild['host']}; {outcome}.")
+    return lines
+
+
+def _agents_text(run: dict[str, Any]) -> list[str]:
+    """How the meta-test agents were set: one setting for all, or each method's own over it."""
+    agents = run.get("agents")
+    if agents is None:
+        return []
+    shared = ", ".join(f"{key} {value}" for key, value in agents["shared"].items())
+    if run.get("agent_settings") == "shared":
+        return ["## Meta-test agents", "", f"One setting for all (`--agent-settings shared`): every method meta-tests "
+                f"with `test.agent` ({shared}); no method's own settings apply.", ""]
+    lines = ["## Meta-test agents", "", f"Each method at its own settings (`--agent-settings per-method`): "
+             f"`test.agent` ({shared}), and over it the settings below, chosen by `sb3-metashape tune --method "
+             f"<method> --case {run['case']}` on tasks no seed tests on (docs/tuning.md).", ""]
+    if not agents["own"]:
+        return [*lines, "No method of this sweep has settings of its own: they all use `test.agent`.", ""]
+    lines += ["| method | its own settings |", "|---|---|"]
+    lines += [f"| {method_label(name)} | {', '.join(f'{k} {v}' for k, v in own.items())} |"
+              for name, own in agents["own"].items()]
+    return [*lines, ""]
 
 
 def _gates_text(summary: dict[str, Any]) -> list[str]:
@@ -150,7 +208,8 @@ def _prior_quality_text(quality: dict[str, Any]) -> list[str]:
 
 
 def render_report(summary: dict[str, Any]) -> str:
-    """The Markdown report of a sweep: its first line says whether the scale can rank methods (the gates).
+    """The Markdown report of a sweep: its first line says which seeds are in and whether the sweep is complete, the
+    next whether the scale can rank methods (the gates).
 
     :param summary: the sweep's summary (``summary.json``)
     """
@@ -160,6 +219,7 @@ def render_report(summary: dict[str, Any]) -> str:
     solve_header = " final solve ratio, mean ± std over runs (the paper's statistic) |" \
         if summary["aggregation"] == "solve_ratio" else ""
     lines = [
+        _coverage_line(summary), "",
         *_gates_text(summary),
         f"# sb3-metashape: {run['domain']}, {run['case']} (scale {run['scale']})",
         "",
@@ -175,6 +235,7 @@ def render_report(summary: dict[str, Any]) -> str:
         f"- Wall time, summed over jobs: meta-training {summary['wall_time_s']['meta_train']:.0f} s, meta-testing "
         f"{summary['wall_time_s']['meta_test']:.0f} s.",
         "",
+        *_agents_text(run),
         "## Results",
         "",
         "AUC is the area under the learning curve divided by its x-range (the average return over meta-testing). "
@@ -203,6 +264,8 @@ def render_report(summary: dict[str, Any]) -> str:
                               "for all of them."]
     if summary.get("combinations"):
         lines += _combinations_text(summary["combinations"])
+    if summary.get("rebuilds"):
+        lines += _rebuilds_text(summary["rebuilds"])
     if "figure2" in summary:
         correlation = summary["figure2"]
         lines += ["", "## Figure 2: what is learned", "",

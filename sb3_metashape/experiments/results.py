@@ -4,6 +4,10 @@ A result records what the job was (its id and the key of its inputs), the config
 and the counts it actually used (env interactions and updates), and, for a meta-test job, the learning curve. A
 file that cannot be read, lacks a field, or was produced from other inputs raises :class:`ResultFileError` naming
 it: results are never silently mixed.
+
+A meta-train result is a record of its artifacts (``artifacts``: file name -> SHA-256 of the bytes; ``weights``: file
+name -> :func:`weights_digest`). The record stays valid when the artifacts are gone (a fresh clone holds the records
+only, :mod:`~sb3_metashape.experiments.runner`); an artifact that is there but changed is refused.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import zipfile
 from collections import defaultdict
 from collections.abc import Iterable
 from pathlib import Path
@@ -18,10 +23,10 @@ from typing import Any
 
 from sb3_metashape.common.files import atomic_write_text
 
-__all__ = ["RESULT_FORMAT", "CountsMismatchError", "ResultFileError", "check_counts", "file_digest", "read_result",
-           "write_result"]
+__all__ = ["RESULT_FORMAT", "CountsMismatchError", "ResultFileError", "artifacts_present", "check_counts",
+           "file_digest", "read_result", "weights_digest", "write_result"]
 
-RESULT_FORMAT = "sb3_metashape.result/1"
+RESULT_FORMAT = "sb3_metashape.result/2"
 _FIELDS = {"format": str, "job": str, "kind": str, "key": str, "domain": str, "method": str, "seed": int,
            "config": dict, "package_version": str, "wall_time_s": float, "env_steps": int, "updates": int}
 _CURVE_FIELDS = ("gradient_steps", "returns", "env_steps_at")
@@ -49,6 +54,24 @@ def file_digest(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def weights_digest(path: Path) -> str:
+    """SHA-256 of what an artifact holds rather than of its bytes: of an SB3 zip, its ``.pth`` members (the
+    parameters and optimizer states; the zip's timestamps and its ``data`` member differ between two saves of the same
+    model), in name order; of any other file, its bytes (``torch.save`` of the same tensors gives the same bytes)."""
+    if path.suffix != ".zip" or not zipfile.is_zipfile(path):
+        return file_digest(path)
+    digest = hashlib.sha256()
+    with zipfile.ZipFile(path) as archive:
+        for name in sorted(n for n in archive.namelist() if n.endswith(".pth")):
+            digest.update(name.encode() + b"\0" + hashlib.sha256(archive.read(name)).digest())
+    return digest.hexdigest()
+
+
+def artifacts_present(path: Path, result: dict[str, Any]) -> bool:
+    """Whether every artifact of the result at ``path`` is next to it (:func:`read_result` has refused changed ones)."""
+    return all((path.parent / name).is_file() for name in result.get("artifacts", {}))
+
+
 def read_result(path: Path, job_id: str, key: str, checkpoints: int | None = None) -> dict[str, Any]:
     """Read and validate the result file of job ``job_id``.
 
@@ -58,7 +81,7 @@ def read_result(path: Path, job_id: str, key: str, checkpoints: int | None = Non
     :param checkpoints: for a meta-test result, the number of curve points it must hold
     :raises ResultFileError: unreadable JSON, a missing or mistyped field, another job or other inputs, a curve of
         the wrong length or with non-finite returns, an artifact (``artifacts``: file name -> SHA-256, next to the
-        result file) missing or changed
+        result file) that is there but changed (a missing one is allowed: :func:`artifacts_present`)
     """
     try:
         result = json.loads(path.read_text())
@@ -85,8 +108,8 @@ def read_result(path: Path, job_id: str, key: str, checkpoints: int | None = Non
         _check_curve(path, result, checkpoints)
     for name, digest in result.get("artifacts", {}).items():
         artifact = path.parent / name
-        if not artifact.is_file() or file_digest(artifact) != digest:
-            raise ResultFileError(f"{path}: its artifact {artifact} is missing or changed since the job wrote it; "
+        if artifact.is_file() and file_digest(artifact) != digest:
+            raise ResultFileError(f"{path}: its artifact {artifact} changed since the job wrote it; "
                                   f"delete {path} to run the job again")
     return result
 

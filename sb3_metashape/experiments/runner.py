@@ -1,20 +1,31 @@
 """The jobs of a sweep, one job's execution, and the scheduler that hands them to a backend
 (:mod:`~sb3_metashape.experiments.backends`: this process, a local process pool, or a Ray cluster).
 
-A job is an independent unit: meta-train one method on one seed, or meta-test one method on one task of a seed.
-Each job writes its result file atomically when it finishes (:mod:`~sb3_metashape.experiments.results`), and a
-job whose valid result file exists is not run again, so an interrupted sweep loses at most the jobs in flight.
-Meta-train jobs are scheduled first; a meta-test job starts as soon as the meta-training it reads has finished.
+A job is an independent unit: meta-train one method on one seed, measure a meta-trained prior's quality on a seed's
+test tasks, or meta-test one method on one task of a seed. Each job writes its result file atomically when it
+finishes (:mod:`~sb3_metashape.experiments.results`), and a job whose valid result file exists is not run again, so
+an interrupted sweep loses at most the jobs in flight. Meta-train jobs are scheduled first; a job that reads a
+meta-training starts as soon as it has finished.
 
 Layout under the output folder::
 
-    seed<k>/meta/<method>/        model.zip, prior.pt, result.json   (a meta-train job)
-    seed<k>/test/<case>/<method>/task<i>.json                         (a meta-test job)
+    seed<k>/meta/<method>/        model.zip, prior.pt (artifacts), result.json (its record)   (a meta-train job)
+    seed<k>/prior_quality/<method>.json                                   (a prior-quality job)
+    seed<k>/test/<case>/<method>/task<i>.json                             (a meta-test job)
 
-Meta-train jobs may live in a folder of their own (``plan(..., meta_out=...)``, ``--meta-out``): the two cases of a
-domain then share one meta-training per method and seed, since a meta-train job's key does not depend on the case.
+Meta-train and prior-quality jobs may live in a folder of their own (``plan(..., meta_out=...)``, ``--meta-out``):
+the two cases of a domain then share one meta-training per method and seed, and its prior quality, since the keys of
+these jobs do not depend on the case.
 
 A job with a ``prefix`` lives under ``<prefix>/`` (the tuning's candidates: :mod:`~sb3_metashape.experiments.tuning`).
+
+**Records without artifacts.** The result files are small records; the artifacts (models, priors) are large and
+need not outlive a session (docs/experiments.md#a-sweep-longer-than-a-session). A meta-train record whose artifacts
+are gone is run again only when a job that reads it has no record yet. A job that reads a meta-training records the
+:func:`~sb3_metashape.experiments.results.weights_digest` of the artifacts it read (``meta_train_weights``), and its
+record stands only while the meta-train record names the same weights: when a meta-training that ran again differs
+from its record (the runs are deterministic on one machine, not across CPUs), every recorded job that read the old
+artifacts runs again, so that no seed mixes two priors. The new record lists the rebuild (``rebuilds``).
 """
 
 from __future__ import annotations
@@ -35,8 +46,11 @@ from tqdm import tqdm
 from sb3_metashape.experiments.config import merge
 from sb3_metashape.experiments.domains import Context, get_domain
 from sb3_metashape.experiments.evaluation import checkpoints, meta_test
-from sb3_metashape.experiments.methods import METHODS, agent_arguments, get_method, method_agent_kwargs
-from sb3_metashape.experiments.results import RESULT_FORMAT, file_digest, read_result, write_result
+from sb3_metashape.experiments.methods import (METHODS, OWN_AGENT_SECTIONS, SHARED_AGENT_SETTINGS, agent_arguments,
+                                              get_method, method_agent_kwargs)
+from sb3_metashape.experiments.prior_quality import REFERENCES, prior_quality, value_grid
+from sb3_metashape.experiments.results import (RESULT_FORMAT, artifacts_present, file_digest, read_result,
+                                              weights_digest, write_result)
 from sb3_metashape.tasks import TaskSet
 from sb3_metashape.common.files import atomic_write_text
 from sb3_metashape.common.threads import set_torch_threads
@@ -45,11 +59,13 @@ from sb3_metashape.version import __version__
 if TYPE_CHECKING:
     from sb3_metashape.experiments.backends import Backend
 
-__all__ = ["META_TRAIN", "META_TEST", "Job", "JobError", "Split", "check_method_agents", "plan", "run_jobs",
-           "execute_job", "checkpoints"]
+__all__ = ["META_TRAIN", "META_TEST", "PRIOR_QUALITY", "Job", "JobError", "Split", "check_method_agents", "plan",
+           "load_records", "run_jobs", "execute_job", "checkpoints"]
 
 META_TRAIN = "meta_train"
 META_TEST = "meta_test"
+#: a meta-learned prior's quality against the reference values on its seed's test tasks (needs its artifacts)
+PRIOR_QUALITY = "prior_quality"
 RESULT_FILE = "result.json"  # of a meta-train job, next to its artifacts
 
 
@@ -70,7 +86,7 @@ class Split:
 class Job:
     """One unit of a sweep.
 
-    :param kind: :data:`META_TRAIN` or :data:`META_TEST`
+    :param kind: :data:`META_TRAIN`, :data:`PRIOR_QUALITY` or :data:`META_TEST`
     :param domain: domain name
     :param method: the method (a meta-train job: the method whose meta-training it is)
     :param seed: the run's seed
@@ -78,9 +94,10 @@ class Job:
     :param case: meta-test case (``"shaping"`` or ``"adaptation"``)
     :param task_index: meta-test task
     :param train_indices: meta-training tasks
-    :param dependency: the meta-train job whose artifacts a meta-test job reads
-    :param home: the folder a meta-train job lives in when it is not the sweep's output folder (meta-training shared
-        by the cases of a domain); ``None``: the output folder
+    :param test_indices: a prior-quality job's tasks (its seed's meta-test tasks)
+    :param dependency: the meta-train job whose artifacts a meta-test or prior-quality job reads
+    :param home: the folder a meta-train or prior-quality job lives in when it is not the sweep's output folder
+        (meta-training shared by the cases of a domain); ``None``: the output folder
     :param prefix: a folder above the job's usual path (e.g. a tuning candidate's), so that jobs that differ only
         in their config do not share an id; ``""`` (a sweep's jobs): none
     """
@@ -93,16 +110,19 @@ class Job:
     case: str | None = None
     task_index: int | None = None
     train_indices: tuple[int, ...] = ()
+    test_indices: tuple[int, ...] = ()
     dependency: Job | None = None
     prefix: str = ""
     home: str | None = None
 
     @property
     def id(self) -> str:
-        """The job's path under the output folder, e.g. ``seed0/meta/ours`` or ``seed0/test/shaping/ours/task7``
-        (under ``prefix/`` where the job has one)."""
+        """The job's path under the output folder, e.g. ``seed0/meta/ours``, ``seed0/prior_quality/ours`` or
+        ``seed0/test/shaping/ours/task7`` (under ``prefix/`` where the job has one)."""
         if self.kind == META_TRAIN:
             path = f"seed{self.seed}/meta/{self.method}"
+        elif self.kind == PRIOR_QUALITY:
+            path = f"seed{self.seed}/prior_quality/{self.method}"
         else:
             path = f"seed{self.seed}/test/{self.case}/{self.method}/task{self.task_index}"
         return f"{self.prefix}/{path}" if self.prefix else path
@@ -118,9 +138,11 @@ class Job:
             inputs[section] = config.get(section)
         if self.kind == META_TRAIN:
             inputs.update(meta=config["meta"], rainbow=config.get("rainbow"), train=list(self.train_indices))
-        else:  # of test.method_agents, only what this job's agent reads: its method's own entry, in adaptation
-            test = {key: value for key, value in config["test"].items() if key != "method_agents"}
-            own = method_agent_kwargs(config, self.method) if self.case == "adaptation" else {}
+        elif self.kind == PRIOR_QUALITY:
+            inputs.update(tasks=list(self.test_indices), meta_train=self.dependency.key if self.dependency else None)
+        else:  # of the methods' own settings, only what this job's agent reads: its method's entry of its case
+            test = {key: value for key, value in config["test"].items() if key not in OWN_AGENT_SECTIONS.values()}
+            own = method_agent_kwargs(config, self.method, self.case)
             inputs.update(case=self.case, task=self.task_index, test={**test, "own": own} if own else test,
                           random_noise_scale=config.get("random_noise_scale"),
                           meta_train=self.dependency.key if self.dependency else None)
@@ -132,12 +154,23 @@ class Job:
 
     def result_path(self, out: Path) -> Path:
         """The job's result file."""
-        return self.folder(out) / RESULT_FILE if self.kind == META_TRAIN else out / f"{self.id}.json"
+        if self.kind == META_TRAIN:
+            return self.folder(out) / RESULT_FILE
+        return (Path(self.home) if self.home is not None else out) / f"{self.id}.json"
 
     def load(self, out: Path) -> dict[str, Any]:
         """The job's validated result (:func:`~sb3_metashape.experiments.results.read_result`)."""
         n = len(checkpoints(self.config)) if self.kind == META_TEST else None
         return read_result(self.result_path(out), self.id, self.key, n)
+
+    def has_artifacts(self, out: Path, record: dict[str, Any]) -> bool:
+        """Whether the artifacts of this job's ``record`` are on disk (a job of another kind has none to lack)."""
+        return self.kind != META_TRAIN or artifacts_present(self.result_path(out), record)
+
+    def reads(self, record: dict[str, Any], dependency_record: dict[str, Any]) -> bool:
+        """Whether this job's ``record`` was made from the meta-training that ``dependency_record`` describes (the
+        same weights)."""
+        return record.get("meta_train_weights") == dependency_record.get("weights")
 
     def context(self, verbose: int = 0) -> Context:
         """The :class:`~sb3_metashape.experiments.domains.Context` the method runs with (SB3's logs at verbose 2)."""
@@ -150,7 +183,8 @@ class Job:
 
 def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int], methods: list[str],
          meta_out: str | Path | None = None) -> tuple[list[Job], list[Split]]:
-    """The jobs of a sweep, in the order they should start, and the split of each seed.
+    """The jobs of a sweep, in the order they should start (meta-training, prior quality where the domain has
+    reference values, meta-testing), and the split of each seed.
 
     :param domain: domain name
     :param case: ``"shaping"`` or ``"adaptation"``
@@ -172,6 +206,7 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int], metho
     distribution = spec.make_distribution(config.get("distribution"))
     split_config = config["split"]
     trainers: list[Job] = []
+    qualities: list[Job] = []
     testers: list[Job] = []
     splits = []
     for seed in seeds:
@@ -185,32 +220,44 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int], metho
                 meta_jobs[artifact] = Job(META_TRAIN, domain, artifact, seed, config, train_indices=split.train,
                                           home=None if meta_out is None else str(meta_out))
         trainers += meta_jobs.values()
+        if domain in REFERENCES:  # every meta-learned potential against the reference values
+            qualities += [Job(PRIOR_QUALITY, domain, artifact, seed, config, test_indices=split.test,
+                              dependency=trainer, home=trainer.home)
+                          for artifact, trainer in meta_jobs.items() if get_method(artifact).potential is not None]
         for name in methods:
             artifact = get_method(name).artifact_key
             testers += [Job(META_TEST, domain, name, seed, config, case=case, task_index=index,
                             dependency=meta_jobs.get(artifact) if artifact else None) for index in split.test]
-    return trainers + testers, splits
+    return trainers + qualities + testers, splits
 
 
 def check_method_agents(domain: str, config: dict[str, Any]) -> None:
-    """Refuse a ``test.method_agents`` entry for a method without an adaptation agent on ``domain`` (its settings
-    would be silently unused), or with an argument its agent's constructor does not take (before any job runs).
+    """Refuse a method's own agent settings (``test.shaping_agents``, ``test.method_agents``) that would be silently
+    unused or unfair, before any job runs: an entry for a method without an agent of that case on ``domain``, an
+    argument its agent's constructor does not take, or one that every method shares
+    (:data:`~sb3_metashape.experiments.methods.SHARED_AGENT_SETTINGS`).
 
     :param domain: domain name
     :param config: the resolved config
-    :raises ValueError: such an entry, one that is not a mapping of arguments, or an unknown argument
+    :raises ValueError: such an entry, one that is not a mapping of arguments, or a bad argument
     """
-    entries = config["test"].get("method_agents", {})
-    if not isinstance(entries, dict):
-        raise ValueError("test.method_agents must map method names to mappings of agent arguments")
-    for name, arguments in entries.items():
-        if name not in METHODS or not METHODS[name].applies_to(domain, "adaptation") or not isinstance(arguments, dict):
-            raise ValueError(f"test.method_agents.{name}: needs a method with an adaptation agent on {domain} and a "
-                             f"mapping of its arguments, got {arguments!r}")
-        agent = METHODS[name].adapt.agent  # type: ignore[union-attr]
-        unknown = sorted(set(arguments) - agent_arguments(agent))
-        if unknown:
-            raise ValueError(f"test.method_agents.{name}: {agent.__name__} takes no {unknown}")
+    for case, section in OWN_AGENT_SECTIONS.items():
+        entries = config["test"].get(section, {})
+        if not isinstance(entries, dict):
+            raise ValueError(f"test.{section} must map method names to mappings of agent arguments")
+        for name, arguments in entries.items():
+            if name not in METHODS or not METHODS[name].applies_to(domain, case) or not isinstance(arguments, dict):
+                raise ValueError(f"test.{section}.{name}: needs a method of the {case} case on {domain} and a "
+                                 f"mapping of its arguments, got {arguments!r}")
+            adapt = METHODS[name].adapt
+            agent = get_domain(domain).shaping_agent if adapt is None or case == "shaping" else adapt.agent
+            unknown = sorted(set(arguments) - agent_arguments(agent))
+            if unknown:
+                raise ValueError(f"test.{section}.{name}: {agent.__name__} takes no {unknown}")
+            shared = sorted(set(arguments) & set(SHARED_AGENT_SETTINGS))
+            if shared:
+                raise ValueError(f"test.{section}.{name}: {shared} are the same for every method (the data per "
+                                 "gradient step, the batch and the network of the protocol); set them in test.agent")
 
 
 # --- executing one job (in whichever process the backend chose) ---------------------------------------------
@@ -244,18 +291,36 @@ def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int 
     ctx = job.context(verbose)
     method = get_method(job.method)
     extra: dict[str, Any] = {}
+    env_steps = updates = 0
+    if job.dependency is not None:  # the meta-training it reads, as its record names it
+        source = json.loads(job.dependency.result_path(out).read_text())
+        extra["meta_train_weights"] = source["weights"]
     if job.kind == META_TRAIN:
         assert method.meta_train is not None, f"{method.name} does not meta-train"
         folder = job.folder(out)
+        previous = job.load(out) if job.result_path(out).exists() else None  # a record whose artifacts are gone
         _claim(folder, job.key)
         distribution = ctx.distribution
         train = TaskSet(distribution, [distribution.task(k) for k in job.train_indices],
                         name=f"{distribution.name}-train{job.seed}")
         trained = method.meta_train(ctx, train, folder)
         env_steps, updates = trained.env_steps, trained.updates
-        extra["train_indices"] = list(job.train_indices)
-        extra["artifacts"] = {p.name: file_digest(p) for p in sorted(folder.iterdir())
-                              if p.is_file() and p.name != RESULT_FILE and not p.name.startswith(".")}
+        artifacts = sorted(p for p in folder.iterdir()
+                           if p.is_file() and p.name != RESULT_FILE and not p.name.startswith("."))
+        extra.update(train_indices=list(job.train_indices), artifacts={p.name: file_digest(p) for p in artifacts},
+                     weights={p.name: weights_digest(p) for p in artifacts})
+        if previous is not None:
+            extra["rebuilds"] = [*previous.get("rebuilds", []), {
+                "host": previous["host"], "finished_at": previous["finished_at"],
+                "weights_matched": previous["weights"] == extra["weights"]}]
+    elif job.kind == PRIOR_QUALITY:
+        assert method.potential is not None and job.dependency is not None
+        tasks = [ctx.distribution.task(k) for k in job.test_indices]
+        potential, _ = method.potential(ctx, job.dependency.folder(out), tasks[0])
+        quality = prior_quality(potential, tasks, job.domain)
+        extra.update(test_indices=list(job.test_indices), reference=quality["reference"], quality=quality["tasks"])
+        if ctx.domain.has_optimal_values:  # Figure 2 draws the prior on the seed's first test maze
+            extra["value_map"] = {"task_index": tasks[0].index, "values": value_grid(potential, tasks[0])}
     else:
         assert job.case is not None and job.task_index is not None
         folder = job.dependency.folder(out) if job.dependency is not None else None
@@ -274,9 +339,25 @@ def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int 
 
 
 # --- the scheduler -------------------------------------------------------------------------------------------
+def load_records(jobs: list[Job], out: Path) -> dict[str, dict[str, Any]]:
+    """The valid records of ``jobs``: each result file on disk, less those of jobs that read a meta-training whose
+    record is missing or names other weights than they read (:meth:`Job.reads`).
+
+    :raises ResultFileError: a result file that is corrupt or stale
+    """
+    records = {job.id: job.load(out) for job in jobs if job.result_path(out).exists()}
+    return {job.id: records[job.id] for job in jobs if job.id in records and (
+        job.dependency is None or job.dependency.id in records
+        and job.reads(records[job.id], records[job.dependency.id]))}
+
+
 def run_jobs(jobs: list[Job], out: Path, backend: Backend, progress: bool = True, verbose: int = 0,
              description: str = "jobs") -> dict[str, dict[str, Any]]:
     """Run the jobs that have no valid result yet, in order, each as soon as its dependency has finished.
+
+    A meta-train job with a record but without its artifacts runs again only if a job that reads it has to run.
+    When a meta-training finishes, the records of the jobs that read it are checked against its weights, and those
+    made from other weights run again (see the module's docstring).
 
     On a failing job no new job starts; the jobs in flight finish (and keep their results), then :class:`JobError`
     is raised. An interrupt (Ctrl-C) stops the jobs in flight.
@@ -287,30 +368,44 @@ def run_jobs(jobs: list[Job], out: Path, backend: Backend, progress: bool = True
     :param progress: show a tqdm progress bar over the jobs
     :param verbose: at 1 and above, a line per finished job
     :param description: the progress bar's label
-    :return: the result of every job, by job id
+    :return: the record of every job, by job id (a meta-train record may lack its artifacts)
     :raises ResultFileError: an existing result file is corrupt or stale
     :raises JobError: a job raised
     """
     results = {job.id: job.load(out) for job in jobs if job.result_path(out).exists()}
+    readers: dict[str, list[tuple[int, Job]]] = {}
+    for priority, job in enumerate(jobs):
+        if job.dependency is not None:
+            readers.setdefault(job.dependency.id, []).append((priority, job))
+    orphans = set(readers) - {job.id for job in jobs}
+    if orphans:
+        orphan = readers[min(orphans)][0][1]
+        raise RuntimeError(f"jobs whose meta-training is not part of the sweep: {orphan.id}, ...")
+    for job in jobs:  # a record made from other weights than its meta-training's record names
+        if job.id in results and job.dependency is not None and job.dependency.id in results \
+                and not job.reads(results[job.id], results[job.dependency.id]):
+            del results[job.id]
+    pending = {job.id for job in jobs if job.id not in results}
+    for job in jobs:  # a recorded meta-training without its artifacts, which a pending job needs
+        if job.id in results and not job.has_artifacts(out, results[job.id]) \
+                and any(reader.id in pending for _, reader in readers.get(job.id, [])):
+            pending.add(job.id)
+            del results[job.id]
     # jobs that can start, as a heap in priority order, and jobs waiting for their meta-training, by its id
     ready: list[tuple[int, Job]] = []
     waiting: dict[str, list[tuple[int, Job]]] = {}
     for priority, job in enumerate(jobs):
-        if job.id not in results:
-            if job.dependency is None or job.dependency.id in results:
+        if job.id in pending:
+            if job.dependency is None or job.dependency.id not in pending:
                 ready.append((priority, job))
             else:
                 waiting.setdefault(job.dependency.id, []).append((priority, job))
-    orphans = set(waiting) - {job.id for job in jobs}
-    if orphans:
-        orphan = waiting[min(orphans)][0][1]
-        raise RuntimeError(f"jobs whose meta-training is not part of the sweep: {orphan.id}, ...")
     running: dict[Future, Job] = {}
     failed: tuple[Job, BaseException] | None = None
-    bar = tqdm(total=len(jobs), initial=len(results), desc=description, unit="job", disable=not progress,
-               dynamic_ncols=True)
-    if verbose and results:
-        bar.write(f"{len(results)} of {len(jobs)} jobs already finished, skipping them")
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(pending), desc=description, unit="job",
+               disable=not progress, dynamic_ncols=True)
+    if verbose and len(pending) < len(jobs):
+        bar.write(f"{len(jobs) - len(pending)} of {len(jobs)} jobs already recorded, skipping them")
     try:
         while ready or waiting or running:
             while ready and failed is None and len(running) < backend.slots:
@@ -333,6 +428,14 @@ def run_jobs(jobs: list[Job], out: Path, backend: Backend, progress: bool = True
                 results[job.id] = future.result()
                 for waiter in waiting.pop(job.id, []):
                     heapq.heappush(ready, waiter)
+                stale = [(priority, reader) for priority, reader in readers.get(job.id, [])
+                         if reader.id in results and not reader.reads(results[reader.id], results[job.id])]
+                for priority, reader in stale:  # recorded from the weights this meta-training replaced
+                    del results[reader.id]
+                    heapq.heappush(ready, (priority, reader))
+                if stale:
+                    bar.total += len(stale)
+                    bar.write(f"{job.id} differs from its record: {len(stale)} jobs that read it run again")
                 bar.update(1)
                 if verbose:
                     bar.write(_describe(results[job.id]))

@@ -1,11 +1,16 @@
 """One reproduction sweep (a domain, a case, a scale, seeds and methods): plan, run, check, summarise, draw, report.
 
 :func:`reproduce` is what ``sb3-metashape reproduce`` runs. Its outputs under ``out``: the per-job result files
-(:mod:`~sb3_metashape.experiments.runner`), ``run.json`` (what the folder holds: domain, case, scale, seeds, splits),
-``summary.json``, ``REPORT.md`` and ``figures/*.png``. ``summary.json`` also holds the reference gates of the sweep's
-case (``gates``, :func:`~sb3_metashape.experiments.stats.evaluate_gates`) and ``can_rank``: whether they all passed;
-on mazes and CartPoles, the prior quality of every meta-learned prior on its seed's test tasks (``prior_quality``,
-:func:`~sb3_metashape.experiments.prior_quality.sweep_prior_quality`).
+(:mod:`~sb3_metashape.experiments.runner`), ``run.json`` (what the folder holds: domain, case, scale, methods, the
+seeds run so far and their splits), ``summary.json``, ``REPORT.md`` and ``figures/*.png``. ``summary.json`` also holds
+the reference gates of the sweep's case (``gates``, :func:`~sb3_metashape.experiments.stats.evaluate_gates`) and
+``can_rank``: whether they all passed; on mazes and CartPoles, the prior quality of every meta-learned prior on its
+seed's test tasks (``prior_quality``, :func:`~sb3_metashape.experiments.prior_quality.sweep_prior_quality`).
+
+**Shards.** ``seeds`` is the shard: a call runs the jobs of those seeds that have no record, then builds the summary
+from every recorded job of the folder, the seeds of earlier calls included (``coverage``: the seeds in, those still
+incomplete, and whether every seed of :data:`PROTOCOL_SEEDS` is in). The records are small files that can be
+committed; the artifacts can be left behind (docs/experiments.md#a-sweep-longer-than-a-session).
 """
 
 from __future__ import annotations
@@ -16,19 +21,22 @@ from pathlib import Path
 from typing import Any
 
 from sb3_metashape.experiments import figures, prior_quality, stats
-from sb3_metashape.experiments.config import ConfigError, load_config
+from sb3_metashape.experiments.config import AGENT_SETTINGS, ConfigError, load_config
 from sb3_metashape.experiments.domains import get_domain
-from sb3_metashape.experiments.methods import METHODS
+from sb3_metashape.experiments.methods import METHODS, OWN_AGENT_SECTIONS, method_agent_kwargs
 from sb3_metashape.experiments.report import render_report
 from sb3_metashape.experiments.results import check_counts
 from sb3_metashape.experiments.backends import make_backend
-from sb3_metashape.experiments.runner import META_TRAIN, Job, Split, plan, run_jobs
+from sb3_metashape.experiments.runner import (META_TEST, META_TRAIN, PRIOR_QUALITY, Job, Split, load_records, plan,
+                                             run_jobs)
 from sb3_metashape.common.files import atomic_write_text
-from sb3_metashape.shaping.wrappers import Potential
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
 
-__all__ = ["SweepFolderError", "check_gates", "default_methods", "reproduce", "summarize_sweep"]
+__all__ = ["PROTOCOL_SEEDS", "SweepFolderError", "check_gates", "default_methods", "reproduce", "summarize_sweep"]
+
+#: the seeds of the paper's protocol: a sweep is complete when all of them are in
+PROTOCOL_SEEDS = tuple(range(5))
 
 
 class SweepFolderError(ValueError):
@@ -40,19 +48,23 @@ def default_methods(domain: str, case: str) -> list[str]:
     return [name for name, method in METHODS.items() if method.applies_to(domain, case)]
 
 
-def _claim(out: Path, record: dict[str, Any]) -> None:
-    """Write ``run.json``, refusing a folder that holds another domain or case (its summary would be replaced)."""
+def _previous_run(out: Path, domain: str, case: str, scale: str, agent_settings: str) -> dict[str, Any] | None:
+    """The folder's ``run.json`` (``None``: a new folder), refusing one of another domain, case, scale or agent
+    settings (its summary would be replaced)."""
     path = out / "run.json"
-    if path.exists():
-        try:
-            previous = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise SweepFolderError(f"{path}: unreadable ({exc}); delete it if the folder is yours") from exc
-        theirs = (previous.get("domain"), previous.get("case"))
-        if theirs != (record["domain"], record["case"]):
-            raise SweepFolderError(f"{out} holds the sweep {theirs[0]}/{theirs[1]}; use another --out for "
-                                   f"{record['domain']}/{record['case']}")
-    atomic_write_text(path, json.dumps(record, indent=1) + "\n")
+    if not path.exists():
+        return None
+    try:
+        previous = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise SweepFolderError(f"{path}: unreadable ({exc}); delete it if the folder is yours") from exc
+    theirs = (previous.get("domain"), previous.get("case"), previous.get("scale"),
+              previous.get("agent_settings", AGENT_SETTINGS[0]))
+    if theirs != (domain, case, scale, agent_settings):
+        raise SweepFolderError(f"{out} holds the sweep {theirs[0]}/{theirs[1]} at scale {theirs[2]} with "
+                               f"{theirs[3]} agent settings; use another --out for {domain}/{case} at scale {scale} "
+                               f"with {agent_settings} agent settings")
+    return previous
 
 
 def check_gates(config: dict[str, Any], domain: str, case: str) -> list[dict[str, Any]]:
@@ -81,7 +93,7 @@ def summarize_sweep(jobs: list[Job], results: dict[str, dict[str, Any]], splits:
     :raises CountsMismatchError: methods that used different env interactions or updates
     """
     meta = [results[job.id] for job in jobs if job.kind == META_TRAIN]
-    tests = [results[job.id] for job in jobs if job.kind != META_TRAIN]
+    tests = [results[job.id] for job in jobs if job.kind == META_TEST]
     check_counts(meta, "meta-training", ("seed",))
     check_counts(tests, "meta-testing", ("seed", "task_index"))
     by_method, meta_by_method = _by_method(tests), _by_method(meta)
@@ -100,11 +112,13 @@ def summarize_sweep(jobs: list[Job], results: dict[str, dict[str, Any]], splits:
             "meta_test": {key: list(sums.values()) for key, sums in per_seed.items()},
         }
     summary = stats.summarize(curves, counts, config)
-    case = next(job.case for job in jobs if job.kind != META_TRAIN)
+    case = next(job.case for job in jobs if job.kind == META_TEST)
     summary["gates"] = stats.evaluate_gates(curves, stats.case_gates(config, case), config)
     summary["can_rank"] = stats.can_rank(summary["gates"])
     summary["wall_time_s"] = {kind: round(sum(r["wall_time_s"] for r in group), 1)
                               for kind, group in (("meta_train", meta), ("meta_test", tests))}
+    summary["rebuilds"] = [{"method": r["method"], "seed": r["seed"], "rebuilds": r["rebuilds"]}
+                           for r in meta if r.get("rebuilds")]
     return summary
 
 
@@ -116,29 +130,20 @@ def _by_method(results: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]
     return grouped
 
 
-def _meta_learned_priors(out: Path, jobs: list[Job]) -> dict[str, dict[int, Potential]]:
-    """The meta-learned potential of each seed of every meta-trained method (its shaping-only potential: ``V_theta``
-    from ``prior.pt``, Rainbow's from its model)."""
-    priors: dict[str, dict[int, Potential]] = defaultdict(dict)
-    for job in jobs:
-        potential_fn = METHODS[job.method].potential
-        if job.kind == META_TRAIN and potential_fn is not None:
-            priors[job.method][job.seed] = potential_fn(job.context(), job.folder(out), None)[0]
-    return dict(priors)
-
-
 def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: list[int] | None = None,
               methods: list[str] | None = None, out: str | Path = "results", workers: int | None = None,
               backend: str = "local", ray_address: str | None = None, torch_threads: int = 1, verbose: int = 0,
               progress: bool = True, config_file: str | Path | None = None,
-              meta_out: str | Path | None = None) -> dict[str, Any]:
+              meta_out: str | Path | None = None, agent_settings: str = "per-method") -> dict[str, Any]:
     """Run (or resume) a sweep and write its summary, report and figures.
 
     :param domain: one of :data:`~sb3_metashape.experiments.domains.DOMAIN_NAMES`
     :param case: ``shaping`` or ``adaptation``
     :param scale: ``smoke``, ``small`` or ``paper`` (a block of the domain's config file)
-    :param seeds: the runs (default 0-4, as the paper)
-    :param methods: the methods (default: all that take part in the domain and case)
+    :param seeds: the runs to run now, the shard (default 0-4, as the paper); the summary covers every seed recorded
+        in ``out``
+    :param methods: the methods (default: the folder's, else all that take part in the domain and case); every shard
+        of a folder has the same
     :param out: output folder (one per domain and case); finished jobs found there are not run again
     :param workers: parallel jobs (default: the machine's CPUs; 1 runs the jobs in this process)
     :param backend: ``local`` or ``ray``
@@ -149,39 +154,71 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     :param config_file: a config file instead of the packaged one of ``domain``
     :param meta_out: the folder of the meta-training jobs (default: ``out``); the sweeps of both cases of a domain
         share one meta-training per method and seed when they are given the same one (run them one after the other)
+    :param agent_settings: ``per-method`` (each method's own settings of the case over ``test.agent``, chosen by
+        ``sb3-metashape tune --method``) or ``shared`` (``test.agent`` for every method, the own settings ignored)
     :return: the summary (as written to ``summary.json``)
+    :raises SweepFolderError: ``out`` holds a sweep of another domain, case, scale or method list
     """
     set_torch_threads(torch_threads)
     spec = get_domain(domain)
+    if agent_settings not in AGENT_SETTINGS:
+        raise ValueError(f"agent_settings must be one of {AGENT_SETTINGS}, got {agent_settings!r}")
     config = load_config(domain, scale, config_file)
-    seeds = list(range(5)) if seeds is None else list(seeds)
-    methods = default_methods(domain, case) if methods is None else list(methods)
-    jobs, splits = plan(domain, case, config, seeds, methods, meta_out)
-    check_gates(config, domain, case)  # before any job runs
+    if agent_settings == "shared":
+        config = {**config, "test": {key: value for key, value in config["test"].items()
+                                     if key not in OWN_AGENT_SECTIONS.values()}}
     out = Path(out)
+    previous = _previous_run(out, domain, case, scale, agent_settings)
+    shard = list(PROTOCOL_SEEDS) if seeds is None else list(seeds)
+    if methods is None:
+        methods = previous["methods"] if previous else default_methods(domain, case)
+    elif previous and list(methods) != previous["methods"]:
+        raise SweepFolderError(f"{out} holds a sweep of the methods {previous['methods']}; run every shard with "
+                               f"the same --methods, or use another --out")
+    methods = list(methods)
+    all_seeds = sorted({*shard, *(previous["seeds"] if previous else [])})
+    jobs, splits = plan(domain, case, config, all_seeds, methods, meta_out)
+    check_gates(config, domain, case)  # before any job runs
     out.mkdir(parents=True, exist_ok=True)
-    run = {"domain": domain, "case": case, "scale": scale, "seeds": seeds, "methods": methods,
-           "meta_out": None if meta_out is None else str(meta_out), "package_version": __version__}
-    _claim(out, {**run, "config": config,
-                 "splits": {s.seed: {"train": list(s.train), "test": list(s.test)} for s in splits}})
+    agents = {"shared": config["test"]["agent"], "own": {name: own for name in methods
+                                                          if (own := method_agent_kwargs(config, name, case))}}
+    run = {"domain": domain, "case": case, "scale": scale, "seeds": all_seeds, "methods": methods,
+           "meta_out": None if meta_out is None else str(meta_out), "agent_settings": agent_settings,
+           "agents": agents, "package_version": __version__}
+    atomic_write_text(out / "run.json", json.dumps({**run, "config": config, "splits": {
+        s.seed: {"train": list(s.train), "test": list(s.test)} for s in splits}}, indent=1) + "\n")
     with make_backend(backend, workers, torch_threads, verbose, ray_address) as runner:
-        results = run_jobs(jobs, out, runner, progress, verbose, f"{domain}/{case}")
-    summary = summarize_sweep(jobs, results, splits, config)
-    summary["run"] = run
+        run_jobs([job for job in jobs if job.seed in shard], out, runner, progress, verbose, f"{domain}/{case}")
+    records = load_records(jobs, out)
+    coverage = _coverage(jobs, records, all_seeds)
+    jobs = [job for job in jobs if job.seed in coverage["seeds"]]
+    summary = summarize_sweep(jobs, records, [s for s in splits if s.seed in coverage["seeds"]], config)
+    summary["run"] = {**run, "seeds": coverage["seeds"]}
+    summary["coverage"] = coverage
     paths = figures.domain_figures(summary, domain, case, out / "figures")
-    priors = _meta_learned_priors(out, jobs) if domain in prior_quality.REFERENCES else {}
-    if priors:
-        distribution = spec.make_distribution(config.get("distribution"))
-        test_tasks = {split.seed: [distribution.task(k) for k in split.test] for split in splits}
-        summary["prior_quality"] = prior_quality.sweep_prior_quality(priors, test_tasks, domain)
+    qualities = {(job.method, job.seed): records[job.id] for job in jobs if job.kind == PRIOR_QUALITY}
+    if qualities:
+        summary["prior_quality"] = prior_quality.sweep_prior_quality(list(qualities.values()), domain)
         ours = summary["prior_quality"]["methods"].get(stats.REFERENCE)
         record = stats.value_map_statistics(ours) if spec.has_optimal_values and ours else None
-        if record is not None:  # Figure 2: V_theta beside V* on the test mazes
+        if record is not None:  # Figure 2: V_theta beside V* on a test maze, as its prior-quality job recorded it
             summary["figure2"] = record
-            seed = record["prior_seed"]
-            paths.append(figures.value_map(priors[stats.REFERENCE][seed], test_tasks[seed][0], record,
-                                           out / "figures" / figures.FIGURE2_FILE))
+            drawn = qualities[stats.REFERENCE, record["prior_seed"]]["value_map"]
+            task = spec.make_distribution(config.get("distribution")).task(drawn["task_index"])
+            paths.append(figures.value_map(drawn["values"], task, record, out / "figures" / figures.FIGURE2_FILE))
     summary["figures"] = [str(path.relative_to(out)) for path in paths]
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     atomic_write_text(out / "REPORT.md", render_report(summary))
     return summary
+
+
+def _coverage(jobs: list[Job], records: dict[str, dict[str, Any]], seeds: list[int]) -> dict[str, Any]:
+    """Which seeds have every job recorded (``seeds``), how far the others are (``incomplete``: seed -> recorded and
+    planned jobs), and whether every seed of :data:`PROTOCOL_SEEDS` is in (``complete``)."""
+    planned = {seed: [job for job in jobs if job.seed == seed] for seed in seeds}
+    done = {seed: sum(job.id in records for job in seed_jobs) for seed, seed_jobs in planned.items()}
+    seeds_in = [seed for seed in seeds if done[seed] == len(planned[seed])]
+    return {"seeds": seeds_in, "protocol_seeds": list(PROTOCOL_SEEDS),
+            "complete": set(PROTOCOL_SEEDS) <= set(seeds_in),
+            "incomplete": {seed: {"recorded": done[seed], "jobs": len(planned[seed])}
+                           for seed in seeds if seed not in seeds_in}}

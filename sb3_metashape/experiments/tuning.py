@@ -1,7 +1,8 @@
-"""Tuning the shared meta-test agent: a small grid search with NO SHAPING on meta-training tasks only.
+"""Tuning the meta-test agents by a small grid search, never on a meta-test task: the shared ``test.agent`` (NO SHAPING
+on meta-training tasks), or each method's own settings (on held-out tasks).
 
-Every method meta-tests with the same ``test.agent`` settings, so they are chosen once per domain, before any
-method is compared, and never on a meta-test task. :func:`tune` is what ``sb3-metashape tune`` runs:
+In the shared protocol every method meta-tests with the same ``test.agent`` settings, chosen once per domain before
+any method is compared. :func:`tune` is what ``sb3-metashape tune`` runs:
 
 1. the candidates are the product of the config's ``tune.grid``, each merged over ``test.agent``;
 2. each candidate learns, with NO SHAPING (the domain's stock agent on the raw task: DQN, DDPG on continuous
@@ -19,13 +20,16 @@ copied into the config's ``test.agent`` by hand, with a comment naming the table
 The adaptation agents (:mod:`~sb3_metashape.experiments.methods`) read the same ``test.agent`` block, so one tuning
 per domain sets the agent of both cases.
 
-A method's own meta-test settings (``test.method_agents.<method>``, e.g. the step size of POLICY-BASED MAML's
-policy-gradient steps, which DQN's settings do not give) are tuned by the same procedure with ``method``
-(``sb3-metashape tune --method``): the grid is ``tune.methods.<method>.grid``, merged over
-``test.method_agents.<method>``; each seed meta-trains the method once (a runner meta-train job, shared by the
-candidates; with ``meta_out``, the sweep's own meta-training folder, so the sweep reuses it), and each candidate
-meta-tests it in the adaptation case on the same meta-training tasks, over the sweep's horizon (``test``'s, since the
-step size is chosen for the horizon it meta-tests at). The chosen values go into ``test.method_agents.<method>``.
+A method's own meta-test settings are tuned by the same procedure with ``method`` and ``case``
+(``sb3-metashape tune --method --case``): the grid is ``tune.methods.<method>.grid``, else ``tune.grid``, merged over
+the method's entry of the case: ``test.shaping_agents.<method>`` (the stock agent's settings over ``test.agent``, so
+that each method meta-tests at its best) or ``test.method_agents.<method>`` (its adaptation agent's arguments, e.g.
+the step size of POLICY-BASED MAML's policy-gradient steps, which DQN's settings do not give). A setting every method
+shares (:data:`~sb3_metashape.experiments.methods.SHARED_AGENT_SETTINGS`) is refused. Each seed meta-trains the method
+once (a runner meta-train job, shared by the candidates; with ``meta_out``, the sweep's own meta-training folder, so
+the sweep reuses it), and each candidate meta-tests it in ``case`` on tasks held out from the seed's meta-training and
+from every seed's meta-testing, over the sweep's horizon (``test``'s, since the settings are chosen for the horizon
+they meta-test at).
 """
 
 from __future__ import annotations
@@ -40,8 +44,9 @@ import numpy as np
 
 from sb3_metashape.experiments import stats
 from sb3_metashape.experiments.config import ConfigError, load_config, merge
-from sb3_metashape.experiments.domains import get_domain
-from sb3_metashape.experiments.methods import agent_arguments, get_method
+from sb3_metashape.experiments.domains import CASES, get_domain
+from sb3_metashape.experiments.methods import OWN_AGENT_SECTIONS, agent_arguments, get_method
+from sb3_metashape.experiments.report import seeds_text
 from sb3_metashape.experiments.backends import make_backend
 from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, Job, check_method_agents, run_jobs
 from sb3_metashape.common.files import atomic_write_text
@@ -68,32 +73,38 @@ _KEYS = frozenset({"grid", "methods", "seeds", "tasks_per_seed", *_HORIZON})
 class Candidate:
     """One setting of the grid: the values it sets (``overrides``) and the config its jobs run with.
 
-    :param overrides: the grid's values of this candidate, merged over ``test.agent`` (``method``'s:
-        ``test.method_agents.<method>``)
-    :param config: the resolved config (``test.agent`` and the horizon are the candidate's)
+    :param overrides: the grid's values of this candidate, merged over ``test.agent`` (the shared mode) or over
+        ``method``'s own settings of ``case`` (``test.shaping_agents.<method>``, ``test.method_agents.<method>``)
+    :param config: the resolved config (the candidate's settings and horizon)
     :param method: the method whose meta-test settings are tuned
+    :param case: the case of ``method``'s own settings; ``None``: the shared ``test.agent``
     """
 
-    def __init__(self, overrides: dict[str, Any], config: dict[str, Any], method: str = METHOD) -> None:
+    def __init__(self, overrides: dict[str, Any], config: dict[str, Any], method: str = METHOD,
+                 case: str | None = None) -> None:
         self.overrides = overrides
         self.config = config
         self.method = method
-        test = {key: value for key, value in config["test"].items() if key != "method_agents"}
-        if method != METHOD:  # of test.method_agents only this method's own entry, as in a job's key
-            test = {"method": method, "test": {**test, "method_agents": {method: self.settings}}}
-        digest = hashlib.sha256(json.dumps(test, sort_keys=True).encode()).hexdigest()
+        self.case = case
+        test = {key: value for key, value in config["test"].items() if key not in OWN_AGENT_SECTIONS.values()}
+        inputs: dict[str, Any] = test
+        if case is not None:  # of the methods' own settings only this method's entry, as in a job's key
+            inputs = {"method": method, "test": {**test, OWN_AGENT_SECTIONS[case]: {method: self.settings}}}
+            if case != "adaptation":
+                inputs["case"] = case
+        digest = hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()
         self.id = digest[:10]  # its folder, candidates/<id>: the same settings and horizon give the same jobs
 
     @property
     def settings_key(self) -> str:
         """Where the tuned settings go in the config."""
-        return "test.agent" if self.method == METHOD else f"test.method_agents.{self.method}"
+        return "test.agent" if self.case is None else f"test.{OWN_AGENT_SECTIONS[self.case]}.{self.method}"
 
     @property
     def settings(self) -> dict[str, Any]:
         """The candidate's whole block at :attr:`settings_key`."""
         test = self.config["test"]
-        return test["agent"] if self.method == METHOD else test["method_agents"][self.method]
+        return test["agent"] if self.case is None else test[OWN_AGENT_SECTIONS[self.case]][self.method]
 
     @property
     def prefix(self) -> str:
@@ -143,36 +154,52 @@ def _check_settings(domain: str, overrides: list[dict[str, Any]]) -> None:
         raise ConfigError(f"tune.grid: {agent.__name__} takes no {unknown}")
 
 
-def _method_grid(domain: str, section: dict[str, Any], method: str) -> dict[str, list[Any]]:
-    """``tune.methods.<method>.grid``, for a method with an adaptation agent on ``domain``."""
+def _own_case(domain: str, method: str, case: str | None) -> str:
+    """The case whose settings of ``method`` are tuned: ``case``, or the one case ``method`` takes part in."""
     try:
-        takes_part = get_method(method).applies_to(domain, "adaptation")
+        cases = [c for c in CASES if get_method(method).applies_to(domain, c)]
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
-    if not takes_part:
-        raise ConfigError(f"{method} has no adaptation agent on {domain}, so no meta-test settings of its own to tune")
-    entry = (section.get("methods") or {}).get(method, {})
-    if not isinstance(entry, dict) or "grid" not in entry:
-        raise ConfigError(f"the {domain} config has no tune.methods.{method}.grid at this scale (docs/tuning.md)")
-    if set(entry) != {"grid"}:
-        raise ConfigError(f"tune.methods.{method}: unknown keys {sorted(set(entry) - {'grid'})}; allowed: ['grid']")
-    return entry["grid"]
+    if case is None:
+        if len(cases) != 1:
+            raise ConfigError(f"{method} takes part in the cases {cases} on {domain}: give the case to tune (--case)")
+        return cases[0]
+    if case not in cases:
+        raise ConfigError(f"{method} has no {case} agent on {domain}, so no meta-test settings of its own to tune "
+                          "there")
+    return case
 
 
-def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = None, method: str = METHOD,
-                meta_out: str | Path | None = None) -> tuple[list[Candidate], list[Job], dict[int, tuple[int, ...]]]:
+def _own_grid(domain: str, section: dict[str, Any], method: str) -> tuple[dict[str, list[Any]], str]:
+    """``tune.methods.<method>.grid``, else ``tune.grid``, with the grid's name."""
+    entry = (section.get("methods") or {}).get(method)
+    if entry is None:
+        if "grid" not in section:
+            raise ConfigError(f"the {domain} config has neither tune.methods.{method}.grid nor tune.grid at this "
+                              "scale (docs/tuning.md)")
+        return section["grid"], "tune.grid"
+    if not isinstance(entry, dict) or set(entry) != {"grid"}:
+        raise ConfigError(f"tune.methods.{method}: unknown keys {sorted(set(entry or {}) - {'grid'})}; "
+                          "allowed: ['grid']")
+    return entry["grid"], f"tune.methods.{method}.grid"
+
+
+def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = None, method: str | None = None,
+                meta_out: str | Path | None = None,
+                case: str | None = None) -> tuple[list[Candidate], list[Job], dict[int, tuple[int, ...]]]:
     """The candidates, their jobs (``method``'s meta-training per seed first, then candidate by candidate) and each
     seed's tuning tasks.
 
     :param domain: domain name
     :param config: the resolved config (with a ``tune`` section)
     :param seeds: the seeds whose splits give the tasks (default: ``tune.seeds``, else 0-2)
-    :param method: whose meta-test settings are tuned: NO SHAPING's (``test.agent``) or an adaptation method's
-        (``test.method_agents.<method>``)
+    :param method: whose meta-test settings are tuned: ``None``, the shared ``test.agent`` (NO SHAPING on
+        meta-training tasks), or a method's own settings of ``case`` (on held-out tasks)
     :param meta_out: the folder of ``method``'s meta-train jobs (``None``: the tuning's output folder); a sweep given
-        the same ``--meta-out`` reuses them
-    :raises ConfigError: no or a bad ``tune`` section (or ``test.method_agents``), ``meta_out`` without a method that
-        meta-trains, or too few tasks to draw from
+        the same ``meta_out`` reuses them
+    :param case: the case of ``method``'s own settings (default: the one case it takes part in)
+    :raises ConfigError: no or a bad ``tune`` section (or own settings), ``meta_out`` without a method that
+        meta-trains, a method that does not take part in ``case``, or too few tasks to draw from
     """
     section = _tune_section(config, domain)
     try:
@@ -181,16 +208,27 @@ def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = N
         raise ConfigError(str(exc)) from exc
     seeds = list(section.get("seeds", [0, 1, 2]) if seeds is None else seeds)
     per_seed = int(section.get("tasks_per_seed", 2))
-    if method == METHOD:
+    if method is None:
+        if case is not None:
+            raise ConfigError("the shared test.agent is tuned on NO SHAPING in the shaping case: a case needs a "
+                              "method (--method)")
         if "grid" not in section:
             raise ConfigError(f"the {domain} config has no tune.grid at this scale (docs/tuning.md)")
-        overrides = expand_grid(section["grid"])
+        method, overrides = METHOD, expand_grid(section["grid"])
         _check_settings(domain, overrides)
         horizon = {key: section[key] for key in _HORIZON if key in section}
         candidates = [Candidate(o, merge(config, {"test": {"agent": o, **horizon}})) for o in overrides]
     else:  # the sweep's horizon: the settings are chosen for the horizon they meta-test at
-        overrides = expand_grid(_method_grid(domain, section, method), f"tune.methods.{method}.grid")
-        candidates = [Candidate(o, merge(config, {"test": {"method_agents": {method: o}}}), method) for o in overrides]
+        case = _own_case(domain, method, case)
+        grid, name = _own_grid(domain, section, method)
+        own = OWN_AGENT_SECTIONS[case]
+        candidates = [Candidate(o, merge(config, {"test": {own: {method: o}}}), method, case)
+                      for o in expand_grid(grid, name)]
+        for candidate in candidates:
+            try:
+                check_method_agents(domain, candidate.config)
+            except ValueError as exc:
+                raise ConfigError(f"{name}: {exc}") from exc
     artifact = get_method(method).artifact_key
     if meta_out is not None and artifact is None:
         raise ConfigError(f"{method} does not meta-train, so there is no meta-training for --meta-out")
@@ -200,7 +238,7 @@ def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = N
     forbidden = {task.index for _, test in splits.values() for task in test}
     tasks = {}
     for seed in seeds:
-        if method == METHOD:  # the seed's meta-training tasks
+        if case is None:  # the seed's meta-training tasks
             pool = list(splits[seed][0])
         else:  # held out from the seed's meta-training too: the tasks a longer test split of the seed would add
             pool = list(distribution.split(n_train, n_test + per_seed + len(forbidden), seed=seed)[1])[n_test:]
@@ -209,14 +247,11 @@ def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = N
             raise ConfigError(f"seed {seed}: {len(allowed)} tasks that no seed meta-tests on, "
                               f"tune.tasks_per_seed is {per_seed}")
         tasks[seed] = tuple(allowed[:per_seed])
-    if method == METHOD:
-        return candidates, [Job(META_TEST, domain, METHOD, seed, c.config, case=CASE, task_index=index,
-                                prefix=c.prefix) for c in candidates for seed in seeds for index in tasks[seed]], tasks
     trainers = {seed: Job(META_TRAIN, domain, artifact, seed, config,  # candidates differ only in test: one each
                           train_indices=tuple(task.index for task in splits[seed][0]),
                           home=None if meta_out is None else str(meta_out))
                 for seed in seeds if artifact is not None}
-    testers = [Job(META_TEST, domain, method, seed, c.config, case="adaptation", task_index=index,
+    testers = [Job(META_TEST, domain, method, seed, c.config, case=case or CASE, task_index=index,
                    dependency=trainers.get(seed), prefix=c.prefix)
                for c in candidates for seed in seeds for index in tasks[seed]]
     return candidates, [*trainers.values(), *testers], tasks
@@ -262,27 +297,24 @@ def rank(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [{**record, "rank": i + 1} for i, record in enumerate(ordered)]
 
 
-def _seeds_text(seeds: list[int]) -> str:
-    contiguous = len(seeds) > 1 and seeds == list(range(seeds[0], seeds[-1] + 1))
-    return f"{seeds[0]}-{seeds[-1]}" if contiguous else ",".join(map(str, seeds))
-
-
 def render_tuning(record: dict[str, Any]) -> str:
     """``TUNING.md``: the ranked table of ``record`` (``tuning.json``), the chosen settings and the horizon."""
     chosen = record["candidates"][0]
     horizon = record["horizon"]
-    tuned = record.get("method", METHOD) != METHOD
     settings_key = record.get("settings_key", "test.agent")
-    who = (f"The adaptation agent of {record['method']}, from each seed's meta-trained model, on tasks held out from "
-           "meta-training and meta-testing (neither the seed's meta-training tasks nor any seed's meta-test task)"
+    tuned = settings_key != "test.agent"
+    origin = "from each seed's meta-trained model" if record["case"] == "adaptation" else \
+        "with each seed's meta-trained potential where the method has one"
+    who = (f"{record['agent'][0].upper()}{record['agent'][1:]}, {origin}, on tasks held out from meta-training and "
+           "meta-testing (neither the seed's meta-training tasks nor any seed's meta-test task)"
            if tuned else f"NO SHAPING ({record['agent']} on the raw task) on meta-training tasks only")
     lines = [
         f"# Tuning the meta-test agent: {record['domain']} ({record['scale']})"
-        + (f", {record['method']}'s own settings" if tuned else ""), "",
+        + (f", {record['method']}'s own settings ({record['case']} case)" if tuned else ""), "",
         f"Produced by `{record['command']}` (sb3-metashape {record['package_version']}; "
         f"{record['wall_time_s']:.0f} s of job time, summed over jobs).", "",
         f"{who}: seeds "
-        f"{_seeds_text(record['seeds'])}, tasks {', '.join(f'{s}: {list(t)}' for s, t in record['tasks'].items())} "
+        f"{seeds_text(record['seeds'])}, tasks {', '.join(f'{s}: {list(t)}' for s, t in record['tasks'].items())} "
         f"(seed: task indices). Horizon: {horizon['total_gradient_steps']} gradient steps, evaluated every "
         f"{horizon['eval_interval']} on {horizon['n_eval_episodes']} episodes. Every candidate is "
         f"`{settings_key}` with the values in its row. Ranked by the mean AUC over tasks (the average original "
@@ -332,7 +364,7 @@ def _figure(record: dict[str, Any], path: Path) -> Path:
                 label=f"{c['rank']}. {_label(c['overrides'])}{' (chosen)' if chosen else ''}")
     ax.set_xlabel("gradient steps")
     ax.set_ylabel("return (mean over tuning tasks)")
-    who = "NO SHAPING" if record["method"] == METHOD else record["method"]
+    who = record["method"] if record.get("settings_key", "test.agent") != "test.agent" else "NO SHAPING"
     ax.set_title(f"{record['domain']} ({record['scale']}, {record['case']}): {who}, tuning candidates by rank")
     ax.grid(alpha=0.3)
     handles, labels = ax.get_legend_handles_labels()
@@ -342,15 +374,15 @@ def _figure(record: dict[str, Any], path: Path) -> Path:
 
 def tune(domain: str, scale: str = "smoke", out: str | Path = "tune", seeds: list[int] | None = None,
          workers: int | None = None, backend: str = "local", ray_address: str | None = None, torch_threads: int = 1,
-         verbose: int = 0, progress: bool = True, config_file: str | Path | None = None, method: str = METHOD,
-         meta_out: str | Path | None = None) -> dict[str, Any]:
-    """Run (or resume) the tuning of ``domain``'s meta-test agent (or of ``method``'s own settings) at ``scale`` and
-    write its table.
+         verbose: int = 0, progress: bool = True, config_file: str | Path | None = None, method: str | None = None,
+         meta_out: str | Path | None = None, case: str | None = None) -> dict[str, Any]:
+    """Run (or resume) the tuning of ``domain``'s shared meta-test agent (or of ``method``'s own settings) at
+    ``scale`` and write its table.
 
     :param domain: domain name (its config's ``tune`` section at ``scale`` gives the grid)
     :param scale: ``smoke``, ``small`` or ``paper``
     :param out: output folder; finished jobs found there are not run again
-    :param seeds: the seeds whose meta-training tasks are used (default: ``tune.seeds``)
+    :param seeds: the seeds whose splits give the tasks (default: ``tune.seeds``)
     :param workers: parallel jobs (default: the machine's CPUs; 1 runs the jobs in this process)
     :param backend: ``local`` or ``ray``
     :param ray_address: Ray cluster address (implies ``backend="ray"``)
@@ -358,31 +390,44 @@ def tune(domain: str, scale: str = "smoke", out: str | Path = "tune", seeds: lis
     :param verbose: 1: a line per finished job; 2: also SB3's logs
     :param progress: show the progress bar over jobs
     :param config_file: a config file instead of the packaged one
-    :param method: ``no_shaping`` (the shared ``test.agent``) or an adaptation method (``test.method_agents.<method>``)
+    :param method: ``None`` (the shared ``test.agent``, on NO SHAPING) or a method whose own settings of ``case`` are
+        tuned (``test.shaping_agents.<method>`` or ``test.method_agents.<method>``)
     :param meta_out: the folder of ``method``'s meta-train jobs (default: ``out``), e.g. the sweep's ``--meta-out``
+    :param case: the case of ``method``'s own settings (default: the one case it takes part in)
     :return: the record written to ``tuning.json`` (candidates best first)
     """
     set_torch_threads(torch_threads)
     config = load_config(domain, scale, config_file)
-    candidates, jobs, tasks = plan_tuning(domain, config, seeds, method, meta_out)
+    candidates, jobs, tasks = plan_tuning(domain, config, seeds, method, meta_out, case)
+    chosen = candidates[0]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with make_backend(backend, workers, torch_threads, verbose, ray_address) as runner:
         results = run_jobs(jobs, out, runner, progress, verbose, f"tune {domain}")
     seeds = sorted(tasks)
-    command = (f"sb3-metashape tune --domain {domain} --scale {scale} --out {out} --seeds {_seeds_text(seeds)}"
-               + (f" --method {method}" if method != METHOD else "") + (f" --meta-out {meta_out}" if meta_out else "")
-               + (f" --workers {workers}" if workers else "") + (f" --config {config_file}" if config_file else ""))
-    horizon = candidates[0].config["test"]
-    tuned = method != METHOD
+    own = chosen.case is not None
+    command = (f"sb3-metashape tune --domain {domain} --scale {scale} --out {out} --seeds {seeds_text(seeds)}"
+               + (f" --method {chosen.method} --case {chosen.case}" if own else "")
+               + (f" --meta-out {meta_out}" if meta_out else "") + (f" --workers {workers}" if workers else "")
+               + (f" --config {config_file}" if config_file else ""))
+    horizon = chosen.config["test"]
+    stock = get_domain(domain).shaping_agent.__name__
+    if chosen.case == "adaptation":
+        agent = f"the adaptation agent of {chosen.method}"
+    elif own:
+        agent = f"{stock} on the raw task" if chosen.method == METHOD else f"{stock} shaped by {chosen.method}"
+    else:
+        agent = stock
+    section = config["tune"]
+    grid = section["grid"] if not own or chosen.method not in (section.get("methods") or {}) \
+        else section["methods"][chosen.method]["grid"]
     record = {
-        "domain": domain, "scale": scale, "case": "adaptation" if tuned else CASE, "method": method,
-        "agent": f"the adaptation agent of {method}" if tuned else get_domain(domain).shaping_agent.__name__,
-        "settings_key": candidates[0].settings_key, "command": command, "package_version": __version__,
+        "domain": domain, "scale": scale, "case": chosen.case or CASE, "method": chosen.method,
+        "agent": agent, "settings_key": chosen.settings_key, "command": command, "package_version": __version__,
         "seeds": seeds, "tasks": {seed: list(t) for seed, t in tasks.items()},
-        "horizon": {key: horizon[key] for key in _HORIZON},
-        "grid": config["tune"]["methods"][method]["grid"] if tuned else config["tune"]["grid"],
-        "base_agent": config["test"].get("method_agents", {}).get(method, {}) if tuned else config["test"]["agent"],
+        "horizon": {key: horizon[key] for key in _HORIZON}, "grid": grid,
+        "base_agent": config["test"].get(OWN_AGENT_SECTIONS[chosen.case], {}).get(chosen.method, {}) if own
+        else config["test"]["agent"],
         "selection": "mean AUC over tasks, then mean final return",
         "wall_time_s": round(sum(r["wall_time_s"] for r in results.values()), 1),
         "candidates": rank([_score(c, results, jobs, tasks) for c in candidates]),

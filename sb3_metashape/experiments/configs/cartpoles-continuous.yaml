@@ -59,8 +59,9 @@ small:                        # all methods, 5 seeds; 3 test tasks per seed, as 
     total_gradient_steps: 12000
     eval_interval: 1000
 
-paper:
-  split: {n_train: 500, n_test: 40}
+paper:                        # as cartpoles.yaml's paper block: the same meta-training, 200-step episodes, 8 tasks
+  distribution: {max_episode_steps: 200}
+  split: {n_train: 500, n_test: 8}
   meta: {total_timesteps: 400000, steps_per_task: 200, gradient_steps: 50, batch_size: 32, buffer_size: 10000,
          target_update_interval: 2000}
   test:
@@ -69,5 +70,5 @@ paper:
     n_eval_episodes: 10
   stats: {bootstrap_reps: 10000}
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
-    shaping:                  # stock DDPG learns the raw task within the horizon: final return >= 80% of 500
-      - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 400, share: 0.5}
+    shaping:                  # stock DDPG learns the raw task within the horizon: final return >= 80% of 200
+      - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 160, share: 0.5}

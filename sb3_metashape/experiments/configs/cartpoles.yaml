@@ -92,7 +92,8 @@ small:                        # all methods, 5 seeds: ~30-40 min per case on 2 c
         grid: {learning_rate: [0.1, 0.01, 0.003, 0.001, 0.0003, 0.0001, 0.00003, 0.00001]}
 
 paper:                        # paper: 500 meta-train tasks, 200 meta-iterations of 10 tasks, 40 meta-test tasks
-  split: {n_train: 500, n_test: 40}
+  distribution: {max_episode_steps: 200}   # CartPole-v0's limit; at v1's 500 DQN peaks, then falls (experiments.md)
+  split: {n_train: 500, n_test: 8}   # 8 meta-test tasks per seed (the paper: 40), what the sweeps afford here
   meta: {total_timesteps: 400000, steps_per_task: 200, gradient_steps: 50, batch_size: 32, buffer_size: 10000,
          target_update_interval: 2000}   # 400000 = 200 iterations x 10 tasks x 200 steps
   test:
@@ -101,7 +102,15 @@ paper:                        # paper: 500 meta-train tasks, 200 meta-iterations
     n_eval_episodes: 10
   stats: {bootstrap_reps: 10000}
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
-    shaping:                  # the stock agent learns the raw task within the horizon: final return >= 80% of 500
-      - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 400, share: 0.5}
+    shaping:                  # the stock agent learns the raw task within the horizon: final return >= 80% of 200
+      - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 160, share: 0.5}
     adaptation:               # no oracle here: plain Q-learning from OURS' theta learns within the horizon
-      - {name: vanilla_maml_learns, method: vanilla_maml, metric: final_return, at_least: 400, share: 0.5}
+      - {name: vanilla_maml_learns, method: vanilla_maml, metric: final_return, at_least: 160, share: 0.5}
+  tune:                       # sb3-metashape tune --method <name> --case <case>: each method's own settings over
+    grid:                     # test.agent, on 4 held-out tasks, the sweep's horizon (docs/tuning.md); 16 candidates
+      learning_rate: [0.00025, 0.001]
+      target_update_interval: [250, 1000]
+      exploration_fraction: [0.1, 0.3]
+      n_steps: [1, 3]
+    seeds: [0, 1]
+    tasks_per_seed: 2
