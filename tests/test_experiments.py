@@ -11,10 +11,12 @@ import time
 from concurrent.futures import Future
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
+from stable_baselines3.common.monitor import Monitor
 
-from sb3_metashape.experiments import backends, runner, sweep
+from sb3_metashape.experiments import backends, evaluation as evaluation_module, runner, stats, sweep
 from sb3_metashape.experiments.cli import main, parse_seeds
 from sb3_metashape.experiments.config import SCALES, ConfigError, config_path, load_config
 from sb3_metashape.experiments.domains import DOMAIN_NAMES, get_domain
@@ -190,6 +192,42 @@ def test_statistics_by_hand():
     assert ours["probability_of_improvement"] is None
 
 
+def _record(returns, shares=None):
+    curve = {"gradient_steps": [0, 10, 20, 30][: len(returns)], "returns": returns}
+    return {"curve": curve if shares is None else {**curve, "top_action_share": shares}}
+
+
+def test_falls_to_a_one_action_policy_by_hand():
+    records = [
+        _record([10, 150, 190, 9], [0.5, 0.6, 0.55, 1.0]),    # falls at 30: one action, 9 <= 190 / 2
+        _record([9, 9, 9, 9], [1.0, 1.0, 1.0, 1.0]),          # one action from the start: never did better
+        _record([10, 150, 100, 80], [0.5, 0.6, 0.7, 1.0]),    # one action at 30, but 80 > 150 / 2
+        _record([10, 150, 40, 190], [0.5, 0.5, 0.98, 0.5]),   # half the return at 20, but two actions
+        _record([10, 150, 70, 9], [0.5, 0.5, 0.99, 1.0]),     # the first fall counts: 20
+    ]
+    assert stats.one_action_falls(records) == {"tasks": 2, "n_tasks": 5, "at": [20, 30], "median_step": 25.0}
+    assert stats.one_action_falls([_record([10, 150, 190, 9])]) is None  # continuous actions: no shares
+
+
+def test_the_greedy_policys_top_action_share_is_measured_on_its_evaluation_steps():
+    class Always:  # what the callback reads of a model: a greedy policy and its counters
+        _n_updates = num_timesteps = 0
+
+        def __init__(self, rule):
+            self.rule = rule
+
+        def predict(self, observations, state=None, episode_start=None, deterministic=True):
+            return np.array([self.rule(o) for o in observations]), None
+
+    shares = []
+    for rule in (lambda o: 0, lambda o: int(o[2] > 0)):  # one action; push the way the pole leans
+        evaluation = evaluation_module.GradientStepEvaluation(Monitor(gym.make("CartPole-v1")), [0], 3)
+        evaluation.model = Always(rule)
+        evaluation._evaluate_due()
+        shares.append(evaluation.top_action_share[0])
+    assert shares[0] == 1.0 and 0.5 <= shares[1] < 0.9
+
+
 def test_combinations_compare_ours_plus_x_with_x_alone(cartpoles):
     """Figure 4c's claim: P(OURS + X > X) for each combination whose method also ran, in summary and report."""
     steps = np.array([0, 10, 20])
@@ -254,6 +292,9 @@ def test_cartpoles_smoke_end_to_end(cartpoles):
         np.testing.assert_allclose(entry["curve"]["median"], np.median(returns, axis=0), atol=1e-6)
         np.testing.assert_allclose(entry["final_return"]["median"], np.median(returns[:, -1]), atol=1e-6)
         assert {r["updates"] for r in results} == {checkpoints[-1]}
+        shares = np.array([r["curve"]["top_action_share"] for r in results])  # CartPole's 2 actions
+        assert shares.shape == returns.shape and ((0.5 <= shares) & (shares <= 1.0)).all()
+        assert entry["one_action_falls"] == stats.one_action_falls(results)
         assert all(r["config"]["split"] and r["package_version"] and r["wall_time_s"] >= 0 for r in results)
         assert entry["iqm_auc"]["ci_low"] <= entry["iqm_auc"]["point"] <= entry["iqm_auc"]["ci_high"]
     meta = [json.loads(p.read_text()) for p in out.glob("seed0/meta/*/result.json")]
@@ -457,6 +498,7 @@ def test_smoke_sweep(domain, case, tmp_path):
         assert {"oracle", "manhattan", "random_network"} <= set(summary["methods"]) or case == "adaptation"
     if domain == "cartpoles-continuous":
         assert "figures/figure4b_cartpoles_continuous_ddpg.png" in summary["figures"]
+        assert all(entry["one_action_falls"] is None for entry in summary["methods"].values())  # no discrete actions
     if (domain, case) == ("mazes", "shaping"):
         assert "figures/figure4a_mazes_hand_designed.png" in summary["figures"]
     if case == "adaptation":  # the default methods include PEARL and MQL, with and without OURS

@@ -196,7 +196,6 @@ def test_a_smoke_sweep_writes_its_gates(tmp_path):
     assert len(finals) == 2 and gate["probability"] == np.mean(finals >= 80)
     assert gate["passed"] is (gate["probability"] >= 0.5) and summary["can_rank"] is gate["passed"]
     coverage, _, first = (tmp_path / "REPORT.md").read_text().splitlines()[:3]
-    assert coverage == ("**Partial sweep**: seeds 0 of the protocol's 0-4 are in; every number below is over these "
-                        "seeds only.")
+    assert coverage == "**Partial sweep**: seed 0 of the protocol's 0-4 is in; every number below is over it only."
     assert first.startswith("The references separate") if summary["can_rank"] else \
         first.startswith("**This scale cannot rank methods**")

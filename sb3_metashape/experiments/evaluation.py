@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,9 @@ def gaussian_action_noise(action_space: gym.spaces.Space, std: float) -> NormalA
 class GradientStepEvaluation(BaseCallback):
     """Evaluate the greedy policy on the raw env at fixed numbers of gradient steps; stop after the last one.
 
+    With discrete actions it also records, per evaluation, the share of the evaluation's steps that took its most
+    frequent action (``top_action_share``: 1.0 is a policy that takes one action whatever the state).
+
     :param eval_env: the unshaped env of the task
     :param checkpoints: gradient-step counts (ascending) at which to evaluate
     :param n_eval_episodes: episodes per evaluation
@@ -53,6 +57,8 @@ class GradientStepEvaluation(BaseCallback):
         self.n_eval_episodes = n_eval_episodes
         self.returns: list[float] = []
         self.env_steps: list[int] = []
+        discrete = isinstance(eval_env.action_space, gym.spaces.Discrete)
+        self.top_action_share: list[float] | None = [] if discrete else None
         self.start_updates = 0
 
     @property
@@ -62,10 +68,18 @@ class GradientStepEvaluation(BaseCallback):
 
     def _evaluate_due(self) -> None:
         while len(self.returns) < len(self.checkpoints) and self.updates >= self.checkpoints[len(self.returns)]:
+            counts: Counter[int] = Counter()
+
+            def count(local: dict[str, Any], _: dict[str, Any]) -> None:  # after each env's step
+                counts[int(local["actions"][local["i"]])] += 1
+
             mean, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes,
-                                      deterministic=True, warn=False)
+                                      deterministic=True, warn=False,
+                                      callback=count if self.top_action_share is not None else None)
             self.returns.append(float(mean))
             self.env_steps.append(int(self.model.num_timesteps))
+            if self.top_action_share is not None:
+                self.top_action_share.append(round(max(counts.values()) / sum(counts.values()), 6))
 
     def _on_training_start(self) -> None:
         self.start_updates = int(self.model._n_updates)
@@ -115,8 +129,9 @@ def checkpoints(config: dict[str, Any]) -> list[int]:
 def meta_test(method: Method, ctx: Context, case: str, task_index: int, folder: Path | None) -> dict[str, Any]:
     """Learn task ``task_index`` and return the learning curve on the original return.
 
-    The curve has one point per ``test.eval_interval`` gradient steps up to ``test.total_gradient_steps``; the
-    result records the gradient steps and env interactions actually used.
+    The curve has one point per ``test.eval_interval`` gradient steps up to ``test.total_gradient_steps`` (with
+    discrete actions also the greedy policy's ``top_action_share``, :class:`GradientStepEvaluation`); the result
+    records the gradient steps and env interactions actually used.
     """
     test = ctx.config["test"]
     agent = make_agent(method, ctx, case, task_index, folder)
@@ -130,10 +145,8 @@ def meta_test(method: Method, ctx: Context, case: str, task_index: int, folder: 
         per_update = agent.train_freq.frequency / max(agent.gradient_steps, 1)
     budget = int(agent.learning_starts + (test["total_gradient_steps"] + 1) * per_update * agent.n_envs + 1)
     agent.learn(budget, callback=callback)
-    return {
-        "gradient_steps": steps[: len(callback.returns)],
-        "returns": callback.returns,
-        "env_steps_at": callback.env_steps,
-        "updates": callback.updates,
-        "env_steps": int(agent.num_timesteps),
-    }
+    curve = {"gradient_steps": steps[: len(callback.returns)], "returns": callback.returns,
+             "env_steps_at": callback.env_steps}
+    if callback.top_action_share is not None:
+        curve["top_action_share"] = callback.top_action_share
+    return {**curve, "updates": callback.updates, "env_steps": int(agent.num_timesteps)}

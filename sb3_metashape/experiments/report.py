@@ -8,7 +8,8 @@ from __future__ import annotations
 from typing import Any
 
 from sb3_metashape.experiments.prior_quality import METRICS
-from sb3_metashape.experiments.stats import REFERENCE, describe_interval, is_beaten, ours_beats, separates
+from sb3_metashape.experiments.stats import (ONE_ACTION_SHARE, REFERENCE, describe_interval, is_beaten, ours_beats,
+                                            separates)
 
 __all__ = ["LIMITS", "method_label", "render_report", "seeds_text"]
 
@@ -129,14 +130,27 @@ def _coverage_line(summary: dict[str, Any]) -> str:
     coverage = summary.get("coverage")
     if coverage is None:
         return f"Seeds {seeds_text(summary['run']['seeds'])}."
-    seeds, protocol = seeds_text(coverage["seeds"]), seeds_text(coverage["protocol_seeds"])
+    seeds = f"seed{'s' if len(coverage['seeds']) > 1 else ''} {seeds_text(coverage['seeds'])}"
+    protocol = seeds_text(coverage["protocol_seeds"])
     pending = "; ".join(f"seed {seed}: {entry['recorded']} of {entry['jobs']} jobs recorded"
                         for seed, entry in coverage["incomplete"].items())
     pending = f" Not yet in ({pending})." if pending else ""
     if coverage["complete"]:
-        return f"**Complete sweep**: seeds {seeds} are in (the protocol's {protocol}).{pending}"
-    return (f"**Partial sweep**: seeds {seeds} of the protocol's {protocol} are in; every number below is over "
-            f"these seeds only.{pending}")
+        return f"**Complete sweep**: {seeds} are in (the protocol's {protocol}).{pending}"
+    return (f"**Partial sweep**: {seeds} of the protocol's {protocol} {'are' if len(coverage['seeds']) > 1 else 'is'} "
+            f"in; every number below is over {'these seeds' if len(coverage['seeds']) > 1 else 'it'} only.{pending}")
+
+
+def _falls_text(falls: dict[str, dict[str, Any]]) -> list[str]:
+    """The table of falls to a one-action policy (:func:`~sb3_metashape.experiments.stats.one_action_falls`)."""
+    lines = ["", "## Falls to a one-action policy", "",
+             f"A task falls where the greedy policy, after doing at least twice as well, takes one action on "
+             f"{ONE_ACTION_SHARE:.0%} or more of its evaluation steps (a checkpoint after the first).", "",
+             "| method | tasks that fell | at gradient steps (median) |", "|---|---|---|"]
+    for name, entry in falls.items():
+        when = "-" if not entry["at"] else f"{', '.join(map(str, entry['at']))} ({entry['median_step']:.0f})"
+        lines.append(f"| {method_label(name)} | {entry['tasks']} of {entry['n_tasks']} | {when} |")
+    return lines
 
 
 def _rebuilds_text(rebuilds: list[dict[str, Any]]) -> list[str]:
@@ -264,6 +278,9 @@ def render_report(summary: dict[str, Any]) -> str:
                               "for all of them."]
     if summary.get("combinations"):
         lines += _combinations_text(summary["combinations"])
+    falls = {name: entry["one_action_falls"] for name, entry in methods.items() if entry.get("one_action_falls")}
+    if falls:
+        lines += _falls_text(falls)
     if summary.get("rebuilds"):
         lines += _rebuilds_text(summary["rebuilds"])
     if "figure2" in summary:

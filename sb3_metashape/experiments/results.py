@@ -23,13 +23,15 @@ from typing import Any
 
 from sb3_metashape.common.files import atomic_write_text
 
-__all__ = ["RESULT_FORMAT", "CountsMismatchError", "ResultFileError", "artifacts_present", "check_counts",
+__all__ = ["CURVE_FIELDS", "RESULT_FORMAT", "CountsMismatchError", "ResultFileError", "artifacts_present", "check_counts",
            "file_digest", "read_result", "weights_digest", "write_result"]
 
 RESULT_FORMAT = "sb3_metashape.result/2"
 _FIELDS = {"format": str, "job": str, "kind": str, "key": str, "domain": str, "method": str, "seed": int,
            "config": dict, "package_version": str, "wall_time_s": float, "env_steps": int, "updates": int}
+#: a meta-test result's curve: the fields every curve has, then those only some have (discrete actions)
 _CURVE_FIELDS = ("gradient_steps", "returns", "env_steps_at")
+CURVE_FIELDS = (*_CURVE_FIELDS, "top_action_share")
 
 
 class ResultFileError(ValueError):
@@ -118,7 +120,9 @@ def _check_curve(path: Path, result: dict[str, Any], checkpoints: int) -> None:
     curve = result.get("curve")
     if not isinstance(curve, dict) or any(not isinstance(curve.get(name), list) for name in _CURVE_FIELDS):
         raise ResultFileError(f"{path}: no learning curve ({', '.join(_CURVE_FIELDS)})")
-    for name in _CURVE_FIELDS:
+    for name in (n for n in CURVE_FIELDS if n in curve):
+        if not isinstance(curve[name], list):
+            raise ResultFileError(f"{path}: curve {name!r} is not a list")
         if len(curve[name]) != checkpoints:
             raise ResultFileError(f"{path}: curve {name!r} has {len(curve[name])} points, expected {checkpoints} "
                                   "(the run stopped before its last checkpoint)")

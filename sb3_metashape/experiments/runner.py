@@ -49,8 +49,8 @@ from sb3_metashape.experiments.evaluation import checkpoints, meta_test
 from sb3_metashape.experiments.methods import (METHODS, OWN_AGENT_SECTIONS, SHARED_AGENT_SETTINGS, agent_arguments,
                                               get_method, method_agent_kwargs)
 from sb3_metashape.experiments.prior_quality import REFERENCES, prior_quality, value_grid
-from sb3_metashape.experiments.results import (RESULT_FORMAT, artifacts_present, file_digest, read_result,
-                                              weights_digest, write_result)
+from sb3_metashape.experiments.results import (CURVE_FIELDS, RESULT_FORMAT, artifacts_present, file_digest,
+                                              read_result, weights_digest, write_result)
 from sb3_metashape.tasks import TaskSet
 from sb3_metashape.common.files import atomic_write_text
 from sb3_metashape.common.threads import set_torch_threads
@@ -327,7 +327,7 @@ def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int 
         curve = meta_test(method, ctx, job.case, job.task_index, folder)
         env_steps, updates = curve["env_steps"], curve["updates"]
         extra.update(case=job.case, task_index=job.task_index,
-                     curve={name: curve[name] for name in ("gradient_steps", "returns", "env_steps_at")})
+                     curve={name: curve[name] for name in CURVE_FIELDS if name in curve})
     result = {
         "format": RESULT_FORMAT, "job": job.id, "kind": job.kind, "key": job.key, "domain": job.domain,
         "method": job.method, "seed": job.seed, "config": job.config, "package_version": __version__,

@@ -31,7 +31,7 @@ from sb3_metashape.experiments.domains import CASES
 
 __all__ = ["Curves", "collect_curves", "auc", "final_return", "quartiles", "summarize", "describe_interval",
            "separates", "is_beaten", "ours_beats", "case_gates", "validate_gates", "evaluate_gates", "can_rank",
-           "value_map_statistics", "REFERENCE", "COMBINATIONS", "GATE_METRICS"]
+           "value_map_statistics", "one_action_falls", "REFERENCE", "COMBINATIONS", "GATE_METRICS", "ONE_ACTION_SHARE"]
 
 #: the method whose improvement over the others is measured
 REFERENCE = "ours"
@@ -331,6 +331,36 @@ def evaluate_gates(curves: dict[str, Curves], gate_specs: list[dict[str, Any]],
 def can_rank(gates: list[dict[str, Any]]) -> bool:
     """Whether a sweep can rank methods: it has at least one gate and every gate passed (a skipped one did not)."""
     return bool(gates) and all(gate["passed"] is True for gate in gates)
+
+
+#: a greedy policy that takes one action on this share of its evaluation steps or more is a one-action policy
+ONE_ACTION_SHARE = 0.99
+
+
+def one_action_falls(results: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """How often a method's greedy policy fell to a one-action policy after doing better (the shaped DQN of
+    docs/results/cartpoles_shaping_ablation): a task falls at the first checkpoint after the first at which the
+    policy took one action on :data:`ONE_ACTION_SHARE` of its evaluation steps or more with a return at most half the
+    best return before it.
+
+    :param results: the method's meta-test records (their curves' ``top_action_share``)
+    :return: ``tasks`` (how many fell), ``n_tasks``, ``at`` (the gradient step of each fall) and ``median_step``;
+        ``None`` where no record has action shares (continuous actions)
+    """
+    falls, n_tasks = [], 0
+    for result in results:
+        curve = result["curve"]
+        shares = curve.get("top_action_share")
+        if shares is None:
+            continue
+        n_tasks += 1
+        returns, steps = curve["returns"], curve["gradient_steps"]
+        falls += [next((steps[t] for t in range(1, len(steps))
+                        if shares[t] >= ONE_ACTION_SHARE and 2 * returns[t] <= max(returns[:t])), None)]
+    if not n_tasks:
+        return None
+    at = sorted(step for step in falls if step is not None)
+    return {"tasks": len(at), "n_tasks": n_tasks, "at": at, "median_step": float(np.median(at)) if at else None}
 
 
 def describe_interval(estimate: dict[str, float] | None, digits: int = 2) -> str:

@@ -112,6 +112,8 @@ def summarize_sweep(jobs: list[Job], results: dict[str, dict[str, Any]], splits:
             "meta_test": {key: list(sums.values()) for key, sums in per_seed.items()},
         }
     summary = stats.summarize(curves, counts, config)
+    for name, method_results in by_method.items():
+        summary["methods"][name]["one_action_falls"] = stats.one_action_falls(method_results)
     case = next(job.case for job in jobs if job.kind == META_TEST)
     summary["gates"] = stats.evaluate_gates(curves, stats.case_gates(config, case), config)
     summary["can_rank"] = stats.can_rank(summary["gates"])

@@ -72,3 +72,9 @@ paper:                        # as cartpoles.yaml's paper block: the same meta-t
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
     shaping:                  # stock DDPG learns the raw task within the horizon: final return >= 80% of 200
       - {name: no_shaping_learns, method: no_shaping, metric: final_return, at_least: 160, share: 0.5}
+  tune:                       # sb3-metashape tune --method <name> --case shaping: each method's own DDPG settings
+    grid:                     # over test.agent, on 4 held-out tasks, the sweep's horizon (docs/tuning.md)
+      learning_rate: [0.0003, 0.001]
+      action_noise: [0.3, 0.5]
+    seeds: [0, 1]
+    tasks_per_seed: 2

@@ -112,5 +112,8 @@ paper:                        # paper: 500 meta-train tasks, 200 meta-iterations
       target_update_interval: [250, 1000]
       exploration_fraction: [0.1, 0.3]
       n_steps: [1, 3]
+    methods:                  # the policy-gradient agents take a step size, not DQN's settings
+      policy_maml: {grid: {learning_rate: [0.1, 0.01, 0.001, 0.0001]}}
+      norml: {grid: {learning_rate: [0.001, 0.0001, 0.00001]}}
     seeds: [0, 1]
     tasks_per_seed: 2
