@@ -46,7 +46,7 @@ from sb3_metashape.experiments import stats
 from sb3_metashape.experiments.config import ConfigError, load_config, merge
 from sb3_metashape.experiments.domains import CASES, get_domain
 from sb3_metashape.experiments.methods import OWN_AGENT_SECTIONS, agent_arguments, get_method
-from sb3_metashape.experiments.report import seeds_text
+from sb3_metashape.experiments.report import method_label, seeds_text
 from sb3_metashape.experiments.backends import make_backend
 from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, Job, check_method_agents, run_jobs
 from sb3_metashape.common.files import atomic_write_text
@@ -303,14 +303,17 @@ def render_tuning(record: dict[str, Any]) -> str:
     horizon = record["horizon"]
     settings_key = record.get("settings_key", "test.agent")
     tuned = settings_key != "test.agent"
-    origin = "from each seed's meta-trained model" if record["case"] == "adaptation" else \
-        "with each seed's meta-trained potential where the method has one"
-    who = (f"{record['agent'][0].upper()}{record['agent'][1:]}, {origin}, on tasks held out from meta-training and "
+    if record["case"] == "adaptation":
+        origin = ", from each seed's meta-trained model"
+    else:  # the stock agent, shaped by the method's potential (from each seed's meta-training where it has one)
+        trained = get_method(record["method"]).artifact_key is not None
+        origin = ", with the potential of each seed's meta-training" if trained else ""
+    who = (f"{record['agent'][0].upper()}{record['agent'][1:]}{origin}, on tasks held out from meta-training and "
            "meta-testing (neither the seed's meta-training tasks nor any seed's meta-test task)"
            if tuned else f"NO SHAPING ({record['agent']} on the raw task) on meta-training tasks only")
     lines = [
         f"# Tuning the meta-test agent: {record['domain']} ({record['scale']})"
-        + (f", {record['method']}'s own settings ({record['case']} case)" if tuned else ""), "",
+        + (f", the settings of {method_label(record['method'])} ({record['case']} case)" if tuned else ""), "",
         f"Produced by `{record['command']}` (sb3-metashape {record['package_version']}; "
         f"{record['wall_time_s']:.0f} s of job time, summed over jobs).", "",
         f"{who}: seeds "

@@ -92,7 +92,7 @@ small:                        # all methods, 5 seeds: ~30-40 min per case on 2 c
         grid: {learning_rate: [0.1, 0.01, 0.003, 0.001, 0.0003, 0.0001, 0.00003, 0.00001]}
 
 paper:                        # paper: 500 meta-train tasks, 200 meta-iterations of 10 tasks, 40 meta-test tasks
-  distribution: {max_episode_steps: 200}   # CartPole-v0's limit; at v1's 500 DQN peaks, then falls (experiments.md)
+  distribution: {max_episode_steps: 200}   # v0's limit: at v1's 500 DQN falls (docs/results/cartpoles_episode_cap)
   split: {n_train: 500, n_test: 8}   # 8 meta-test tasks per seed (the paper: 40), what the sweeps afford here
   meta: {total_timesteps: 400000, steps_per_task: 200, gradient_steps: 50, batch_size: 32, buffer_size: 10000,
          target_update_interval: 2000}   # 400000 = 200 iterations x 10 tasks x 200 steps
@@ -100,6 +100,11 @@ paper:                        # paper: 500 meta-train tasks, 200 meta-iterations
     total_gradient_steps: 10000
     eval_interval: 500
     n_eval_episodes: 10
+    shaping_agents:           # each method's own settings of the shaping case, over test.agent, chosen by
+                              # sb3-metashape tune --method <name> --case shaping --scale paper:
+                              # docs/results/paper/tuning/cartpoles-shaping-<name>/TUNING.md
+      no_shaping: {learning_rate: 0.001, target_update_interval: 1000, exploration_fraction: 0.3, n_steps: 1}
+      ours: {learning_rate: 0.001, target_update_interval: 250, exploration_fraction: 0.3, n_steps: 3}
   stats: {bootstrap_reps: 10000}
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
     shaping:                  # the stock agent learns the raw task within the horizon: final return >= 80% of 200
