@@ -149,14 +149,13 @@ class Job:
         return hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:20]
 
     def folder(self, out: Path) -> Path:
-        """The folder of a meta-train job's artifacts."""
+        """The folder of a meta-train job's artifacts (under its ``home``, else the sweep's output folder)."""
         return (Path(self.home) if self.home is not None else out) / self.id
 
     def result_path(self, out: Path) -> Path:
         """The job's result file."""
-        if self.kind == META_TRAIN:
-            return self.folder(out) / RESULT_FILE
-        return (Path(self.home) if self.home is not None else out) / f"{self.id}.json"
+        folder = self.folder(out)
+        return folder / RESULT_FILE if self.kind == META_TRAIN else folder.with_name(f"{folder.name}.json")
 
     def load(self, out: Path) -> dict[str, Any]:
         """The job's validated result (:func:`~sb3_metashape.experiments.results.read_result`)."""
