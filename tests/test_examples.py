@@ -1,9 +1,10 @@
-"""The README's main example, ``examples/meta_train_cartpoles.py``, on a tiny budget: its table, its numbers and its
-figure."""
+"""The examples on tiny budgets: the README's main example (``examples/meta_train_cartpoles.py``: its table, its
+numbers and its figure), the meta-test examples and the own-tasks walk-through."""
 
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -41,3 +42,15 @@ def test_meta_test_examples_print_each_agent_before_and_after(script, options, m
     row = run.stdout.strip().splitlines()[-1]
     assert row.startswith("cartpoles/") and row.count("->") == 2
     assert (tmp_path / model).is_file()
+
+
+@pytest.mark.parametrize("family", ["gravity-cartpoles", "minigrid"])
+def test_own_tasks_example_meta_trains_a_family_and_shapes_a_held_out_task(family, tmp_path):
+    run = subprocess.run([sys.executable, str(_EXAMPLE.with_name("own_tasks.py")), "--family", family,
+                          "--meta-timesteps", "1000", "--test-timesteps", "300", "--eval-episodes", "1",
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=600, check=True)
+    lines = run.stdout.strip().splitlines()
+    assert lines[-3].startswith(f"held-out task {family}")  # the distribution's name starts its task ids
+    assert re.fullmatch(r"DQN +-?[\d.]+ \+- [\d.]+", lines[-2].strip())
+    assert re.fullmatch(r"DQN \+ prior +-?[\d.]+ \+- [\d.]+", lines[-1].strip())
+    assert (tmp_path / "prior.pt").is_file()

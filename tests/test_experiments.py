@@ -47,16 +47,19 @@ def test_the_domain_list_is_one():
     """The command line, the packaged configs and get_domain all read DOMAIN_NAMES."""
     from sb3_metashape.experiments.cli import build_parser
 
-    assert DOMAIN_NAMES == ("cartpoles", "cartpoles-continuous", "mazes", "coinrun")
+    assert DOMAIN_NAMES == ("cartpoles", "cartpoles-continuous", "mazes", "coinrun", "minigrid")
     assert {p.stem for p in config_path("cartpoles").parent.glob("*.yaml")} == set(DOMAIN_NAMES)
     domain_action = next(a for a in build_parser()._subparsers._group_actions[0].choices["reproduce"]._actions
                          if a.dest == "domain")
     assert tuple(domain_action.choices) == DOMAIN_NAMES
-    assert [get_domain(name).name for name in DOMAIN_NAMES if name != "coinrun"] == list(DOMAIN_NAMES[:3])
+    assert [get_domain(name).name for name in DOMAIN_NAMES if name != "coinrun"] == [
+        name for name in DOMAIN_NAMES if name != "coinrun"]
     with pytest.raises(ValueError, match="unknown domain 'atari'"):
         get_domain("atari")
-    code = "import sys, sb3_metashape.experiments.cli; print('procgen' in sys.modules)"  # only CoinRun needs it
-    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
+    # only CoinRun needs procgen, and only MiniGrid minigrid
+    code = "import sys, sb3_metashape.experiments.cli; print('procgen' in sys.modules, 'minigrid' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == \
+        "False False"
 
 
 def test_a_missing_experiments_package_is_named_with_the_extra(tmp_path):
@@ -503,6 +506,17 @@ def test_smoke_sweep(domain, case, tmp_path):
         assert "figures/figure4a_mazes_hand_designed.png" in summary["figures"]
     if case == "adaptation":  # the default methods include PEARL and MQL, with and without OURS
         assert f"figures/figure4c_{domain}_context.png" in summary["figures"]
+
+
+def test_a_task_distribution_of_the_factory_runs_the_protocol(tmp_path):
+    """MiniGrid (a TaskDistribution) through the runner: meta-training, shaping by the prior and by the oracle, its
+    gates."""
+    summary = reproduce(tmp_path, "minigrid", "shaping", methods=["no_shaping", "ours", "oracle"])
+    assert set(summary["methods"]) == {"no_shaping", "ours", "oracle"}
+    assert [gate["name"] for gate in summary["gates"]] == ["oracle_beats_no_shaping", "oracle_solves"]
+    assert len(list(tmp_path.glob("seed0/test/shaping/oracle/task*.json"))) == load_config("minigrid", "smoke")[
+        "split"]["n_test"]
+    assert (tmp_path / "seed0/meta/ours/prior.pt").is_file()
 
 
 def test_ray_backend_gives_the_local_results(cartpoles, tmp_path):

@@ -2,7 +2,7 @@
 
 :data:`DOMAIN_NAMES` is the one list of domains: the command line's choices, the packaged config files
 (``configs/<name>.yaml``) and :func:`get_domain` read it. A domain's task sampler and agent are imported when the
-domain is built, so that only CoinRun needs procgen.
+domain is built, so that only CoinRun needs procgen and only MiniGrid needs minigrid.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ class Domain:
     """A domain of the experiments.
 
     :param name: CLI name
-    :param distribution: the task distribution of meta-training (and, unless ``test_distribution``, meta-testing)
+    :param distribution: the task distribution of meta-training (and, unless ``test_distribution``, meta-testing):
+        a sampler class, or a function of the config's ``distribution`` keywords that returns a sampler
     :param policy: MD3QN policy alias of meta-training
     :param shaping_agent: the stock SB3 agent of the shaping-only case, built with the arguments of ``test.agent``
     :param agent_uses_md3qn_network: whether the shaping agent gets the meta-trained network's architecture (the
@@ -41,7 +42,7 @@ class Domain:
     """
 
     name: str
-    distribution: type[TaskSampler]
+    distribution: Callable[..., TaskSampler]
     policy: str
     shaping_agent: type[OffPolicyAlgorithm]
     agent_uses_md3qn_network: bool = True
@@ -109,14 +110,23 @@ def _coinrun() -> Domain:
     return Domain("coinrun", CoinRunLevels, "CnnPolicy", DQN)
 
 
+def _minigrid() -> Domain:
+    from stable_baselines3 import DQN
+
+    from sb3_metashape.tasks.minigrid import minigrid_layouts
+
+    return Domain("minigrid", minigrid_layouts, "CnnPolicy", DQN)
+
+
 _BUILDERS: dict[str, Callable[[], Domain]] = {
     "cartpoles": _cartpoles,
     "cartpoles-continuous": _cartpoles_continuous,
     "mazes": _mazes,
     "coinrun": _coinrun,
+    "minigrid": _minigrid,
 }
 
-#: every domain, in the paper's order
+#: every domain: the paper's, in its order, then MiniGrid (a third-party family, not in the paper)
 DOMAIN_NAMES: tuple[str, ...] = tuple(_BUILDERS)
 
 

@@ -314,6 +314,20 @@ class OraclePotential:
         return self.values.reshape(-1)[flat]
 
 
+def _layout_oracle(task: Task) -> Potential:
+    from sb3_metashape.tasks.minigrid import LayoutOraclePotential  # only MiniGrid needs minigrid
+
+    return LayoutOraclePotential(task)
+
+
+#: ORACLE's potential of a task, per domain: ``Phi = V*``, read at the agent's cell
+ORACLES: dict[str, Callable[[Task], Potential]] = {"mazes": OraclePotential, "minigrid": _layout_oracle}
+
+
+def _oracle(ctx: Context, folder: Path | None, task: Task) -> tuple[Potential, float]:
+    return ORACLES[ctx.domain.name](task), ctx.distribution.gamma
+
+
 def _intrinsic_reward(ctx: Context, folder: Path | None, task: Task) -> IntrinsicReward:
     assert folder is not None
     return LIRPGMeta.load(folder / MODEL_FILE, device="cpu").intrinsic_reward()
@@ -397,7 +411,7 @@ _POLICY_GRADIENT = Adaptation(PolicyGradient, _policy_gradient_adapt)
 
 # --- the registry -------------------------------------------------------------------------------------------------
 MAZES = frozenset({"mazes"})
-DISCRETE = frozenset({"cartpoles", "mazes", "coinrun"})
+DISCRETE = frozenset({"cartpoles", "mazes", "coinrun", "minigrid"})
 
 METHODS: dict[str, Method] = {m.name: m for m in [
     Method("ours", MultiTaskMetaTraining(MetaDQN), _prior_potential, _from_theta(AdaptiveShapingDQN), CASES,
@@ -443,8 +457,8 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            description="Gaussian noise wherever a potential is needed"),
     Method("random_network", None, _random_network, _from_random_init(), CASES, MAZES,
            description="V head of a randomly initialised MD3QN"),
-    Method("oracle", None, lambda ctx, folder, task: (OraclePotential(task), ctx.distribution.gamma), None,
-           ("shaping",), MAZES, description="Phi = V* (the limit; not in the paper)"),
+    Method("oracle", None, _oracle, None, ("shaping",), frozenset(ORACLES),
+           description="Phi = V* (the limit; not in the paper)"),
 ]}
 
 

@@ -146,11 +146,19 @@ class TaskSampler(abc.ABC):
         limit = space if bound is None else min(space, bound)
         if n > limit:
             raise ValueError(f"{self.name} holds at most {limit} distinct tasks, cannot draw {n}")
-        if space <= 10 * n:
-            return [int(k) for k in rng.choice(space, size=n, replace=False)]
         chosen: list[int] = []
-        seen_idx: set[int] = set()
         seen_key: set[Any] = set()
+        if space <= 10 * n:  # a small family: walk one permutation of all its indices
+            for k in rng.permutation(space):
+                if len(chosen) == n:
+                    break
+                if self._new_task(int(k), seen_key):
+                    chosen.append(int(k))
+            if len(chosen) < n:
+                raise ValueError(f"{self.name}: its {space} task indices hold only {len(chosen)} distinct tasks, "
+                                 f"cannot draw {n}")
+            return chosen
+        seen_idx: set[int] = set()
         misses = 0  # consecutive draws that found no new task
         while len(chosen) < n:
             if misses == EXHAUSTED_AFTER:
@@ -163,14 +171,20 @@ class TaskSampler(abc.ABC):
             if k in seen_idx:
                 continue
             seen_idx.add(k)
-            key = self._param_key(self._params(k))
-            if key is not None:
-                if key in seen_key:
-                    continue
-                seen_key.add(key)
-            chosen.append(k)
-            misses = 0
+            if self._new_task(k, seen_key):
+                chosen.append(k)
+                misses = 0
         return chosen
+
+    def _new_task(self, index: int, seen_keys: set[Any]) -> bool:
+        """Whether task ``index`` differs from the tasks whose keys are ``seen_keys`` (then its key joins them)."""
+        key = self._param_key(self._params(index))
+        if key is None:
+            return True
+        if key in seen_keys:
+            return False
+        seen_keys.add(key)
+        return True
 
     def split(self, n_train: int, n_test: int, seed: int) -> tuple[TaskSet, TaskSet]:
         """Disjoint meta-train and meta-test sets, deterministic for ``seed``.

@@ -1,0 +1,123 @@
+"""MiniGrid layouts as a task distribution (``pip install "sb3-metashape[minigrid]"``).
+
+Task ``k`` of :func:`minigrid_layouts` is the layout that a MiniGrid env generates for the reset seed ``k``, kept
+for every episode. It is a :class:`~sb3_metashape.tasks.TaskDistribution` built from MiniGrid's own wrappers:
+
+* ``ReseedWrapper(seeds=[k])``: every reset regenerates layout ``k``;
+* ``FullyObsWrapper`` and ``ImgObsWrapper``: the observation is the whole grid's ``(width, height, 3)`` encoding
+  (object, colour, state per cell), without the mission string, so a potential is a function of the state;
+* ``MoveActionWrapper`` (with ``move_actions=True``): actions 0-3 move right, down, left and up, as in GridMazes;
+  the env's own actions are cut to turn-and-forward first, so the wrapper adds no pickup, drop, toggle or done.
+
+Seeds that give the same grid are the same task, so splits hold distinct layouts: ``MiniGrid-SimpleCrossingS9N1-v0``
+holds a few dozen, ``MiniGrid-SimpleCrossingS9N2-v0`` a few hundred.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Any
+
+import gymnasium as gym
+import minigrid  # noqa: F401  (registers the MiniGrid envs)
+import numpy as np
+from minigrid.core.constants import OBJECT_TO_IDX
+from minigrid.wrappers import FullyObsWrapper, ImgObsWrapper, MoveActionWrapper, ReseedWrapper
+
+from sb3_metashape.common.extractors import MazeCNN
+from sb3_metashape.tasks.base import Task
+from sb3_metashape.tasks.distribution import TaskDistribution
+from sb3_metashape.tasks.mazes import goal_distances
+
+__all__ = ["minigrid_layouts", "make_layout_env", "layout_key", "LayoutOraclePotential", "MINIGRID_POLICY_KWARGS"]
+
+#: GridMazes' small MazeCNN (two 16-channel convolutions, 64 features: a second-order meta-update stays cheap on a
+#: CPU) on the raw cell encodings, which are small integers (object, colour, state), not pixels: no division by 255
+MINIGRID_POLICY_KWARGS: dict[str, Any] = {"features_extractor_class": MazeCNN,
+                                          "features_extractor_kwargs": {"channels": (16, 16), "features_dim": 64},
+                                          "normalize_images": False}
+
+
+def make_layout_env(params: dict[str, Any]) -> gym.Env:
+    """The env of one layout: ``params`` holds ``env_id``, ``seed`` and ``move_actions``."""
+    env = gym.make(params["env_id"])
+    if params["move_actions"]:
+        # the turn-and-forward actions only (as MiniGrid's Dynamic-Obstacles does), so that MoveActionWrapper gives
+        # the four moves and none of the pickup, drop, toggle and done that a layout without objects ignores
+        env.unwrapped.action_space = gym.spaces.Discrete(int(env.unwrapped.actions.forward) + 1)
+        env = MoveActionWrapper(env)
+    return ImgObsWrapper(FullyObsWrapper(ReseedWrapper(env, seeds=[params["seed"]])))
+
+
+def layout_key(params: dict[str, Any]) -> str:
+    """The layout's name: a digest of its env id and first fully observed grid (equal grids, equal keys)."""
+    env = make_layout_env(params)
+    try:
+        grid, _ = env.reset()
+    finally:
+        env.close()
+    return f"{params['env_id']}/{hashlib.sha256(grid.tobytes()).hexdigest()[:16]}"
+
+
+def minigrid_layouts(env_id: str = "MiniGrid-SimpleCrossingS9N1-v0", move_actions: bool = True,
+                     gamma: float = 0.99) -> TaskDistribution:
+    """The layouts of a MiniGrid env as a task distribution (task ``k``: reset seed ``k``).
+
+    .. code-block:: python
+
+        from sb3_metashape import MetaDQN
+        from sb3_metashape.tasks import minigrid_layouts
+
+        layouts = minigrid_layouts("MiniGrid-SimpleCrossingS9N1-v0")
+        train, test = layouts.split(30, 8, seed=0)
+        model = MetaDQN("CnnPolicy", train, policy_kwargs=layouts.policy_kwargs).learn(20_000)
+
+    :param env_id: a registered MiniGrid env id whose layout depends on the reset seed
+    :param move_actions: absolute moves (``MoveActionWrapper``) instead of MiniGrid's turn-and-forward actions
+    :param gamma: the discount factor
+    :return: a :class:`~sb3_metashape.tasks.TaskDistribution` named ``"minigrid-<env_id>"``; its ``policy_kwargs``
+        are :data:`MINIGRID_POLICY_KWARGS`
+    """
+    if not env_id.startswith("MiniGrid-") or env_id not in gym.registry:
+        known = sorted(e for e in gym.registry if e.startswith("MiniGrid-"))
+        raise ValueError(f"{env_id!r} is not a registered MiniGrid env; known: {known}")
+
+    def layout(index: int) -> dict[str, Any]:
+        return {"env_id": env_id, "seed": index, "move_actions": bool(move_actions)}
+
+    return TaskDistribution(
+        f"minigrid-{env_id}", layout, make_layout_env, gamma=gamma, task_key=layout_key,
+        policy_kwargs=MINIGRID_POLICY_KWARGS,
+    )
+
+
+class LayoutOraclePotential:
+    """ORACLE shaping on a layout: ``Phi = gamma ** (d - 1)`` at the agent's cell, with ``d`` its BFS distance to the
+    goal in moves through cells that are neither wall nor lava (0 where the goal cannot be reached).
+
+    This is ``V*`` of the layout with a reward of 1 at the goal. MiniGrid pays ``1 - 0.9 * steps / max_steps``, which
+    depends on the time and not only on the state, so the true ``V*`` is this value times that factor. With
+    ``move_actions=False`` the turns are not counted.
+
+    :param task: a task of :func:`minigrid_layouts` on a square grid
+    """
+
+    def __init__(self, task: Task) -> None:
+        env = task.make_env()
+        try:
+            grid, _ = env.reset()
+        finally:
+            env.close()
+        objects = grid[..., 0]
+        if objects.shape[0] != objects.shape[1]:
+            raise ValueError(f"the oracle takes square grids, {task.task_id} is {objects.shape[0]}x{objects.shape[1]}")
+        goal = np.argwhere(objects == OBJECT_TO_IDX["goal"])
+        if len(goal) != 1:
+            raise ValueError(f"the oracle needs one goal cell, {task.task_id} has {len(goal)}")
+        blocked = np.isin(objects, (OBJECT_TO_IDX["wall"], OBJECT_TO_IDX["lava"]))
+        distances = goal_distances(blocked, (int(goal[0][0]), int(goal[0][1])))
+        self.values = np.where(distances > 0, task.distribution.gamma ** (distances - 1.0), 0.0)
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        agent = np.asarray(observations)[..., 0] == OBJECT_TO_IDX["agent"]
+        return self.values.reshape(-1)[agent.reshape(len(agent), -1).argmax(axis=1)]
