@@ -46,6 +46,8 @@ def test_meta_test_examples_print_each_agent_before_and_after(script, options, m
 
 @pytest.mark.parametrize("family", ["gravity-cartpoles", "minigrid"])
 def test_own_tasks_example_meta_trains_a_family_and_shapes_a_held_out_task(family, tmp_path):
+    if family == "minigrid":
+        pytest.importorskip("minigrid")
     run = subprocess.run([sys.executable, str(_EXAMPLE.with_name("own_tasks.py")), "--family", family,
                           "--meta-timesteps", "1000", "--test-timesteps", "300", "--eval-episodes", "1",
                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=600, check=True)

@@ -52,8 +52,9 @@ def test_the_domain_list_is_one():
     domain_action = next(a for a in build_parser()._subparsers._group_actions[0].choices["reproduce"]._actions
                          if a.dest == "domain")
     assert tuple(domain_action.choices) == DOMAIN_NAMES
-    assert [get_domain(name).name for name in DOMAIN_NAMES if name != "coinrun"] == [
-        name for name in DOMAIN_NAMES if name != "coinrun"]
+    own_packages = ("coinrun", "minigrid")  # procgen, minigrid
+    assert [get_domain(name).name for name in DOMAIN_NAMES if name not in own_packages] == [
+        name for name in DOMAIN_NAMES if name not in own_packages]
     with pytest.raises(ValueError, match="unknown domain 'atari'"):
         get_domain("atari")
     # only CoinRun needs procgen, and only MiniGrid minigrid
@@ -511,6 +512,7 @@ def test_smoke_sweep(domain, case, tmp_path):
 def test_a_task_distribution_of_the_factory_runs_the_protocol(tmp_path):
     """MiniGrid (a TaskDistribution) through the runner: meta-training, shaping by the prior and by the oracle, its
     gates."""
+    pytest.importorskip("minigrid")
     summary = reproduce(tmp_path, "minigrid", "shaping", methods=["no_shaping", "ours", "oracle"])
     assert set(summary["methods"]) == {"no_shaping", "ours", "oracle"}
     assert [gate["name"] for gate in summary["gates"]] == ["oracle_beats_no_shaping", "oracle_solves"]

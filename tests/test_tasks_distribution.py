@@ -11,7 +11,7 @@ import pytest
 from gymnasium.envs.classic_control import CartPoleEnv
 
 from sb3_metashape import MetaDQN, PotentialShapingWrapper, Prior
-from sb3_metashape.tasks import TaskDistribution, minigrid_layouts
+from sb3_metashape.tasks import TaskDistribution
 from sb3_metashape.tasks.distribution import params_key
 
 SMOKE = {"meta_batch_size": 3, "steps_per_task": 20, "gradient_steps": 2, "batch_size": 16, "buffer_size": 500,
@@ -45,8 +45,7 @@ def test_a_finite_family_is_one_call_and_its_splits_use_each_task_once():
     dist = TaskDistribution("planets", family, gravity_cartpole)
     train, test = dist.split(3, 2, seed=0)
     assert sorted(t.params["gravity"] for t in [*train, *test]) == [5.0, 7.5, 9.8, 12.0, 15.0]
-    assert [t.index for t in train] == [t.index for t in TaskDistribution("planets", family, gravity_cartpole)
-                                        .split(3, 2, seed=0)[0]]
+    assert [t.index for part in (train, test) for t in part] == [2, 4, 3, 0, 1]  # pinned: a change moves the split
     start = time.perf_counter()
     with pytest.raises(ValueError, match="at most 5 distinct tasks, cannot draw 6"):
         dist.split(4, 2, seed=0)
@@ -56,14 +55,16 @@ def test_a_finite_family_is_one_call_and_its_splits_use_each_task_once():
 def test_repeated_tasks_count_once_and_impossible_requests_are_refused_fast():
     with pytest.raises(ValueError, match="parameter sets 0 and 2 make the same task"):
         TaskDistribution("dup", [{"g": 1.0}, {"g": 2.0}, {"g": 1.0}], gravity_cartpole)
-    # 1000 indices that hold 4 distinct tasks: a split holds each once, and 5 cannot be drawn
-    few = TaskDistribution("few", lambda k: {"gravity": 5.0 + k % 4}, gravity_cartpole, num_tasks=1000)
-    assert sorted(t.params["gravity"] for part in few.split(2, 2, seed=0) for t in part) == [5.0, 6.0, 7.0, 8.0]
+    # 40 indices, then unbounded ones, that hold 4 distinct tasks: a split holds each once, and 5 cannot be drawn
+    few = TaskDistribution("few", lambda k: {"gravity": 5.0 + k % 4}, gravity_cartpole, num_tasks=40)
     unbounded = TaskDistribution("few", lambda k: {"gravity": 5.0 + k % 4}, gravity_cartpole)
-    start = time.perf_counter()
     for dist in (few, unbounded):
-        with pytest.raises(ValueError, match="only 4 distinct tasks, cannot draw 5"):
-            dist.split(3, 2, seed=0)
+        assert sorted(t.params["gravity"] for part in dist.split(2, 2, seed=0) for t in part) == [5.0, 6.0, 7.0, 8.0]
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match="few: its 40 task indices hold only 4 distinct tasks, cannot draw 5$"):
+        few.split(3, 2, seed=0)  # after one pass over the indices
+    with pytest.raises(ValueError, match="few: found only 4 distinct tasks, cannot draw 5 .the last 1000 draws"):
+        unbounded.split(3, 2, seed=0)
     assert time.perf_counter() - start < 2.0
 
 
@@ -72,15 +73,23 @@ def test_bad_parameters_are_refused_with_what_is_wrong():
         TaskDistribution("objects", lambda k: {"env": CartPoleEnv()}, gravity_cartpole)
     with pytest.raises(ValueError, match="params must be deterministic"):
         TaskDistribution("random", lambda k: {"g": float(np.random.uniform())}, gravity_cartpole)
-    with pytest.raises(TypeError, match="parameters of task 0 are a list, not a dict"):
+    with pytest.raises(TypeError, match="parameters of task 0 are of type list, not a dict"):
         TaskDistribution("lists", lambda k: [k], gravity_cartpole)
     with pytest.raises(TypeError, match="params must be a function of the task index or a sequence of dicts"):
         TaskDistribution("str", "CartPole-v1", gravity_cartpole)
     with pytest.raises(ValueError, match="num_tasks=3 but 2 parameter sets"):
         TaskDistribution("n", [{"g": 1.0}, {"g": 2.0}], gravity_cartpole, num_tasks=3)
+    with pytest.raises(TypeError, match="num_tasks must be an integer or None, got 5.0"):
+        TaskDistribution("n", gravity, gravity_cartpole, num_tasks=5.0)
+    with pytest.raises(TypeError, match=r"params\['w'\] is a numpy array of objects"):
+        params_key({"w": np.array([CartPoleEnv()], dtype=object)})
+    with pytest.raises(TypeError, match=r"params has the key 3, which is not a string"):
+        params_key({3: "x"})
     # numpy values and nested containers are keyed by value; a task_key names tasks by anything hashable
     assert params_key({"w": np.eye(2), "n": np.int64(3), "xs": [1, (2, 3)]}) == \
         params_key({"n": 3, "xs": [1, [2, 3]], "w": np.eye(2)})
+    assert len({params_key(v) for v in (True, 1, 1.0)}) == 3 and params_key(np.nan) == params_key(float("nan"))
+    TaskDistribution("nan", lambda k: {"g": float("nan"), "k": k}, gravity_cartpole)  # NaN is the same each time
     objects = TaskDistribution("objects", lambda k: {"env": CartPoleEnv(), "id": k % 3}, lambda p: p["env"],
                                task_key=lambda p: p["id"], num_tasks=30)
     assert sorted(t.params["id"] for t in objects.sample(3, seed=0)) == [0, 1, 2]
@@ -119,6 +128,13 @@ def test_meta_training_saves_a_prior_that_shapes_a_held_out_task(tmp_path):
     assert_shapes_by_the_saved_prior(model, test[0], tmp_path / "prior.pt")
 
 
+def minigrid_layouts(*args, **kwargs):
+    pytest.importorskip("minigrid")
+    from sb3_metashape.tasks import minigrid_layouts as layouts
+
+    return layouts(*args, **kwargs)
+
+
 def test_minigrid_layouts_are_distinct_held_out_maps_with_the_whole_grid_as_observation():
     layouts = minigrid_layouts("MiniGrid-SimpleCrossingS9N1-v0")
     train, test = layouts.split(30, 8, seed=0)
@@ -136,6 +152,8 @@ def test_minigrid_layouts_are_distinct_held_out_maps_with_the_whole_grid_as_obse
         layouts.split(40, 8, seed=0)
     with pytest.raises(ValueError, match="not a registered MiniGrid env"):
         minigrid_layouts("CartPole-v1")
+    again = pickle.loads(pickle.dumps(train))  # to worker processes, by plain pickle
+    assert again[0] == train[0] and layouts._param_key(again[0].params) == layouts._param_key(train[0].params)
 
 
 def test_minigrid_meta_trains_and_shapes_a_held_out_layout(tmp_path):
@@ -186,3 +204,7 @@ def test_the_minigrid_oracle_is_gamma_to_the_goal_distance_that_the_env_itself_g
         assert len(successors) > 30 and set(distance) == {"goal", *successors}
         for cell, obs in observation.items():
             assert oracle(obs[None])[0] == pytest.approx(layouts.gamma ** (distance[cell] - 1)), cell
+    with pytest.raises(ValueError, match="needs move_actions=True"):
+        LayoutOraclePotential(minigrid_layouts(move_actions=False).task(0))
+    with pytest.raises(ValueError, match=r"also holds \['door', 'key'\]"):
+        LayoutOraclePotential(minigrid_layouts("MiniGrid-DoorKey-5x5-v0").task(0))

@@ -152,7 +152,7 @@ class TaskSampler(abc.ABC):
             for k in rng.permutation(space):
                 if len(chosen) == n:
                     break
-                if self._new_task(int(k), seen_key):
+                if self._claim_new_task(int(k), seen_key):
                     chosen.append(int(k))
             if len(chosen) < n:
                 raise ValueError(f"{self.name}: its {space} task indices hold only {len(chosen)} distinct tasks, "
@@ -171,13 +171,17 @@ class TaskSampler(abc.ABC):
             if k in seen_idx:
                 continue
             seen_idx.add(k)
-            if self._new_task(k, seen_key):
+            if self._claim_new_task(k, seen_key):
                 chosen.append(k)
                 misses = 0
         return chosen
 
-    def _new_task(self, index: int, seen_keys: set[Any]) -> bool:
-        """Whether task ``index`` differs from the tasks whose keys are ``seen_keys`` (then its key joins them)."""
+    def _claim_new_task(self, index: int, seen_keys: set[Any]) -> bool:
+        """Whether task ``index`` differs from the tasks already drawn; if it does, its key joins ``seen_keys``.
+
+        :param index: the candidate task index
+        :param seen_keys: the :meth:`_param_key` of the tasks drawn so far (updated in place)
+        """
         key = self._param_key(self._params(index))
         if key is None:
             return True

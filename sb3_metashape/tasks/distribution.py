@@ -18,27 +18,32 @@ from sb3_metashape.tasks.base import Task, TaskSampler
 
 __all__ = ["TaskDistribution", "params_key"]
 
-#: the parameter values :func:`params_key` turns into a key (numpy arrays and scalars by their values)
-JSON_TYPES = (str, int, float, bool, type(None))
+#: the scalar parameter values :func:`params_key` takes as they are (numpy scalars are taken by their value)
+JSON_SCALARS = (str, int, float, bool, type(None))
 
 
 def params_key(params: Any, where: str = "params") -> Hashable:
     """A hashable key equal for equal parameters: nested dicts, lists and tuples of JSON values, numpy arrays and
-    numpy scalars.
+    numpy scalars. Values of different types differ (``True``, ``1`` and ``1.0`` are three tasks); NaN equals NaN.
 
     :param params: a task's parameters
     :param where: the name of ``params`` in error messages
-    :raises TypeError: a value of another type (naming where it is)
+    :raises TypeError: a value of another type, or a numpy array of objects (naming where it is)
     """
-    if isinstance(params, JSON_TYPES):
-        return params
     if isinstance(params, np.generic):
-        return params.item()
+        params = params.item()
+    if isinstance(params, JSON_SCALARS):
+        if isinstance(params, float) and params != params:
+            return "float", "nan"
+        return type(params).__name__, params
     if isinstance(params, np.ndarray):
+        if params.dtype == object:
+            raise TypeError(f"{where} is a numpy array of objects; use a numeric array or a list")
         return "ndarray", str(params.dtype), params.shape, params.tobytes()
     if isinstance(params, Mapping):
-        if not all(isinstance(key, str) for key in params):
-            raise TypeError(f"{where} has a key that is not a string: {sorted(map(repr, params))}")
+        for key in params:
+            if not isinstance(key, str):
+                raise TypeError(f"{where} has the key {key!r}, which is not a string")
         return tuple(sorted((key, params_key(value, f"{where}[{key!r}]")) for key, value in params.items()))
     if isinstance(params, (list, tuple)):
         return tuple(params_key(value, f"{where}[{i}]") for i, value in enumerate(params))
@@ -110,15 +115,17 @@ class TaskDistribution(TaskSampler):
         if callable(params):
             self._param_fn: Callable[[int], dict[str, Any]] | None = params
             self._param_list: list[dict[str, Any]] | None = None
+            if num_tasks is not None and (isinstance(num_tasks, bool) or not isinstance(num_tasks, (int, np.integer))):
+                raise TypeError(f"num_tasks must be an integer or None, got {num_tasks!r}")
             if num_tasks is not None and num_tasks < 1:
                 raise ValueError(f"num_tasks must be >= 1 or None, got {num_tasks}")
-            self._size = num_tasks
+            self._num_indices = None if num_tasks is None else int(num_tasks)
         elif isinstance(params, Sequence) and not isinstance(params, (str, bytes)):
             if num_tasks is not None and num_tasks != len(params):
                 raise ValueError(f"num_tasks={num_tasks} but {len(params)} parameter sets were given")
             if not params:
                 raise ValueError("need at least one task's parameters")
-            self._param_fn, self._param_list, self._size = None, list(params), len(params)
+            self._param_fn, self._param_list, self._num_indices = None, list(params), len(params)
         else:
             raise TypeError(f"params must be a function of the task index or a sequence of dicts, got "
                             f"{type(params).__name__}")
@@ -135,14 +142,15 @@ class TaskDistribution(TaskSampler):
     def _params(self, index: int) -> dict[str, Any]:
         params = self._param_list[index] if self._param_list is not None else self._param_fn(index)  # type: ignore[misc]
         if not isinstance(params, Mapping):
-            raise TypeError(f"{self.name}: the parameters of task {index} are a {type(params).__name__}, not a dict")
+            raise TypeError(f"{self.name}: the parameters of task {index} are of type {type(params).__name__}, "
+                            "not a dict")
         return dict(params)
 
     def make_env(self, task: Task) -> gym.Env:
         return self._make(task.params)
 
     def _num_tasks(self) -> int | None:
-        return self._size
+        return self._num_indices
 
     def _param_key(self, params: dict[str, Any]) -> Hashable:
         if self._task_key is None:
@@ -164,7 +172,7 @@ class TaskDistribution(TaskSampler):
     def _refuse_repeats(self) -> None:
         """A finite family lists each task once."""
         first_of: dict[Hashable, int] = {}
-        for index in range(self._size):  # type: ignore[arg-type]
+        for index in range(self._num_indices):  # type: ignore[arg-type]
             key = self._param_key(self._params(index))
             if key in first_of:
                 raise ValueError(f"{self.name}: parameter sets {first_of[key]} and {index} make the same task; "

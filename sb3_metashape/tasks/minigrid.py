@@ -16,6 +16,7 @@ holds a few dozen, ``MiniGrid-SimpleCrossingS9N2-v0`` a few hundred.
 from __future__ import annotations
 
 import hashlib
+from functools import partial
 from typing import Any
 
 import gymnasium as gym
@@ -29,7 +30,8 @@ from sb3_metashape.tasks.base import Task
 from sb3_metashape.tasks.distribution import TaskDistribution
 from sb3_metashape.tasks.mazes import goal_distances
 
-__all__ = ["minigrid_layouts", "make_layout_env", "layout_key", "LayoutOraclePotential", "MINIGRID_POLICY_KWARGS"]
+__all__ = ["minigrid_layouts", "layout_params", "make_layout_env", "first_grid", "layout_key", "LayoutOraclePotential",
+           "MINIGRID_POLICY_KWARGS"]
 
 #: GridMazes' small MazeCNN (two 16-channel convolutions, 64 features: a second-order meta-update stays cheap on a
 #: CPU) on the raw cell encodings, which are small integers (object, colour, state), not pixels: no division by 255
@@ -38,8 +40,21 @@ MINIGRID_POLICY_KWARGS: dict[str, Any] = {"features_extractor_class": MazeCNN,
                                           "normalize_images": False}
 
 
+def layout_params(env_id: str, move_actions: bool, index: int) -> dict[str, Any]:
+    """The parameters of layout ``index`` (a module-level function, so that the distribution pickles).
+
+    :param env_id: the MiniGrid env id
+    :param move_actions: whether the env takes absolute moves
+    :param index: the task index, the reset seed of the layout
+    """
+    return {"env_id": env_id, "seed": index, "move_actions": bool(move_actions)}
+
+
 def make_layout_env(params: dict[str, Any]) -> gym.Env:
-    """The env of one layout: ``params`` holds ``env_id``, ``seed`` and ``move_actions``."""
+    """The env of one layout.
+
+    :param params: ``env_id``, ``seed`` and ``move_actions`` (:func:`layout_params`)
+    """
     env = gym.make(params["env_id"])
     if params["move_actions"]:
         # the turn-and-forward actions only (as MiniGrid's Dynamic-Obstacles does), so that MoveActionWrapper gives
@@ -49,14 +64,25 @@ def make_layout_env(params: dict[str, Any]) -> gym.Env:
     return ImgObsWrapper(FullyObsWrapper(ReseedWrapper(env, seeds=[params["seed"]])))
 
 
-def layout_key(params: dict[str, Any]) -> str:
-    """The layout's name: a digest of its env id and first fully observed grid (equal grids, equal keys)."""
+def first_grid(params: dict[str, Any]) -> np.ndarray:
+    """The layout's first fully observed grid, ``(width, height, 3)`` cell encodings.
+
+    :param params: the layout's parameters (:func:`layout_params`)
+    """
     env = make_layout_env(params)
     try:
         grid, _ = env.reset()
     finally:
         env.close()
-    return f"{params['env_id']}/{hashlib.sha256(grid.tobytes()).hexdigest()[:16]}"
+    return grid
+
+
+def layout_key(params: dict[str, Any]) -> str:
+    """The layout's name: a digest of its env id and first grid (equal grids, equal keys).
+
+    :param params: the layout's parameters (:func:`layout_params`)
+    """
+    return f"{params['env_id']}/{hashlib.sha256(first_grid(params).tobytes()).hexdigest()[:16]}"
 
 
 def minigrid_layouts(env_id: str = "MiniGrid-SimpleCrossingS9N1-v0", move_actions: bool = True,
@@ -82,13 +108,15 @@ def minigrid_layouts(env_id: str = "MiniGrid-SimpleCrossingS9N1-v0", move_action
         known = sorted(e for e in gym.registry if e.startswith("MiniGrid-"))
         raise ValueError(f"{env_id!r} is not a registered MiniGrid env; known: {known}")
 
-    def layout(index: int) -> dict[str, Any]:
-        return {"env_id": env_id, "seed": index, "move_actions": bool(move_actions)}
-
     return TaskDistribution(
-        f"minigrid-{env_id}", layout, make_layout_env, gamma=gamma, task_key=layout_key,
+        f"minigrid-{env_id}", partial(layout_params, env_id, move_actions), make_layout_env, gamma=gamma,
+        task_key=layout_key,
         policy_kwargs=MINIGRID_POLICY_KWARGS,
     )
+
+
+#: the objects of the layouts whose distances :class:`LayoutOraclePotential` knows
+_ORACLE_OBJECTS = ("empty", "wall", "lava", "goal", "agent")
 
 
 class LayoutOraclePotential:
@@ -96,21 +124,24 @@ class LayoutOraclePotential:
     goal in moves through cells that are neither wall nor lava (0 where the goal cannot be reached).
 
     This is ``V*`` of the layout with a reward of 1 at the goal. MiniGrid pays ``1 - 0.9 * steps / max_steps``, which
-    depends on the time and not only on the state, so the true ``V*`` is this value times that factor. With
-    ``move_actions=False`` the turns are not counted.
+    depends on the time and not only on the state, so the true ``V*`` is this value times that factor.
 
-    :param task: a task of :func:`minigrid_layouts` on a square grid
+    :param task: a task of :func:`minigrid_layouts` with ``move_actions``, on a square grid of empty cells, walls,
+        lava, one goal and the agent
+    :raises ValueError: any other task, whose distances moves alone do not give
     """
 
     def __init__(self, task: Task) -> None:
-        env = task.make_env()
-        try:
-            grid, _ = env.reset()
-        finally:
-            env.close()
-        objects = grid[..., 0]
+        if not task.params.get("move_actions"):
+            raise ValueError(f"the oracle counts moves: {task.task_id} needs move_actions=True")
+        objects = first_grid(task.params)[..., 0]
         if objects.shape[0] != objects.shape[1]:
             raise ValueError(f"the oracle takes square grids, {task.task_id} is {objects.shape[0]}x{objects.shape[1]}")
+        others = sorted(set(np.unique(objects).tolist()) - {OBJECT_TO_IDX[name] for name in _ORACLE_OBJECTS})
+        if others:
+            names = {index: name for name, index in OBJECT_TO_IDX.items()}
+            raise ValueError(f"the oracle knows {_ORACLE_OBJECTS}, {task.task_id} also holds "
+                             f"{[names[i] for i in others]}")
         goal = np.argwhere(objects == OBJECT_TO_IDX["goal"])
         if len(goal) != 1:
             raise ValueError(f"the oracle needs one goal cell, {task.task_id} has {len(goal)}")
@@ -119,5 +150,10 @@ class LayoutOraclePotential:
         self.values = np.where(distances > 0, task.distribution.gamma ** (distances - 1.0), 0.0)
 
     def __call__(self, observations: np.ndarray) -> np.ndarray:
+        """``Phi`` of a batch of the layout's observations, ``(n, width, height, 3)``, at the agent's cell.
+
+        :param observations: fully observed grids of the layout
+        :return: ``n`` potentials
+        """
         agent = np.asarray(observations)[..., 0] == OBJECT_TO_IDX["agent"]
         return self.values.reshape(-1)[agent.reshape(len(agent), -1).argmax(axis=1)]

@@ -32,7 +32,7 @@ defaults:
   gates:                      # what must hold before a scale can rank methods (docs/experiments.md#gates)
     shaping:                  # the oracle potential must help, and must solve most layouts within the horizon
       - {name: oracle_beats_no_shaping, better: oracle, than: no_shaping, metric: auc}
-      - {name: oracle_solves, method: oracle, metric: final_return, at_least: 0.5, share: 0.8}   # solved: > 0
+      - {name: oracle_solves, method: oracle, metric: final_return, at_least: 0.5, share: 0.8}   # in <= 180 steps
 
 smoke:                        # the whole pipeline in a minute or two; numbers mean nothing
   split: {n_train: 6, n_test: 2}
@@ -53,7 +53,7 @@ smoke:                        # the whole pipeline in a minute or two; numbers m
     eval_interval: 10
 
 small:                        # OURS against NO SHAPING and ORACLE on held-out layouts, seeds 0-4
-  split: {n_train: 38, n_test: 4}   # the layout family holds 42 distinct layouts: 4 held out per seed, 20 in all
+  split: {n_train: 38, n_test: 4}   # the layout family holds 42 distinct layouts: 4 held out per seed
   meta: {total_timesteps: 100000, steps_per_task: 50, gradient_steps: 10, batch_size: 32, buffer_size: 5000,
          target_update_interval: 2000}   # 200 meta-iterations of 10 layouts
   test:
