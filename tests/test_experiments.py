@@ -619,8 +619,26 @@ def test_a_shard_whose_records_are_deleted_runs_again_on_its_own(uninterrupted, 
     assert _comparable(summary) == _comparable(uninterrupted)
 
 
-def test_a_rebuilt_meta_training_that_matches_its_record_keeps_the_jobs_recorded_from_it(uninterrupted, sharded):
+def _doctor_weights(meta, records, artifact):
+    """Give OURS' seed-0 meta-train record, and the records of the jobs that read it, another digest of ``artifact``
+    (as a rebuild on another CPU, or with another prior file format, would see them); return the readers."""
+    readers = [*records.glob("seed0/test/shaping/ours/*.json"), meta / "seed0/prior_quality/ours.json"]
+    for path in [meta / "seed0/meta/ours/result.json", *readers]:
+        record = json.loads(path.read_text())
+        weights = record["weights" if path.name == "result.json" else "meta_train_weights"]
+        weights[artifact] = "0" * 64
+        path.write_text(json.dumps(record))
+    return readers
+
+
+@pytest.mark.parametrize("doctored", [None, "prior.pt"])
+def test_a_rebuilt_meta_training_that_matches_its_record_keeps_the_jobs_recorded_from_it(uninterrupted, sharded,
+                                                                                         doctored):
+    """The same model, and with ``prior.pt`` another prior file (a file format of another version): the same
+    weights."""
     records, meta, executed = sharded
+    if doctored is not None:
+        _doctor_weights(meta, records, doctored)
     pending = sorted(records.glob("seed0/test/shaping/ours/*.json"))[0]
     pending.unlink()  # a job that needs OURS' artifacts of seed 0, which are gone
     summary = reproduce(records, seeds=[0], meta_out=meta)
@@ -634,12 +652,7 @@ def test_a_rebuilt_meta_training_that_differs_from_its_record_runs_every_job_tha
                                                                                                 sharded):
     """As on another CPU: the record names other weights (here: doctored, with the jobs recorded from them)."""
     records, meta, executed = sharded
-    readers = [*records.glob("seed0/test/shaping/ours/*.json"), meta / "seed0/prior_quality/ours.json"]
-    for path in [meta / "seed0/meta/ours/result.json", *readers]:
-        record = json.loads(path.read_text())
-        weights = record["weights" if path.name == "result.json" else "meta_train_weights"]
-        weights["prior.pt"] = "0" * 64
-        path.write_text(json.dumps(record))
+    readers = _doctor_weights(meta, records, "model.zip")
     pending = readers.pop(0)
     pending.unlink()
     summary = reproduce(records, seeds=[0], meta_out=meta)

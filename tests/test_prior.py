@@ -21,7 +21,10 @@ from torch import nn
 
 import sb3_metashape.common.files
 from sb3_metashape.common.extractors import MazeCNN
+from sb3_metashape.context.policies import ContextMD3QNetwork
 from sb3_metashape.meta_dqn.policies import MD3QNetwork
+from sb3_metashape.shaping import architecture
+from sb3_metashape.shaping.architecture import describe_network, describe_space, register_prior_module
 from sb3_metashape.shaping.potentials import RandomNetworkPotential
 from sb3_metashape.shaping.prior import Prior, PriorFileError, check_gamma
 from sb3_metashape.version import __version__
@@ -48,7 +51,7 @@ def batch(space, n, seed=0):
     return np.stack([sampler.sample() for _ in range(n)])
 
 
-def write_prior_file(path, payload, version=1):
+def write_prior_file(path, payload, version=2):
     """A prior file as docs/prior.md describes the format: header line with the body's sha256, then torch.save."""
     buffer = io.BytesIO()
     th.save(payload, buffer)
@@ -56,7 +59,19 @@ def write_prior_file(path, payload, version=1):
     path.write_bytes(f"sb3_metashape.Prior {version} sha256={hashlib.sha256(body).hexdigest()}\n".encode() + body)
 
 
+def network_data(module):
+    return {"architecture": describe_network(module), "state_dict": module.state_dict()}
+
+
 def valid_payload(prior):
+    """The body of format 2, as docs/prior.md describes it."""
+    return {"features_extractor": network_data(prior.features_extractor), "value_head": network_data(prior.value_head),
+            "observation_space": describe_space(prior.observation_space), "gamma": prior.gamma,
+            "normalize_images": True, "transpose_images": prior.transpose_images, "metadata": "{}"}
+
+
+def pickled_payload(prior):
+    """The body of format 1: the modules and the space pickled."""
     return {"features_extractor": prior.features_extractor, "value_head": prior.value_head,
             "observation_space": prior.observation_space, "gamma": prior.gamma, "normalize_images": True,
             "transpose_images": prior.transpose_images, "metadata": {}}
@@ -295,7 +310,7 @@ def test_observation_space_mismatch_names_the_difference():
 def test_save_load_round_trip(tmp_path):
     prior, _ = mlp_prior()
     prior.save(tmp_path / "sub" / "prior.pt")
-    assert (tmp_path / "sub" / "prior.pt").read_bytes().startswith(b"sb3_metashape.Prior 1 sha256=")
+    assert (tmp_path / "sub" / "prior.pt").read_bytes().startswith(b"sb3_metashape.Prior 2 sha256=")
     loaded = Prior.load(tmp_path / "sub" / "prior.pt")
     obs = batch(BOX, 50)
     np.testing.assert_array_equal(loaded(obs), prior(obs))
@@ -390,20 +405,25 @@ def test_truncated_and_corrupt_files(tmp_path):
 
 def test_unsupported_format_version(tmp_path):
     prior, _ = mlp_prior()
-    write_prior_file(tmp_path / "future.pt", valid_payload(prior), version=2)
-    with pytest.raises(PriorFileError, match="prior format version 2 is not supported"):
+    write_prior_file(tmp_path / "future.pt", valid_payload(prior), version=3)
+    with pytest.raises(PriorFileError, match="prior format version 3 is not supported"):
         Prior.load(tmp_path / "future.pt")
 
 
 def test_invalid_contents(tmp_path):
     prior, _ = mlp_prior()
+    good = valid_payload(prior)
+    wrong_shape = {**good["value_head"], "state_dict": nn.Sequential(nn.Linear(5, 7), nn.ReLU(), nn.Linear(7, 3),
+                                                                      nn.Linear(3, 1)).state_dict()}
     cases = {
-        "lacks gamma": {k: v for k, v in valid_payload(prior).items() if k != "gamma"},
-        r"gamma must lie in \(0, 1\], got 1.5": {**valid_payload(prior), "gamma": 1.5},
-        "value_head must be a torch module": {**valid_payload(prior), "value_head": prior.value_head.state_dict()},
-        "Box and Discrete": {**valid_payload(prior), "observation_space": spaces.MultiBinary(5)},
-        "cannot evaluate an observation": {**valid_payload(prior), "observation_space": spaces.Box(0, 1, (7,))},
-        "metadata is a list": {**valid_payload(prior), "metadata": ["x"]},
+        "lacks gamma": {k: v for k, v in good.items() if k != "gamma"},
+        r"gamma must lie in \(0, 1\], got 1.5": {**good, "gamma": 1.5},
+        "module class 'Bilinear' is not known here": {
+            **good, "value_head": {"architecture": {"module": "Bilinear", "arguments": {}}, "state_dict": {}}},
+        "the weights of value_head do not fit its architecture": {**good, "value_head": wrong_shape},
+        "not a space description": {**good, "observation_space": {"space": "MultiBinary", "n": 5}},
+        "cannot evaluate an observation": {**good, "observation_space": describe_space(spaces.Box(0, 1, (7,)))},
+        "metadata is a list": {**good, "metadata": '["x"]'},
         "the prior body is a list": [1, 2],
     }
     for i, (problem, payload) in enumerate(cases.items()):
@@ -412,12 +432,153 @@ def test_invalid_contents(tmp_path):
             Prior.load(tmp_path / f"{i}.pt")
 
 
-def test_body_that_cannot_be_unpickled(tmp_path):
+def test_body_that_is_not_a_torch_archive(tmp_path):
     body = b"not a torch archive"  # a valid header and checksum around a body torch cannot read
-    (tmp_path / "p.pt").write_bytes(f"sb3_metashape.Prior 1 sha256={hashlib.sha256(body).hexdigest()}\n".encode()
+    (tmp_path / "p.pt").write_bytes(f"sb3_metashape.Prior 2 sha256={hashlib.sha256(body).hexdigest()}\n".encode()
                                     + body)
-    with pytest.raises(PriorFileError, match="networks cannot be unpickled"):
+    with pytest.raises(PriorFileError, match="cannot be read as tensors and plain data"):
         Prior.load(tmp_path / "p.pt")
+
+
+class _CreatesAFile:
+    """Unpickling this runs ``open(path, "w")``: what a crafted prior file would do."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return open, (self.path, "w")
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_a_pickle_payload_is_refused_and_does_not_run(tmp_path, version):
+    prior, _ = mlp_prior()
+    marker = tmp_path / "payload_ran"
+    payload = {**(valid_payload(prior) if version == 2 else pickled_payload(prior)), "gamma": _CreatesAFile(marker)}
+    write_prior_file(tmp_path / "crafted.pt", payload, version=version)  # its writer computed the checksum
+    assert not marker.exists()
+    refusal = "cannot be read as tensors and plain data" if version == 2 else "pickled modules.*allow_pickle=True"
+    with pytest.raises(PriorFileError, match=refusal):
+        Prior.load(tmp_path / "crafted.pt")
+    assert not marker.exists()
+
+
+def test_format_1_loads_only_when_pickles_are_allowed_and_saves_as_format_2(tmp_path):
+    prior, _ = mlp_prior()
+    write_prior_file(tmp_path / "old.pt", pickled_payload(prior), version=1)
+    with pytest.raises(PriorFileError, match="format version 1 stores the networks as pickled modules"):
+        Prior.load(tmp_path / "old.pt")
+    old = Prior.load(tmp_path / "old.pt", allow_pickle=True)
+    np.testing.assert_array_equal(old(batch(BOX, 20)), prior(batch(BOX, 20)))
+    old.save(tmp_path / "new.pt")
+    assert (tmp_path / "new.pt").read_bytes().startswith(b"sb3_metashape.Prior 2 ")
+    np.testing.assert_array_equal(Prior.load(tmp_path / "new.pt")(batch(BOX, 20)), prior(batch(BOX, 20)))
+
+
+def _pearl_prior():
+    th.manual_seed(4)
+    extractor = FlattenExtractor(BOX)
+    network = ContextMD3QNetwork(BOX, spaces.Discrete(3), extractor, extractor.features_dim, latent_dim=3,
+                                 net_arch=[16])
+    features_extractor, value_head = network.prior_modules()
+    with th.no_grad():
+        value_head[0].context.fill_(0.5)  # the file keeps the buffer's value, not the zeros it is built with
+    return Prior(features_extractor, value_head, BOX, 0.9), BOX
+
+
+def _tanh_mddqn_prior():
+    return mlp_prior(activation=nn.Tanh, dueling=False)[0], BOX
+
+
+def _maze_prior():
+    space = spaces.Box(0, 255, (8, 8, 3), np.uint8)
+    return Prior(*maze_cnn_network(seed=3).prior_modules(), space, 0.9, normalize_images=False), space
+
+
+def _discrete_prior():
+    return Prior(*mlp_network(space=spaces.Discrete(7), net_arch=(8,)).prior_modules(), spaces.Discrete(7), 0.9), \
+        spaces.Discrete(7)
+
+
+@pytest.mark.parametrize("make", [_pearl_prior, _tanh_mddqn_prior, _maze_prior, _discrete_prior,
+                                  lambda: (RandomNetworkPotential(IMAGE, seed=1), IMAGE)],
+                         ids=["pearl", "mddqn-tanh", "mazecnn", "discrete", "naturecnn"])
+def test_every_network_kind_round_trips_exactly(tmp_path, make):
+    prior, space = make()
+    prior.save(tmp_path / "p.pt")
+    loaded = Prior.load(tmp_path / "p.pt")
+    obs = batch(space, 16)
+    np.testing.assert_array_equal(loaded(obs), prior(obs))
+    assert str(loaded.value_head) == str(prior.value_head)  # the same layers
+    assert loaded.observation_space == space and loaded.normalize_images == prior.normalize_images
+    assert loaded.transpose_images == prior.transpose_images
+    assert type(loaded.features_extractor) is type(prior.features_extractor)
+
+
+class _ScaledInput(nn.Module):
+    """``linear(scale * x)``: a forgotten ``scale`` shows on inputs other than zeros only."""
+
+    def __init__(self, features: int, scale: float = 1.0) -> None:
+        super().__init__()
+        self.linear = nn.Linear(features, 1)
+        self.scale = scale
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return self.linear(self.scale * x)
+
+
+def test_a_module_outside_the_registry_is_refused_when_saved(tmp_path, monkeypatch):
+    monkeypatch.setattr(architecture, "_REGISTRY", dict(architecture._REGISTRY))
+    prior = Prior(nn.Flatten(), nn.Sequential(_ScaledInput(5, scale=3.0)), BOX, 0.9)
+    with pytest.raises(ValueError, match=r"value_head.0 is a .*_ScaledInput, which prior files cannot hold.*"
+                                         "register_prior_module"):
+        prior.save(tmp_path / "p.pt")
+    register_prior_module(_ScaledInput, ["features"], lambda m: {"features": m.linear.in_features})  # no scale
+    with pytest.raises(ValueError, match="would not give back these networks"):
+        prior.save(tmp_path / "p.pt")
+    assert not (tmp_path / "p.pt").exists()
+    architecture._REGISTRY.pop("_ScaledInput")
+    register_prior_module(_ScaledInput, ["features", "scale"],
+                          lambda m: {"features": m.linear.in_features, "scale": m.scale})
+    prior.save(tmp_path / "p.pt")
+    np.testing.assert_array_equal(Prior.load(tmp_path / "p.pt")(batch(BOX, 8)), prior(batch(BOX, 8)))
+    with pytest.raises(ValueError, match="registered already"):
+        register_prior_module(type("_ScaledInput", (nn.Module,), {}))
+
+
+def test_a_file_passes_a_module_only_the_arguments_it_was_registered_with(tmp_path):
+    prior, _ = mlp_prior()
+    payload = valid_payload(prior)
+    layer = payload["value_head"]["architecture"]["children"][0]["children"][0]  # the trunk's first Linear
+    assert layer["module"] == "Linear"
+    layer["arguments"]["device"] = "meta"
+    write_prior_file(tmp_path / "p.pt", payload)
+    with pytest.raises(PriorFileError, match=r"Linear takes the arguments .* from a prior file, not \['device'\]"):
+        Prior.load(tmp_path / "p.pt")
+
+
+@pytest.mark.parametrize("key, value", [("gamma", "0.9"), ("normalize_images", "no"), ("transpose_images", 0)])
+def test_mistyped_fields_are_refused(tmp_path, key, value):
+    prior, _ = mlp_prior()
+    write_prior_file(tmp_path / "p.pt", {**valid_payload(prior), key: value})
+    with pytest.raises(PriorFileError, match=f"{key} is a"):
+        Prior.load(tmp_path / "p.pt")
+
+
+def test_the_dtype_of_a_discrete_space_round_trips(tmp_path):
+    space = spaces.Discrete(6, dtype=np.int32)
+    prior = Prior(*mlp_network(space=spaces.Discrete(6), net_arch=(4,)).prior_modules(), space, 0.9)
+    prior.save(tmp_path / "p.pt")
+    loaded = Prior.load(tmp_path / "p.pt")
+    assert loaded.observation_space.dtype == np.int32
+    loaded.check_observation_space(space)
+
+
+def test_metadata_that_is_not_json_is_refused_when_saved(tmp_path):
+    prior = Prior(nn.Flatten(), nn.Linear(5, 1), BOX, 0.9, metadata={"space": BOX})
+    with pytest.raises(ValueError, match="metadata is not JSON data"):
+        prior.save(tmp_path / "p.pt")
+    assert not (tmp_path / "p.pt").exists()
 
 
 def test_repr_and_to():

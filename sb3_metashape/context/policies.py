@@ -16,24 +16,11 @@ from torch import nn
 
 from sb3_metashape.context.mql import HistoryEncoder
 from sb3_metashape.context.pearl import ContextEncoder
+from sb3_metashape.common.modules import AppendFixedContext
 from sb3_metashape.meta_dqn.policies import MD3QNetwork, MD3QNPolicy, NatureCNNByDefault
 
-__all__ = ["AppendFixedContext", "CnnPolicy", "ContextMD3QNetwork", "ContextMD3QNPolicy", "HistoryCnnPolicy",
+__all__ = ["CnnPolicy", "ContextMD3QNetwork", "ContextMD3QNPolicy", "HistoryCnnPolicy",
            "HistoryMD3QNPolicy", "HistoryMlpPolicy", "MlpPolicy", "TaskConditionedMD3QNPolicy"]
-
-
-class AppendFixedContext(nn.Module):
-    """``features -> [features, z]`` with one fixed ``z`` for every row (the potential of a context-free prior).
-
-    :param context: the fixed task variable, shape ``(latent_dim,)``
-    """
-
-    def __init__(self, context: th.Tensor) -> None:
-        super().__init__()
-        self.register_buffer("context", context.detach().clone())
-
-    def forward(self, features: th.Tensor) -> th.Tensor:
-        return th.cat([features, self.context.expand(len(features), -1)], dim=-1)
 
 
 class ContextMD3QNetwork(MD3QNetwork):

@@ -24,7 +24,7 @@ from typing import Any
 from sb3_metashape.common.files import atomic_write_text
 
 __all__ = ["CURVE_FIELDS", "RESULT_FORMAT", "CountsMismatchError", "ResultFileError", "artifacts_present", "check_counts",
-           "file_digest", "read_result", "weights_digest", "write_result"]
+           "file_digest", "read_result", "same_weights", "weights_digest", "write_result"]
 
 RESULT_FORMAT = "sb3_metashape.result/2"
 _FIELDS = {"format": str, "job": str, "kind": str, "key": str, "domain": str, "method": str, "seed": int,
@@ -67,6 +67,21 @@ def weights_digest(path: Path) -> str:
         for name in sorted(n for n in archive.namelist() if n.endswith(".pth")):
             digest.update(name.encode() + b"\0" + hashlib.sha256(archive.read(name)).digest())
     return digest.hexdigest()
+
+
+def same_weights(weights: dict[str, str] | None, other: dict[str, str] | None) -> bool:
+    """Whether two meta-train records' ``weights`` name the same trained model: the same :func:`weights_digest` of
+    each SB3 model zip. A prior file is computed from the model, and its bytes change with the prior file format, so
+    it does not count.
+
+    :param weights: one record's ``weights`` (``None``: none recorded)
+    :param other: the other record's
+    :return: whether the models are the same
+    """
+    if weights is None or other is None:
+        return False
+    return ({name: digest for name, digest in weights.items() if name.endswith(".zip")}
+            == {name: digest for name, digest in other.items() if name.endswith(".zip")})
 
 
 def artifacts_present(path: Path, result: dict[str, Any]) -> bool:

@@ -23,9 +23,11 @@ A job with a ``prefix`` lives under ``<prefix>/`` (the tuning's candidates: :mod
 need not outlive a session (docs/experiments.md#a-sweep-longer-than-a-session). A meta-train record whose artifacts
 are gone is run again only when a job that reads it has no record yet. A job that reads a meta-training records the
 :func:`~sb3_metashape.experiments.results.weights_digest` of the artifacts it read (``meta_train_weights``), and its
-record stands only while the meta-train record names the same weights: when a meta-training that ran again differs
-from its record (the runs are deterministic on one machine, not across CPUs), every recorded job that read the old
-artifacts runs again, so that no seed mixes two priors. The new record lists the rebuild (``rebuilds``).
+record stands only while the meta-train record names the same weights
+(:func:`~sb3_metashape.experiments.results.same_weights`: the same model; the prior file, computed from it, does not
+count): when a meta-training that ran again differs from its record (the runs are deterministic on one machine, not
+across CPUs), every recorded job that read the old artifacts runs again, so that no seed mixes two priors. The new
+record lists the rebuild (``rebuilds``).
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ from sb3_metashape.experiments.methods import (METHODS, OWN_AGENT_SECTIONS, SHAR
                                               get_method, method_agent_kwargs)
 from sb3_metashape.experiments.prior_quality import REFERENCES, prior_quality, value_grid
 from sb3_metashape.experiments.results import (CURVE_FIELDS, RESULT_FORMAT, artifacts_present, file_digest,
-                                              read_result, weights_digest, write_result)
+                                              read_result, same_weights, weights_digest, write_result)
 from sb3_metashape.tasks import TaskSet
 from sb3_metashape.common.files import atomic_write_text
 from sb3_metashape.common.threads import set_torch_threads
@@ -169,7 +171,7 @@ class Job:
     def reads(self, record: dict[str, Any], dependency_record: dict[str, Any]) -> bool:
         """Whether this job's ``record`` was made from the meta-training that ``dependency_record`` describes (the
         same weights)."""
-        return record.get("meta_train_weights") == dependency_record.get("weights")
+        return same_weights(record.get("meta_train_weights"), dependency_record.get("weights"))
 
     def context(self, verbose: int = 0) -> Context:
         """The :class:`~sb3_metashape.experiments.domains.Context` the method runs with (SB3's logs at verbose 2)."""
@@ -311,7 +313,7 @@ def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int 
         if previous is not None:
             extra["rebuilds"] = [*previous.get("rebuilds", []), {
                 "host": previous["host"], "finished_at": previous["finished_at"],
-                "weights_matched": previous["weights"] == extra["weights"]}]
+                "weights_matched": same_weights(previous["weights"], extra["weights"])}]
     elif job.kind == PRIOR_QUALITY:
         assert method.potential is not None and job.dependency is not None
         tasks = [ctx.distribution.task(k) for k in job.test_indices]

@@ -15,7 +15,9 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.dqn.policies import DQNPolicy, QNetwork
 from torch import nn
 
-__all__ = ["MD3QNetwork", "MD3QNPolicy", "MlpPolicy", "CnnPolicy", "dueling_q", "MaxOverActions", "SqueezeLast"]
+from sb3_metashape.common.modules import AppendFixedContext, MaxOverActions, SqueezeLast
+
+__all__ = ["MD3QNetwork", "MD3QNPolicy", "MlpPolicy", "CnnPolicy", "dueling_q"]
 
 
 def dueling_q(value: th.Tensor, advantage: th.Tensor) -> th.Tensor:
@@ -25,20 +27,6 @@ def dueling_q(value: th.Tensor, advantage: th.Tensor) -> th.Tensor:
     :param advantage: ``A(s, .)``, shape ``(n, n_actions)``
     """
     return value.unsqueeze(-1) + (advantage - advantage.max(dim=-1, keepdim=True).values)
-
-
-class MaxOverActions(nn.Module):
-    """``x -> max over the last dim``: turns a Q head into the MDDQN potential ``V = max_a Q``."""
-
-    def forward(self, x: th.Tensor) -> th.Tensor:
-        return x.max(dim=-1).values
-
-
-class SqueezeLast(nn.Module):
-    """``(n, 1) -> (n,)``."""
-
-    def forward(self, x: th.Tensor) -> th.Tensor:
-        return x.squeeze(-1)
 
 
 class MD3QNetwork(QNetwork):

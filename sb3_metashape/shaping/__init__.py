@@ -7,6 +7,7 @@ from sb3_metashape.shaping.potentials import (
     euclidean_potential,
     manhattan_potential,
 )
+from sb3_metashape.shaping.architecture import register_prior_module
 from sb3_metashape.shaping.prior import Prior, PriorFileError
 from sb3_metashape.shaping.wrappers import (
     OuterEpisodeStatisticsWarning,
@@ -27,5 +28,6 @@ __all__ = [
     "VecPotentialShaping",
     "euclidean_potential",
     "manhattan_potential",
+    "register_prior_module",
     "shaped_reward",
 ]

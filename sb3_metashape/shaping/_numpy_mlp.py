@@ -20,7 +20,7 @@ import torch as th
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from torch import nn
 
-from sb3_metashape.meta_dqn.policies import MaxOverActions, SqueezeLast
+from sb3_metashape.common.modules import MaxOverActions, SqueezeLast
 
 _CONTAINERS = (nn.Sequential, FlattenExtractor)
 

@@ -4,11 +4,14 @@ A prior holds the features extractor and V head of an MD3QN (or any network mapp
 one value), the observation space it was trained on, gamma, the preprocessing SB3 applied during training (image
 scaling, channel order) and metadata (what trained it, its config, the package version).
 
-File format (written by :meth:`Prior.save`, read by :meth:`Prior.load`): one ASCII header line
-``sb3_metashape.Prior <format version> sha256=<hex digest of the body>\\n`` followed by the body, a ``torch.save``
-archive of a dict with the keys ``features_extractor`` and ``value_head`` (modules), ``observation_space``, ``gamma``,
-``normalize_images``, ``transpose_images`` and ``metadata``. The checksum catches truncated and corrupted files before
-anything is unpickled; the networks are pickled modules, so load only files you trust (as with SB3 model zips).
+File format 2 (written by :meth:`Prior.save`, read by :meth:`Prior.load`): one ASCII header line
+``sb3_metashape.Prior 2 sha256=<hex digest of the body>\\n`` followed by the body, a ``torch.save`` archive of data
+only: for each of ``features_extractor`` and ``value_head`` its architecture as data
+(:mod:`sb3_metashape.shaping.architecture`) and its state dict, the observation space as data, ``gamma``,
+``normalize_images``, ``transpose_images`` and the metadata as JSON text. The body is read with
+``torch.load(weights_only=True)``, which unpickles tensors and plain data and refuses anything else, so loading a
+file runs no code from it; the checksum catches truncated and corrupt files first. Format 1 pickled the modules: it
+loads only with ``allow_pickle=True``.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import io
+import json
 import os
 import re
 from pathlib import Path
@@ -31,15 +35,17 @@ from torch.nn import functional as F
 
 from sb3_metashape.common.files import atomic_write_bytes
 from sb3_metashape.shaping._numpy_mlp import NumpyMLP, numpy_mlp
+from sb3_metashape.shaping.architecture import build_network, build_space, describe_network, describe_space
 from sb3_metashape.version import __version__
 
 __all__ = ["Prior", "PriorFileError", "check_gamma", "describe_space_mismatch"]
 
 _FORMAT = "sb3_metashape.Prior"
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 2
+_PICKLED_FORMAT_VERSION = 1  # the networks as pickled modules: unpickling can run code, so only with allow_pickle
 _HEADER = re.compile(re.escape(_FORMAT).encode("ascii") + rb" (\d+) sha256=([0-9a-f]{64})")
-_PAYLOAD_KEYS = ("features_extractor", "value_head", "observation_space", "gamma", "normalize_images",
-                 "transpose_images", "metadata")
+_NETWORKS = ("features_extractor", "value_head")
+_PAYLOAD_KEYS = (*_NETWORKS, "observation_space", "gamma", "normalize_images", "transpose_images", "metadata")
 
 
 class PriorFileError(ValueError):
@@ -214,13 +220,17 @@ class Prior:
             return None
         return numpy_mlp([self.features_extractor, self.value_head], len(self.network_observation_space.shape))
 
+    def _probe_observation(self) -> np.ndarray:
+        """One observation of the space: zeros clipped to the bounds (a Box), the first value (a Discrete)."""
+        space = self.observation_space
+        if isinstance(space, spaces.Box):
+            return np.clip(np.zeros(space.shape), space.low, space.high).astype(space.dtype)
+        return np.asarray(space.start, dtype=space.dtype)
+
     def _probe(self) -> None:
         """Evaluate one observation of the space, so that a prior whose networks do not fit fails now, not later."""
         space = self.observation_space
-        if isinstance(space, spaces.Box):
-            probe = np.clip(np.zeros(space.shape), space.low, space.high).astype(space.dtype)
-        else:
-            probe = np.asarray(space.start, dtype=space.dtype)
+        probe = self._probe_observation()
         try:
             value = self(probe[None])[0]
         except (RuntimeError, ValueError) as exc:  # torch's shape and dtype errors
@@ -272,40 +282,100 @@ class Prior:
 
     # --- files ----------------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
-        """Write the prior to ``path`` atomically (a crash mid-save leaves the old file or none, never half a file).
+        """Write the prior to ``path`` in format 2, atomically (a crash mid-save leaves the old file or none).
 
         :param path: destination (conventionally ``*.pt``); missing folders are created
-        :raises ValueError: the networks hold non-finite values (nothing is written)
+        :raises ValueError: the networks hold non-finite values, a module outside the architecture registry
+            (:func:`~sb3_metashape.shaping.architecture.register_prior_module`), metadata that is not JSON data, or
+            networks that the file would not give back as they are (nothing is written)
         """
         problem = _non_finite({"features_extractor": self.features_extractor, "value_head": self.value_head})
         if problem is not None:
             raise ValueError(f"cannot save a prior with {problem}")
+        try:
+            metadata = json.dumps(self.metadata, sort_keys=True)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"cannot save a prior whose metadata is not JSON data: {exc}") from exc
+        networks = {name: getattr(self, name) for name in _NETWORKS}
         payload = {
-            "features_extractor": self.features_extractor,
-            "value_head": self.value_head,
-            "observation_space": self.observation_space,
+            **{name: {"architecture": describe_network(network, name),
+                      "state_dict": {key: value.detach().cpu() for key, value in network.state_dict().items()}}
+               for name, network in networks.items()},
+            "observation_space": describe_space(self.observation_space),
             "gamma": self.gamma,
             "normalize_images": self.normalize_images,
             "transpose_images": self.transpose_images,
-            "metadata": self.metadata,
+            "metadata": metadata,
         }
         buffer = io.BytesIO()
         th.save(payload, buffer)
         body = buffer.getvalue()
+        self._check_rebuilt(self._from_payload(th.load(io.BytesIO(body), weights_only=True), self.device))
         header = f"{_FORMAT} {_FORMAT_VERSION} sha256={hashlib.sha256(body).hexdigest()}\n".encode("ascii")
         atomic_write_bytes(path, header + body)
 
+    def _check_rebuilt(self, rebuilt: Prior) -> None:
+        """Fail unless ``rebuilt`` (this prior through a file) gives this prior's values, bit for bit, on the probe
+        observation and 8 seeded samples of the space."""
+        sampler = copy.deepcopy(self.observation_space)
+        sampler.seed(0)
+        observations = np.stack([self._probe_observation(), *(sampler.sample() for _ in range(8))])
+        expected, got = self(observations), rebuilt(observations)
+        if not np.array_equal(got, expected):
+            raise ValueError(f"the prior file would not give back these networks: on the same observations the "
+                             f"rebuilt ones give {got[:3]} where these give {expected[:3]}. A registered module's "
+                             "arguments miss something that its class's constructor sets")
+
     @classmethod
-    def load(cls, path: str | os.PathLike, device: th.device | str = "cpu") -> Prior:
+    def _from_payload(cls, payload: dict[str, Any], device: th.device | str) -> Prior:
+        """The prior of a format-2 body.
+
+        :param payload: the body, as ``torch.load(weights_only=True)`` read it
+        :param device: torch device for evaluation
+        :return: the prior
+        :raises ValueError, TypeError, KeyError or RuntimeError: a field is missing, mistyped or invalid
+        """
+        if not isinstance(payload["gamma"], float):
+            raise ValueError(f"gamma is a {type(payload['gamma']).__name__}, not a float")
+        for key in ("normalize_images", "transpose_images"):
+            if not isinstance(payload[key], bool):
+                raise ValueError(f"{key} is a {type(payload[key]).__name__}, not a bool")
+        networks = {}
+        for name in _NETWORKS:
+            network = build_network(payload[name]["architecture"])
+            try:
+                network.load_state_dict(payload[name]["state_dict"], strict=True)
+            except RuntimeError as exc:
+                raise ValueError(f"the weights of {name} do not fit its architecture: {exc}") from exc
+            networks[name] = network
+        metadata = json.loads(payload["metadata"])
+        if not isinstance(metadata, dict):
+            raise ValueError(f"metadata is a {type(metadata).__name__}, not a dict")
+        return cls(
+            networks["features_extractor"],
+            networks["value_head"],
+            build_space(payload["observation_space"]),
+            payload["gamma"],
+            normalize_images=payload["normalize_images"],
+            transpose_images=payload["transpose_images"],
+            metadata=metadata,
+            device=device,
+        )
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: th.device | str = "cpu", allow_pickle: bool = False) -> Prior:
         """Load and validate a prior written by :meth:`save`: either the whole prior or an error, nothing half-loaded.
 
         :param path: the prior file
         :param device: torch device for evaluation
+        :param allow_pickle: also load format 1, whose networks are pickled modules. Unpickling runs whatever code
+            the file names, so pass it only for files you trust; ``save`` then writes them again in format 2
         :return: the prior
         :raises FileNotFoundError: no file at ``path``
         :raises PriorFileError: not a prior file, truncated or corrupt (checksum mismatch), an unsupported format
-            version, missing or invalid fields, non-finite weights, gamma outside (0, 1], networks that do not fit
-            the observation space
+            version, format 1 without ``allow_pickle``, a body holding anything but tensors and plain data, missing
+            or invalid fields, modules outside the architecture registry, non-finite weights, gamma outside (0, 1],
+            networks that do not fit the observation space
         """
         path = Path(path)
         if not path.is_file():
@@ -318,24 +388,36 @@ class Prior:
         match = _HEADER.fullmatch(header)
         if match is None or not newline:
             raise PriorFileError(f"{path}: malformed or truncated prior header {header[:120]!r}")
-        if int(match.group(1)) != _FORMAT_VERSION:
-            raise PriorFileError(f"{path}: prior format version {int(match.group(1))} is not supported "
-                                 f"(this sb3-metashape {__version__} reads version {_FORMAT_VERSION})")
+        version = int(match.group(1))
+        if version not in (_FORMAT_VERSION, _PICKLED_FORMAT_VERSION):
+            raise PriorFileError(f"{path}: prior format version {version} is not supported (this sb3-metashape "
+                                 f"{__version__} reads version {_FORMAT_VERSION}, and {_PICKLED_FORMAT_VERSION} "
+                                 "with allow_pickle=True)")
+        if version == _PICKLED_FORMAT_VERSION and not allow_pickle:
+            raise PriorFileError(
+                f"{path}: prior format version {version} stores the networks as pickled modules, and unpickling a "
+                "file can run any code in it. Load it with Prior.load(path, allow_pickle=True) only if you trust where "
+                f"it came from; prior.save(path) then writes it again in format {_FORMAT_VERSION}, which holds tensors "
+                "and data only"
+            )
         if hashlib.sha256(body).hexdigest() != match.group(2).decode("ascii"):
             raise PriorFileError(f"{path} is truncated or corrupt: its content does not match the checksum in its "
                                  f"header ({len(body)} bytes after the header)")
         try:
-            payload = th.load(io.BytesIO(body), map_location="cpu", weights_only=False)
-        except Exception as exc:  # unpickling raises many types (e.g. a network class that no longer exists)
-            raise PriorFileError(f"{path}: the prior's networks cannot be unpickled: {exc}") from exc
+            payload = th.load(io.BytesIO(body), map_location="cpu", weights_only=version == _FORMAT_VERSION)
+        except Exception as exc:  # refused globals (weights_only), or unpickling errors of many types
+            raise PriorFileError(f"{path}: the prior's body cannot be read as tensors and plain data, and was not "
+                                 f"unpickled further: {exc}") from exc
         if not isinstance(payload, dict):
             raise PriorFileError(f"{path}: the prior body is a {type(payload).__name__}, not a dict")
         missing = [key for key in _PAYLOAD_KEYS if key not in payload]
         if missing:
             raise PriorFileError(f"{path}: prior file lacks {', '.join(missing)}")
-        if not isinstance(payload["metadata"], dict):
-            raise PriorFileError(f"{path}: metadata is a {type(payload['metadata']).__name__}, not a dict")
         try:
+            if version == _FORMAT_VERSION:
+                return cls._from_payload(payload, device)
+            if not isinstance(payload["metadata"], dict):
+                raise ValueError(f"metadata is a {type(payload['metadata']).__name__}, not a dict")
             return cls(
                 payload["features_extractor"],
                 payload["value_head"],
@@ -346,7 +428,7 @@ class Prior:
                 metadata=payload["metadata"],
                 device=device,
             )
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, KeyError, RuntimeError) as exc:  # RuntimeError: torch's, on tensors
             raise PriorFileError(f"{path}: {exc}") from exc
 
     def __repr__(self) -> str:
