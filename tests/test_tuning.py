@@ -385,3 +385,81 @@ def test_smoke_tuning_of_a_shaping_methods_own_settings_moves_its_agent_only(tmp
     with pytest.raises(sweep.SweepFolderError, match="shared agent settings"):
         sweep.reproduce("cartpoles", "shaping", "smoke", seeds=[0], out=tmp_path / "shared", workers=1,
                         progress=False, config_file=chosen, meta_out=tmp_path / "meta")
+
+
+# --- a method's own meta-training settings (``meta.*`` grid keys, ``method_meta``) ---------------------------
+def test_own_meta_settings_change_that_methods_meta_training_only():
+    """``method_meta.ours`` is OURS' ``meta`` for its meta-training job (and so VANILLA MAML's, which reads it); the
+    other methods' meta-trainings, and OURS' without own settings, keep their keys."""
+    config = load_config("cartpoles", "smoke")
+    own = merge(config, {"method_meta": {"ours": {"inner_learning_rate": 0.001}}})
+    methods = ["ours", "naive_averaging", "vanilla_maml"]
+    before, _ = plan("cartpoles", "adaptation", config, [0], methods)
+    after, _ = plan("cartpoles", "adaptation", own, [0], methods)
+    changed = {a.id for a, b in zip(after, before) if a.key != b.key}
+    assert [b.id for b in before] == [a.id for a in after]
+    assert changed == {j.id for j in after if j.method != "naive_averaging"}  # and OURS' prior quality
+    assert "seed0/meta/ours" in changed
+    ours = next(j for j in after if j.id == "seed0/meta/ours")
+    assert ours.context().config["meta"] == {**config["meta"], "inner_learning_rate": 0.001}
+    same = merge(config, {"method_meta": {"ours": {}}})
+    assert [j.key for j in plan("cartpoles", "adaptation", same, [0], methods)[0]] == [j.key for j in before]
+
+
+@pytest.mark.parametrize("entry, problem", [
+    ({"no_shaping": {"learning_rate": 0.1}}, "needs a method that meta-trains as MultiTaskDQN"),
+    ({"policy_maml": {"learning_rate": 0.1}}, "needs a method that meta-trains as MultiTaskDQN"),
+    ({"ours": {"steps_per_task": 10}}, r"\['steps_per_task'\] are the same for every method"),
+    ({"naive_averaging": {"inner_learning_rate": 0.1}}, r"NaiveAveragingDQN takes no \['inner_learning_rate'\]"),
+])
+def test_own_meta_settings_that_would_be_unused_or_unfair_are_refused(entry, problem):
+    config = merge(load_config("cartpoles", "smoke"), {"method_meta": entry})
+    with pytest.raises(ValueError, match=problem):
+        plan("cartpoles", "shaping", config, [0], ["ours", "no_shaping"])
+
+
+def test_a_meta_grid_meta_trains_each_candidate_and_shares_the_configs_own_with_the_sweep(tmp_path):
+    config = load_config("cartpoles", "smoke")
+    alpha = config["meta"]["inner_learning_rate"]
+    grid = {"meta.inner_learning_rate": [alpha, alpha / 10]}
+    candidates, jobs, tasks = tuning.plan_tuning("cartpoles", config, method="ours", case="shaping",
+                                                 meta_out=tmp_path, grid=grid)
+    assert [c.meta_settings for c in candidates] == [{"inner_learning_rate": a} for a in (alpha, alpha / 10)]
+    assert all(c.settings == config["test"].get("shaping_agents", {}).get("ours", {}) for c in candidates)
+    trainers = [job for job in jobs if job.kind == META_TRAIN]
+    sweep, _ = plan("cartpoles", "shaping", config, sorted(tasks), ["ours"], meta_out=tmp_path)
+    shared = [j for j in sweep if j.kind == META_TRAIN]
+    assert [(j.id, j.key) for j in trainers[: len(shared)]] == [(j.id, j.key) for j in shared]  # the config's alpha
+    own = trainers[len(shared):]
+    assert [j.id for j in own] == [f"{candidates[1].prefix}/seed{s}/meta/ours" for s in sorted(tasks)]
+    assert all(j.context().config["meta"]["inner_learning_rate"] == alpha / 10 for j in own)
+    for job in jobs:
+        if job.kind == META_TEST:
+            assert job.dependency.key in {j.key for j in (shared if job.prefix == candidates[0].prefix else own)}
+            assert job.dependency.seed == job.seed
+    with pytest.raises(ConfigError, match="no_shaping does not meta-train"):
+        tuning.plan_tuning("cartpoles", config, method="no_shaping", grid=grid)
+    with pytest.raises(ConfigError, match="belong to a method that meta-trains"):
+        tuning.plan_tuning("cartpoles", config, grid=grid)
+
+
+def test_smoke_meta_grid_tuning_from_the_command_line(tmp_path, capsys):
+    out = tmp_path / "tune"
+    assert main(["tune", "--domain", "cartpoles", "--out", str(out), "--method", "ours", "--case", "shaping",
+                 "--grid", "meta.inner_learning_rate=0.01,0.0001", "--workers", "1", "--no-progress"]) == 0
+    record = json.loads((out / "tuning.json").read_text())
+    assert record["meta_key"] == "method_meta.ours"
+    assert "--grid meta.inner_learning_rate=0.01,0.0001" in record["command"]
+    assert sorted(c["meta"]["inner_learning_rate"] for c in record["candidates"]) == [0.0001, 0.01]
+    first, second = ([t["auc"] for t in c["per_task"]] for c in record["candidates"])
+    assert first != second  # two priors
+    table = (out / "TUNING.md").read_text()
+    best = record["candidates"][0]["meta"]["inner_learning_rate"]
+    assert "and as `method_meta.ours`" in table and f"inner_learning_rate: {best}" in table
+    from sb3_metashape.meta_dqn import MetaDQN
+    chosen = next(c for c in record["candidates"] if c["meta"]["inner_learning_rate"] == 0.0001)
+    model = MetaDQN.load(out / f"candidates/{chosen['id']}/seed0/meta/ours/model.zip", device="cpu")
+    assert model.inner_learning_rate == 0.0001
+    with pytest.raises(SystemExit):
+        main(["tune", "--domain", "cartpoles", "--out", str(out), "--grid", "no-values"])
+    assert "a grid axis looks like setting=v1,v2" in capsys.readouterr().err

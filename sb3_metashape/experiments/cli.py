@@ -9,6 +9,9 @@ import json
 import sys
 import time
 import traceback
+from typing import Any
+
+import yaml
 
 from sb3_metashape.experiments.config import AGENT_SETTINGS, SCALES
 from sb3_metashape.experiments.domains import CASES, DOMAIN_NAMES
@@ -17,6 +20,18 @@ __all__ = ["PRIOR_QUALITY_DOMAINS", "build_parser", "main", "parse_seeds"]
 
 #: the domains ``prior-quality`` takes: those of ``prior_quality.REFERENCES`` (not imported here: it loads torch)
 PRIOR_QUALITY_DOMAINS = ("mazes", "cartpoles")
+
+
+def parse_grid_axis(text: str) -> tuple[str, list[Any]]:
+    """``"learning_rate=0.001,0.0003"`` -> ``("learning_rate", [0.001, 0.0003])``: each value read as YAML.
+
+    :param text: ``SETTING=V1,V2,...``
+    :raises argparse.ArgumentTypeError: not of that form
+    """
+    key, equals, values = text.partition("=")
+    if not equals or not key.strip() or not values.strip():
+        raise argparse.ArgumentTypeError(f"a grid axis looks like setting=v1,v2, got {text!r}")
+    return key.strip(), [yaml.safe_load(value) for value in values.split(",")]
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -97,6 +112,10 @@ def build_parser() -> argparse.ArgumentParser:
                       "takes part in)")
     tune.add_argument("--meta-out", help="folder of --method's meta-training jobs (default: --out); give the sweep's "
                       "--meta-out and the sweep reuses them")
+    tune.add_argument("--grid", action="append", type=parse_grid_axis, metavar="SETTING=V1,V2,...",
+                      help="a grid axis instead of the config's grid (repeat for more axes); with --method, "
+                      "meta.<setting> tunes its own meta-training setting (method_meta.<method>), e.g. "
+                      "--grid meta.inner_learning_rate=0.01,0.001")
     _job_options(tune)
     quality = commands.add_parser(
         "prior-quality", help="how close prior files come to the reference values (V* on mazes) on a seed's test "
@@ -152,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
 
             record = tune(args.domain, args.scale, args.out, args.seeds, args.workers, args.backend,
                           args.ray_address, args.torch_threads, args.verbose, args.progress, args.config_file,
-                          args.method, args.meta_out, args.case)
+                          args.method, args.meta_out, args.case, dict(args.grid) if args.grid else None)
             done = (f"{args.domain} ({args.scale}, {record['settings_key']}): {len(record['candidates'])} candidates, "
                     f"best "
                     f"{record['candidates'][0]['id']}; see {args.out}/TUNING.md")

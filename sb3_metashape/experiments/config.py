@@ -36,8 +36,9 @@ SCALES = ("smoke", "small", "paper")
 #: how a sweep sets its meta-test agents: each method with its own settings of the case over ``test.agent``
 #: (``test.shaping_agents``, ``test.method_agents``), or one setting for all (``test.agent`` only)
 AGENT_SETTINGS = ("per-method", "shared")
-SECTIONS = frozenset({"distribution", "split", "meta", "rainbow", "policy_maml", "pearl", "mql", "test", "random_noise_scale", "stats",
-                      "tune", "gates"})
+#: ``method_meta``: each meta-trained method's own meta-training settings over ``meta`` (``{method: {key: value}}``)
+SECTIONS = frozenset({"distribution", "split", "meta", "method_meta", "rainbow", "policy_maml", "pearl", "mql", "test",
+                      "random_noise_scale", "stats", "tune", "gates"})
 REQUIRED = {
     "split": ("n_train", "n_test"),
     "meta": ("total_timesteps", "meta_batch_size", "steps_per_task", "gradient_steps", "batch_size", "buffer_size"),

@@ -52,6 +52,7 @@ from sb3_metashape.tasks import GridMazes, Task, TaskSet
 from sb3_metashape.tasks.meta_batch import MetaBatchVecEnv
 
 __all__ = ["Adaptation", "Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "OWN_AGENT_SECTIONS",
+           "SHARED_META_SETTINGS", "method_meta_settings",
            "OraclePotential", "SHARED_AGENT_SETTINGS", "PolicyGradientMetaTraining", "agent_arguments", "get_method",
            "meta_test_agent_kwargs", "method_agent_kwargs", "policy_kwargs"]
 
@@ -347,6 +348,24 @@ OWN_AGENT_SECTIONS = {"shaping": "shaping_agents", "adaptation": "method_agents"
 #: gradient step; we fix the batch, the replay buffer, the warm-up and the network too)
 SHARED_AGENT_SETTINGS = ("train_freq", "gradient_steps", "batch_size", "buffer_size", "learning_starts",
                          "policy_kwargs", "gamma")
+
+
+#: what every meta-trained method's meta-training shares, whatever its own settings (``method_meta``): the paper's
+#: same env interactions and updates for every method
+SHARED_META_SETTINGS = ("total_timesteps", "meta_batch_size", "steps_per_task", "gradient_steps")
+
+
+def method_meta_settings(config: dict[str, Any], name: str) -> dict[str, Any]:
+    """The ``meta`` section that method ``name`` meta-trains with: ``meta``, and over it the method's own
+    ``method_meta.<name>`` (e.g. OURS' inner step size, chosen by ``sb3-metashape tune --method ours --grid
+    meta.inner_learning_rate=...``). Without own settings it is ``meta`` itself.
+
+    :param config: the resolved config
+    :param name: the method that meta-trains (a method's ``artifact_key``)
+    :return: the settings
+    """
+    own = (config.get("method_meta") or {}).get(name)
+    return {**config["meta"], **own} if own else config["meta"]
 
 
 def method_agent_kwargs(config: dict[str, Any], name: str, case: str = "adaptation") -> dict[str, Any]:

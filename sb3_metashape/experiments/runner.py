@@ -48,8 +48,9 @@ from tqdm import tqdm
 from sb3_metashape.experiments.config import merge
 from sb3_metashape.experiments.domains import Context, get_domain
 from sb3_metashape.experiments.evaluation import checkpoints, meta_test
-from sb3_metashape.experiments.methods import (METHODS, OWN_AGENT_SECTIONS, SHARED_AGENT_SETTINGS, agent_arguments,
-                                              get_method, method_agent_kwargs)
+from sb3_metashape.experiments.methods import (METHODS, OWN_AGENT_SECTIONS, SHARED_AGENT_SETTINGS,
+                                              SHARED_META_SETTINGS, MultiTaskMetaTraining, agent_arguments,
+                                              get_method, method_agent_kwargs, method_meta_settings)
 from sb3_metashape.experiments.prior_quality import REFERENCES, prior_quality, value_grid
 from sb3_metashape.experiments.results import (CURVE_FIELDS, RESULT_FORMAT, artifacts_present, file_digest,
                                               read_result, same_weights, weights_digest, write_result)
@@ -61,8 +62,8 @@ from sb3_metashape.version import __version__
 if TYPE_CHECKING:
     from sb3_metashape.experiments.backends import Backend
 
-__all__ = ["META_TRAIN", "META_TEST", "PRIOR_QUALITY", "Job", "JobError", "Split", "check_method_agents", "plan",
-           "load_records", "run_jobs", "execute_job", "checkpoints"]
+__all__ = ["META_TRAIN", "META_TEST", "PRIOR_QUALITY", "Job", "JobError", "Split", "check_method_agents",
+           "check_method_meta", "plan", "load_records", "run_jobs", "execute_job", "checkpoints"]
 
 META_TRAIN = "meta_train"
 META_TEST = "meta_test"
@@ -139,7 +140,8 @@ class Job:
         if section is not None:  # a method's own settings (not part of the other methods' keys)
             inputs[section] = config.get(section)
         if self.kind == META_TRAIN:
-            inputs.update(meta=config["meta"], rainbow=config.get("rainbow"), train=list(self.train_indices))
+            inputs.update(meta=method_meta_settings(config, self.method), rainbow=config.get("rainbow"),
+                          train=list(self.train_indices))
         elif self.kind == PRIOR_QUALITY:
             inputs.update(tasks=list(self.test_indices), meta_train=self.dependency.key if self.dependency else None)
         else:  # of the methods' own settings, only what this job's agent reads: its method's entry of its case
@@ -176,6 +178,8 @@ class Job:
     def context(self, verbose: int = 0) -> Context:
         """The :class:`~sb3_metashape.experiments.domains.Context` the method runs with (SB3's logs at verbose 2)."""
         config = self.config
+        if self.kind == META_TRAIN:  # the method's own meta-training settings over meta
+            config = {**config, "meta": method_meta_settings(config, self.method)}
         if verbose >= 2:
             loud = {"verbose": 1}
             config = merge(config, {"meta": loud, "test": {"agent": loud}})
@@ -194,8 +198,8 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int], metho
     :param methods: the methods to meta-test (all must apply to the domain and case)
     :param meta_out: the folder of the meta-train jobs (``None``: the sweep's output folder); give the sweeps of
         both cases of a domain the same one, and they meta-train once
-    :raises ValueError: a method that does not take part in ``case`` on ``domain``, or ``test.method_agents`` naming
-        one that has no adaptation agent on ``domain``
+    :raises ValueError: a method that does not take part in ``case`` on ``domain``, ``test.method_agents`` naming
+        one that has no adaptation agent on ``domain``, or bad ``method_meta`` (:func:`check_method_meta`)
     """
     spec = get_domain(domain)
     if case not in spec.cases:
@@ -204,6 +208,7 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int], metho
         if not get_method(name).applies_to(domain, case):
             raise ValueError(f"method {name!r} does not take part in {domain}/{case}")
     check_method_agents(domain, config)
+    check_method_meta(config)
     distribution = spec.make_distribution(config.get("distribution"))
     split_config = config["split"]
     trainers: list[Job] = []
@@ -252,13 +257,41 @@ def check_method_agents(domain: str, config: dict[str, Any]) -> None:
                                  f"mapping of its arguments, got {arguments!r}")
             adapt = METHODS[name].adapt
             agent = get_domain(domain).shaping_agent if adapt is None or case == "shaping" else adapt.agent
-            unknown = sorted(set(arguments) - agent_arguments(agent))
-            if unknown:
-                raise ValueError(f"test.{section}.{name}: {agent.__name__} takes no {unknown}")
-            shared = sorted(set(arguments) & set(SHARED_AGENT_SETTINGS))
-            if shared:
-                raise ValueError(f"test.{section}.{name}: {shared} are the same for every method (the data per "
-                                 "gradient step, the batch and the network of the protocol); set them in test.agent")
+            _check_own_arguments(f"test.{section}.{name}", arguments, agent, SHARED_AGENT_SETTINGS,
+                                 "the data per gradient step, the batch and the network of the protocol", "test.agent")
+
+
+def check_method_meta(config: dict[str, Any]) -> None:
+    """Refuse own meta-training settings (``method_meta``) that would be unused or unfair, before any job runs: an
+    entry for a method that does not meta-train as a ``MultiTaskDQN``, an argument its algorithm does not take, or a
+    count every method shares (:data:`~sb3_metashape.experiments.methods.SHARED_META_SETTINGS`).
+
+    :param config: the resolved config
+    :raises ValueError: such an entry, or one that is not a mapping of arguments
+    """
+    entries = config.get("method_meta") or {}
+    if not isinstance(entries, dict):
+        raise ValueError("method_meta must map method names to mappings of meta-training settings")
+    trainers = {name: method.meta_train.cls for name, method in METHODS.items()
+                if isinstance(method.meta_train, MultiTaskMetaTraining)}
+    for name, settings in entries.items():
+        if name not in trainers or not isinstance(settings, dict):
+            raise ValueError(f"method_meta.{name}: needs a method that meta-trains as MultiTaskDQN (one of "
+                             f"{sorted(trainers)}) and a mapping of its settings, got {settings!r}")
+        _check_own_arguments(f"method_meta.{name}", settings, trainers[name], SHARED_META_SETTINGS,
+                             "the env interactions and updates of the protocol", "meta")
+
+
+def _check_own_arguments(where: str, arguments: dict[str, Any], cls: type, shared: tuple[str, ...], why: str,
+                         home: str) -> None:
+    """Refuse an argument of ``where`` that ``cls`` does not take, or one of ``shared`` (the same for every method:
+    ``why``; it belongs in ``home``)."""
+    unknown = sorted(set(arguments) - agent_arguments(cls))
+    if unknown:
+        raise ValueError(f"{where}: {cls.__name__} takes no {unknown}")
+    common = sorted(set(arguments) & set(shared))
+    if common:
+        raise ValueError(f"{where}: {common} are the same for every method ({why}); set them in {home}")
 
 
 # --- executing one job (in whichever process the backend chose) ---------------------------------------------

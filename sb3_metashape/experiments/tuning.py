@@ -45,10 +45,11 @@ import numpy as np
 from sb3_metashape.experiments import stats
 from sb3_metashape.experiments.config import ConfigError, load_config, merge
 from sb3_metashape.experiments.domains import CASES, get_domain
-from sb3_metashape.experiments.methods import OWN_AGENT_SECTIONS, agent_arguments, get_method
+from sb3_metashape.experiments.methods import OWN_AGENT_SECTIONS, agent_arguments, get_method, method_meta_settings
 from sb3_metashape.experiments.report import method_label, seeds_text
 from sb3_metashape.experiments.backends import make_backend
-from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, Job, check_method_agents, run_jobs
+from sb3_metashape.experiments.runner import (META_TEST, META_TRAIN, Job, check_method_agents, check_method_meta,
+                                             run_jobs)
 from sb3_metashape.common.files import atomic_write_text
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
@@ -68,13 +69,16 @@ TABLE_FILE = "TUNING.md"
 FIGURE_FILE = "tuning_curves.png"
 _HORIZON = ("total_gradient_steps", "eval_interval", "n_eval_episodes")
 _KEYS = frozenset({"grid", "methods", "seeds", "tasks_per_seed", *_HORIZON})
+#: a grid key ``meta.<setting>`` tunes the method's own meta-training setting (``method_meta.<method>``)
+META_PREFIX = "meta."
 
 
 class Candidate:
     """One setting of the grid: the values it sets (``overrides``) and the config its jobs run with.
 
     :param overrides: the grid's values of this candidate, merged over ``test.agent`` (the shared mode) or over
-        ``method``'s own settings of ``case`` (``test.shaping_agents.<method>``, ``test.method_agents.<method>``)
+        ``method``'s own settings of ``case`` (``test.shaping_agents.<method>``, ``test.method_agents.<method>``;
+        those of a key ``meta.<setting>`` over its own meta-training settings, ``method_meta.<method>``)
     :param config: the resolved config (the candidate's settings and horizon)
     :param method: the method whose meta-test settings are tuned
     :param case: the case of ``method``'s own settings; ``None``: the shared ``test.agent``
@@ -92,6 +96,8 @@ class Candidate:
             inputs = {"method": method, "test": {**test, OWN_AGENT_SECTIONS[case]: {method: self.settings}}}
             if case != "adaptation":
                 inputs["case"] = case
+            if self.meta_settings:
+                inputs["method_meta"] = self.meta_settings
         digest = hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()
         self.id = digest[:10]  # its folder, candidates/<id>: the same settings and horizon give the same jobs
 
@@ -105,6 +111,18 @@ class Candidate:
         """The candidate's whole block at :attr:`settings_key`."""
         test = self.config["test"]
         return test["agent"] if self.case is None else test[OWN_AGENT_SECTIONS[self.case]][self.method]
+
+    @property
+    def meta_key(self) -> str | None:
+        """Where the tuned meta-training settings go (``None``: a method that does not meta-train)."""
+        artifact = get_method(self.method).artifact_key
+        return None if artifact is None else f"method_meta.{artifact}"
+
+    @property
+    def meta_settings(self) -> dict[str, Any]:
+        """The candidate's own meta-training settings (over ``meta``; empty when it has none)."""
+        artifact = get_method(self.method).artifact_key
+        return dict((self.config.get("method_meta") or {}).get(artifact, {})) if artifact else {}
 
     @property
     def prefix(self) -> str:
@@ -185,8 +203,8 @@ def _own_grid(domain: str, section: dict[str, Any], method: str) -> tuple[dict[s
 
 
 def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = None, method: str | None = None,
-                meta_out: str | Path | None = None,
-                case: str | None = None) -> tuple[list[Candidate], list[Job], dict[int, tuple[int, ...]]]:
+                meta_out: str | Path | None = None, case: str | None = None, grid: dict[str, list[Any]] | None = None,
+                ) -> tuple[list[Candidate], list[Job], dict[int, tuple[int, ...]]]:
     """The candidates, their jobs (``method``'s meta-training per seed first, then candidate by candidate) and each
     seed's tuning tasks.
 
@@ -198,12 +216,17 @@ def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = N
     :param meta_out: the folder of ``method``'s meta-train jobs (``None``: the tuning's output folder); a sweep given
         the same ``meta_out`` reuses them
     :param case: the case of ``method``'s own settings (default: the one case it takes part in)
+    :param grid: the grid instead of the config's (``--grid``); with ``method``, a key ``meta.<setting>`` tunes its
+        own meta-training setting, and each such candidate meta-trains the method once per seed (under its
+        ``candidates/<id>/``, unless its settings are the config's)
     :raises ConfigError: no or a bad ``tune`` section (or own settings), ``meta_out`` without a method that
-        meta-trains, a method that does not take part in ``case``, or too few tasks to draw from
+        meta-trains, a method that does not take part in ``case``, ``meta.*`` settings of the shared agent or of a
+        method that does not meta-train, or too few tasks to draw from
     """
     section = _tune_section(config, domain)
     try:
         check_method_agents(domain, config)
+        check_method_meta(config)
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
     seeds = list(section.get("seeds", [0, 1, 2]) if seeds is None else seeds)
@@ -212,23 +235,19 @@ def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = N
         if case is not None:
             raise ConfigError("the shared test.agent is tuned on NO SHAPING in the shaping case: a case needs a "
                               "method (--method)")
-        if "grid" not in section:
+        if grid is None and "grid" not in section:
             raise ConfigError(f"the {domain} config has no tune.grid at this scale (docs/tuning.md)")
-        method, overrides = METHOD, expand_grid(section["grid"])
+        method, overrides = METHOD, expand_grid(section["grid"] if grid is None else grid,
+                                                "tune.grid" if grid is None else "--grid")
+        if any(key.startswith(META_PREFIX) for candidate in overrides for key in candidate):
+            raise ConfigError("meta.* settings belong to a method that meta-trains: give it (--method)")
         _check_settings(domain, overrides)
         horizon = {key: section[key] for key in _HORIZON if key in section}
         candidates = [Candidate(o, merge(config, {"test": {"agent": o, **horizon}})) for o in overrides]
     else:  # the sweep's horizon: the settings are chosen for the horizon they meta-test at
         case = _own_case(domain, method, case)
-        grid, name = _own_grid(domain, section, method)
-        own = OWN_AGENT_SECTIONS[case]
-        candidates = [Candidate(o, merge(config, {"test": {own: {method: o}}}), method, case)
-                      for o in expand_grid(grid, name)]
-        for candidate in candidates:
-            try:
-                check_method_agents(domain, candidate.config)
-            except ValueError as exc:
-                raise ConfigError(f"{name}: {exc}") from exc
+        grid, name = _own_grid(domain, section, method) if grid is None else (grid, "--grid")
+        candidates = [_own_candidate(domain, o, config, method, case, name) for o in expand_grid(grid, name)]
     artifact = get_method(method).artifact_key
     if meta_out is not None and artifact is None:
         raise ConfigError(f"{method} does not meta-train, so there is no meta-training for --meta-out")
@@ -247,14 +266,41 @@ def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = N
             raise ConfigError(f"seed {seed}: {len(allowed)} tasks that no seed meta-tests on, "
                               f"tune.tasks_per_seed is {per_seed}")
         tasks[seed] = tuple(allowed[:per_seed])
-    trainers = {seed: Job(META_TRAIN, domain, artifact, seed, config,  # candidates differ only in test: one each
-                          train_indices=tuple(task.index for task in splits[seed][0]),
-                          home=None if meta_out is None else str(meta_out))
-                for seed in seeds if artifact is not None}
-    testers = [Job(META_TEST, domain, method, seed, c.config, case=case or CASE, task_index=index,
-                   dependency=trainers.get(seed), prefix=c.prefix)
-               for c in candidates for seed in seeds for index in tasks[seed]]
+    trainers: dict[str, Job] = {}  # by key: the config's meta-training of each seed, shared by the candidates whose
+    testers = []                   # meta-training settings are the config's, and one per other candidate and seed
+    for c in candidates:
+        for seed in seeds:
+            trainer = None
+            if artifact is not None:
+                train = tuple(task.index for task in splits[seed][0])
+                trainer = Job(META_TRAIN, domain, artifact, seed, c.config, train_indices=train,
+                              home=None if meta_out is None else str(meta_out))
+                if method_meta_settings(c.config, artifact) != config["meta"]:
+                    trainer = Job(META_TRAIN, domain, artifact, seed, c.config, train_indices=train, prefix=c.prefix)
+                trainer = trainers.setdefault(trainer.key, trainer)
+            testers += [Job(META_TEST, domain, method, seed, c.config, case=case or CASE, task_index=index,
+                            dependency=trainer, prefix=c.prefix) for index in tasks[seed]]
     return candidates, [*trainers.values(), *testers], tasks
+
+
+def _own_candidate(domain: str, overrides: dict[str, Any], config: dict[str, Any], method: str, case: str,
+                   name: str) -> Candidate:
+    """The candidate of ``method``'s own settings ``overrides`` (its ``meta.*`` keys over ``method_meta.<method>``)."""
+    agent = {key: value for key, value in overrides.items() if not key.startswith(META_PREFIX)}
+    meta = {key[len(META_PREFIX):]: value for key, value in overrides.items() if key.startswith(META_PREFIX)}
+    override: dict[str, Any] = {"test": {OWN_AGENT_SECTIONS[case]: {method: agent}}}
+    if meta:
+        artifact = get_method(method).artifact_key
+        if artifact is None:
+            raise ConfigError(f"{name}: {method} does not meta-train, so it has no meta.* settings to tune")
+        override["method_meta"] = {artifact: meta}
+    candidate = Candidate(overrides, merge(config, override), method, case)
+    try:
+        check_method_agents(domain, candidate.config)
+        check_method_meta(candidate.config)
+    except ValueError as exc:
+        raise ConfigError(f"{name}: {exc}") from exc
+    return candidate
 
 
 def reaches_fraction(steps: list[int], curve: list[float], fraction: float = PLATEAU_FRACTION) -> int | None:
@@ -269,7 +315,7 @@ def reaches_fraction(steps: list[int], curve: list[float], fraction: float = PLA
 def _score(candidate: Candidate, results: dict[str, dict[str, Any]], jobs: list[Job],
            tasks: dict[int, tuple[int, ...]]) -> dict[str, Any]:
     """One candidate's record: per-task AUC and final return, their mean and median, counts and curves."""
-    mine = [results[job.id] for job in jobs if job.prefix == candidate.prefix]
+    mine = [results[job.id] for job in jobs if job.prefix == candidate.prefix and job.kind == META_TEST]
     curves = stats.collect_curves(mine, tasks)
     aucs, finals = stats.auc(curves), curves.returns[..., -1]
     steps = curves.gradient_steps.tolist()
@@ -279,6 +325,7 @@ def _score(candidate: Candidate, results: dict[str, dict[str, Any]], jobs: list[
                 for i, seed in enumerate(curves.seeds) for j, index in enumerate(curves.task_indices[i])]
     return {
         "id": candidate.id, "overrides": candidate.overrides, "agent": candidate.settings,
+        "meta": candidate.meta_settings,
         "per_task": per_task,
         "auc": {"mean": round(float(aucs.mean()), 6), "median": round(float(np.median(aucs)), 6)},
         "final_return": {"mean": round(float(finals.mean()), 6), "median": round(float(np.median(finals)), 6)},
@@ -320,8 +367,11 @@ def render_tuning(record: dict[str, Any]) -> str:
         f"{seeds_text(record['seeds'])}, tasks {', '.join(f'{s}: {list(t)}' for s, t in record['tasks'].items())} "
         f"(seed: task indices). Horizon: {horizon['total_gradient_steps']} gradient steps, evaluated every "
         f"{horizon['eval_interval']} on {horizon['n_eval_episodes']} episodes. Every candidate is "
-        f"`{settings_key}` with the values in its row. Ranked by the mean AUC over tasks (the average original "
-        "return over the horizon, the sweep's metric), ties by the mean final return. \"80% at\" is the first "
+        f"`{settings_key}` with the values in its row"
+        + (f" (a `meta.` value: of `{record['meta_key']}`, over `meta`; each such candidate meta-trains the method "
+           "once per seed)" if record.get("meta_key") else "")
+        + ". Ranked by the mean AUC over tasks (the average original return over the horizon, the sweep's metric), "
+        "ties by the mean final return. \"80% at\" is the first "
         "gradient step at which the candidate's median curve (over tasks) has risen 80% of the way from its first to "
         "its final value (-: it ends no higher than it starts).", "",
         "| rank | settings | AUC mean | AUC median | final mean | final median | 80% at | env steps | job time (s) |",
@@ -343,6 +393,9 @@ def render_tuning(record: dict[str, Any]) -> str:
         f"Candidate `{chosen['id']}`: {_label(chosen['overrides'])}. Its median curve {course}. As "
         f"`{settings_key}`:", "",
         "```yaml", *(f"{key}: {_show(value)}" for key, value in chosen["agent"].items()), "```", "",
+        *([f"and as `{record['meta_key']}` (its own meta-training settings over `meta`):", "", "```yaml",
+           *(f"{key}: {_show(value)}" for key, value in chosen["meta"].items()), "```", ""]
+          if record.get("meta_key") else []),
         f"Curves: [{FIGURE_FILE}]({FIGURE_FILE}); every candidate's per-task numbers: [{TUNING_FILE}]({TUNING_FILE}).",
         "",
     ]
@@ -378,7 +431,8 @@ def _figure(record: dict[str, Any], path: Path) -> Path:
 def tune(domain: str, scale: str = "smoke", out: str | Path = "tune", seeds: list[int] | None = None,
          workers: int | None = None, backend: str = "local", ray_address: str | None = None, torch_threads: int = 1,
          verbose: int = 0, progress: bool = True, config_file: str | Path | None = None, method: str | None = None,
-         meta_out: str | Path | None = None, case: str | None = None) -> dict[str, Any]:
+         meta_out: str | Path | None = None, case: str | None = None,
+         grid: dict[str, list[Any]] | None = None) -> dict[str, Any]:
     """Run (or resume) the tuning of ``domain``'s shared meta-test agent (or of ``method``'s own settings) at
     ``scale`` and write its table.
 
@@ -397,11 +451,12 @@ def tune(domain: str, scale: str = "smoke", out: str | Path = "tune", seeds: lis
         tuned (``test.shaping_agents.<method>`` or ``test.method_agents.<method>``)
     :param meta_out: the folder of ``method``'s meta-train jobs (default: ``out``), e.g. the sweep's ``--meta-out``
     :param case: the case of ``method``'s own settings (default: the one case it takes part in)
+    :param grid: the grid instead of the config's (``--grid``; :func:`plan_tuning`)
     :return: the record written to ``tuning.json`` (candidates best first)
     """
     set_torch_threads(torch_threads)
     config = load_config(domain, scale, config_file)
-    candidates, jobs, tasks = plan_tuning(domain, config, seeds, method, meta_out, case)
+    candidates, jobs, tasks = plan_tuning(domain, config, seeds, method, meta_out, case, grid)
     chosen = candidates[0]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -412,7 +467,8 @@ def tune(domain: str, scale: str = "smoke", out: str | Path = "tune", seeds: lis
     command = (f"sb3-metashape tune --domain {domain} --scale {scale} --out {out} --seeds {seeds_text(seeds)}"
                + (f" --method {chosen.method} --case {chosen.case}" if own else "")
                + (f" --meta-out {meta_out}" if meta_out else "") + (f" --workers {workers}" if workers else "")
-               + (f" --config {config_file}" if config_file else ""))
+               + (f" --config {config_file}" if config_file else "")
+               + "".join(f" --grid {key}={','.join(map(_show, values))}" for key, values in (grid or {}).items()))
     horizon = chosen.config["test"]
     stock = get_domain(domain).shaping_agent.__name__
     if chosen.case == "adaptation":
@@ -422,11 +478,13 @@ def tune(domain: str, scale: str = "smoke", out: str | Path = "tune", seeds: lis
     else:
         agent = stock
     section = config["tune"]
-    grid = section["grid"] if not own or chosen.method not in (section.get("methods") or {}) \
-        else section["methods"][chosen.method]["grid"]
+    if grid is None:
+        grid = section["grid"] if not own or chosen.method not in (section.get("methods") or {}) \
+            else section["methods"][chosen.method]["grid"]
     record = {
         "domain": domain, "scale": scale, "case": chosen.case or CASE, "method": chosen.method,
         "agent": agent, "settings_key": chosen.settings_key, "command": command, "package_version": __version__,
+        **({"meta_key": chosen.meta_key} if any(c.meta_settings for c in candidates) else {}),
         "seeds": seeds, "tasks": {seed: list(t) for seed, t in tasks.items()},
         "horizon": {key: horizon[key] for key in _HORIZON}, "grid": grid,
         "base_agent": config["test"].get(OWN_AGENT_SECTIONS[chosen.case], {}).get(chosen.method, {}) if own
