@@ -429,13 +429,16 @@ def test_a_meta_grid_meta_trains_each_candidate_and_shares_the_configs_own_with_
     trainers = [job for job in jobs if job.kind == META_TRAIN]
     sweep, _ = plan("cartpoles", "shaping", config, sorted(tasks), ["ours"], meta_out=tmp_path)
     shared = [j for j in sweep if j.kind == META_TRAIN]
-    assert [(j.id, j.key) for j in trainers[: len(shared)]] == [(j.id, j.key) for j in shared]  # the config's alpha
+    def same(job):
+        return job.id, job.key, job.home, job.config
+
+    assert [same(j) for j in trainers[: len(shared)]] == [same(j) for j in shared]  # the config's alpha: the sweep's
     own = trainers[len(shared):]
     assert [j.id for j in own] == [f"{candidates[1].prefix}/seed{s}/meta/ours" for s in sorted(tasks)]
     assert all(j.context().config["meta"]["inner_learning_rate"] == alpha / 10 for j in own)
     for job in jobs:
         if job.kind == META_TEST:
-            assert job.dependency.key in {j.key for j in (shared if job.prefix == candidates[0].prefix else own)}
+            assert job.dependency in (trainers[: len(shared)] if job.prefix == candidates[0].prefix else own)
             assert job.dependency.seed == job.seed
     with pytest.raises(ConfigError, match="no_shaping does not meta-train"):
         tuning.plan_tuning("cartpoles", config, method="no_shaping", grid=grid)

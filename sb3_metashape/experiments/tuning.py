@@ -273,9 +273,10 @@ def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = N
             trainer = None
             if artifact is not None:
                 train = tuple(task.index for task in splits[seed][0])
-                trainer = Job(META_TRAIN, domain, artifact, seed, c.config, train_indices=train,
-                              home=None if meta_out is None else str(meta_out))
-                if method_meta_settings(c.config, artifact) != config["meta"]:
+                if method_meta_settings(c.config, artifact) == method_meta_settings(config, artifact):
+                    trainer = Job(META_TRAIN, domain, artifact, seed, config, train_indices=train,
+                                  home=None if meta_out is None else str(meta_out))
+                else:
                     trainer = Job(META_TRAIN, domain, artifact, seed, c.config, train_indices=train, prefix=c.prefix)
                 trainer = trainers.setdefault(trainer.key, trainer)
             testers += [Job(META_TEST, domain, method, seed, c.config, case=case or CASE, task_index=index,
