@@ -430,3 +430,35 @@ def test_coinrun_speed_times_every_part_of_the_jobs(coinrun_speed, monkeypatch, 
     for part in ("env step", "potential V_theta(s)", "Algorithm 2 gradient step", "meta-update, OURS",
                  "meta-training job (OURS)", "meta-updates"):
         assert part in out
+
+
+@pytest.fixture(scope="module")
+def maml_inner_step():
+    yield from _load("maml_inner_step")
+
+
+def test_the_gain_is_what_one_inner_step_does_to_a_q_offset(maml_inner_step):
+    """Targets ``Q_theta + c`` on every row: eq. 8's step moves the batch's mean Q by ``gain * c`` (to first order)."""
+    import numpy as np
+    import torch as th
+    from torch.func import functional_call
+
+    from sb3_metashape.meta_dqn import MetaDQN
+    from sb3_metashape.meta_dqn.maml import TDBatch, inner_step
+    from sb3_metashape.tasks import CartPoles
+
+    th.manual_seed(0)
+    model = MetaDQN("MlpPolicy", CartPoles(max_episode_steps=50), inner_learning_rate=0.05, seed=0, device="cpu")
+    obs = th.as_tensor(np.random.default_rng(0).normal(size=(32, 4)), dtype=th.float32)
+    actions = th.as_tensor(np.arange(32) % 2)
+    with th.no_grad():
+        q = model.q_net(obs).gather(-1, actions[:, None]).squeeze(-1)
+    offset = 1e-3
+    batch = TDBatch(obs, actions, q + offset)
+    phi, _ = inner_step(model.q_net, dict(model.q_net.named_parameters()), batch, model.inner_learning_rate)
+    with th.no_grad():
+        moved = functional_call(model.q_net, phi, (obs,)).gather(-1, actions[:, None]).squeeze(-1) - q
+    measured = maml_inner_step.measure(model, (batch, batch))
+    assert measured["gain"] > 0.01
+    assert float(moved.mean()) / offset == pytest.approx(measured["gain"], rel=1e-2)
+    assert measured["td_rms_theta"] == pytest.approx(offset, rel=1e-3)
