@@ -96,6 +96,10 @@ paper:                        # paper: 500 meta-train tasks, 200 meta-iterations
   split: {n_train: 500, n_test: 8}   # 8 meta-test tasks per seed (the paper: 40), what the sweeps afford here
   meta: {total_timesteps: 400000, steps_per_task: 200, gradient_steps: 50, batch_size: 32, buffer_size: 10000,
          target_update_interval: 2000}   # 400000 = 200 iterations x 10 tasks x 200 steps
+  method_meta:                # each MAML method's own inner step size alpha (eq. 8; the paper gives none), chosen
+    ours: {inner_learning_rate: 0.0003}   # by sb3-metashape tune --method <name> --case shaping --grid
+    mddqn: {inner_learning_rate: 0.0001}  # meta.inner_learning_rate=0.01,0.001,0.0003,0.0001:
+                                          # docs/results/paper/tuning/cartpoles-shaping-<name>-meta/TUNING.md
   test:
     total_gradient_steps: 10000
     eval_interval: 500
