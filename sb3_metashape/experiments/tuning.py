@@ -269,15 +269,15 @@ def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = N
     trainers: dict[str, Job] = {}  # by key: the config's meta-training of each seed, shared by the candidates whose
     testers = []                   # meta-training settings are the config's, and one per other candidate and seed
     for c in candidates:
+        shared = artifact is not None and method_meta_settings(c.config, artifact) == method_meta_settings(config,
+                                                                                                           artifact)
         for seed in seeds:
             trainer = None
             if artifact is not None:
                 train = tuple(task.index for task in splits[seed][0])
-                if method_meta_settings(c.config, artifact) == method_meta_settings(config, artifact):
-                    trainer = Job(META_TRAIN, domain, artifact, seed, config, train_indices=train,
-                                  home=None if meta_out is None else str(meta_out))
-                else:
-                    trainer = Job(META_TRAIN, domain, artifact, seed, c.config, train_indices=train, prefix=c.prefix)
+                trainer = (Job(META_TRAIN, domain, artifact, seed, config, train_indices=train,
+                               home=None if meta_out is None else str(meta_out)) if shared else
+                           Job(META_TRAIN, domain, artifact, seed, c.config, train_indices=train, prefix=c.prefix))
                 trainer = trainers.setdefault(trainer.key, trainer)
             testers += [Job(META_TEST, domain, method, seed, c.config, case=case or CASE, task_index=index,
                             dependency=trainer, prefix=c.prefix) for index in tasks[seed]]
