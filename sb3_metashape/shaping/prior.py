@@ -310,7 +310,7 @@ class Prior:
         buffer = io.BytesIO()
         th.save(payload, buffer)
         body = buffer.getvalue()
-        self._check_rebuilt(self._from_payload(th.load(io.BytesIO(body), weights_only=True), self.device))
+        self._check_rebuilt(self._from_fields(self._decode(th.load(io.BytesIO(body), weights_only=True)), self.device))
         header = f"{_FORMAT} {_FORMAT_VERSION} sha256={hashlib.sha256(body).hexdigest()}\n".encode("ascii")
         atomic_write_bytes(path, header + body)
 
@@ -326,13 +326,13 @@ class Prior:
                              f"rebuilt ones give {got[:3]} where these give {expected[:3]}. A registered module's "
                              "arguments miss something that its class's constructor sets")
 
-    @classmethod
-    def _from_payload(cls, payload: dict[str, Any], device: th.device | str) -> Prior:
-        """The prior of a format-2 body.
+    @staticmethod
+    def _decode(payload: dict[str, Any]) -> dict[str, Any]:
+        """The fields of a format-2 body as the constructor takes them: networks built and loaded, the space built,
+        the metadata parsed.
 
         :param payload: the body, as ``torch.load(weights_only=True)`` read it
-        :param device: torch device for evaluation
-        :return: the prior
+        :return: the fields
         :raises ValueError, TypeError, KeyError or RuntimeError: a field is missing, mistyped or invalid
         """
         if not isinstance(payload["gamma"], float):
@@ -348,17 +348,25 @@ class Prior:
             except RuntimeError as exc:
                 raise ValueError(f"the weights of {name} do not fit its architecture: {exc}") from exc
             networks[name] = network
-        metadata = json.loads(payload["metadata"])
-        if not isinstance(metadata, dict):
-            raise ValueError(f"metadata is a {type(metadata).__name__}, not a dict")
+        return {**payload, **networks, "observation_space": build_space(payload["observation_space"]),
+                "metadata": json.loads(payload["metadata"])}
+
+    @classmethod
+    def _from_fields(cls, fields: dict[str, Any], device: th.device | str) -> Prior:
+        """The prior of a body's fields (format 1's as unpickled, format 2's :meth:`_decode`-d).
+
+        :raises ValueError or TypeError: invalid fields
+        """
+        if not isinstance(fields["metadata"], dict):
+            raise ValueError(f"metadata is a {type(fields['metadata']).__name__}, not a dict")
         return cls(
-            networks["features_extractor"],
-            networks["value_head"],
-            build_space(payload["observation_space"]),
-            payload["gamma"],
-            normalize_images=payload["normalize_images"],
-            transpose_images=payload["transpose_images"],
-            metadata=metadata,
+            fields["features_extractor"],
+            fields["value_head"],
+            fields["observation_space"],
+            fields["gamma"],
+            normalize_images=fields["normalize_images"],
+            transpose_images=fields["transpose_images"],
+            metadata=fields["metadata"],
             device=device,
         )
 
@@ -414,20 +422,7 @@ class Prior:
         if missing:
             raise PriorFileError(f"{path}: prior file lacks {', '.join(missing)}")
         try:
-            if version == _FORMAT_VERSION:
-                return cls._from_payload(payload, device)
-            if not isinstance(payload["metadata"], dict):
-                raise ValueError(f"metadata is a {type(payload['metadata']).__name__}, not a dict")
-            return cls(
-                payload["features_extractor"],
-                payload["value_head"],
-                payload["observation_space"],
-                payload["gamma"],
-                normalize_images=payload["normalize_images"],
-                transpose_images=payload["transpose_images"],
-                metadata=payload["metadata"],
-                device=device,
-            )
+            return cls._from_fields(cls._decode(payload) if version == _FORMAT_VERSION else payload, device)
         except (TypeError, ValueError, KeyError, RuntimeError) as exc:  # RuntimeError: torch's, on tensors
             raise PriorFileError(f"{path}: {exc}") from exc
 
