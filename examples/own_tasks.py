@@ -1,7 +1,7 @@
 """Your own task distribution, from a gymnasium env with a parameter to a saved prior that shapes a new task.
 
     python examples/own_tasks.py                        # CartPole with gravity in [5, 15]: about 2 minutes on 2 cores
-    python examples/own_tasks.py --family minigrid      # MiniGrid crossing layouts (pip install "sb3-metashape[minigrid]")
+    python examples/own_tasks.py --family minigrid      # MiniGrid two-wall crossing layouts (pip install "sb3-metashape[minigrid]")
 
 The family is a :class:`~sb3_metashape.tasks.TaskDistribution`: ``params(k)`` gives task ``k``'s parameters and
 ``make_env(params)`` builds its env. The script splits it, meta-trains ``MetaDQN`` on the training tasks, saves the
@@ -44,7 +44,7 @@ def family(name: str) -> tuple[TaskSampler, str]:
         return TaskDistribution("gravity-cartpoles", gravity, make_gravity_cartpole), "MlpPolicy"
     from sb3_metashape.tasks import minigrid_layouts
 
-    return minigrid_layouts("MiniGrid-SimpleCrossingS9N1-v0"), "CnnPolicy"
+    return minigrid_layouts("MiniGrid-SimpleCrossingS9N2-v0", max_steps=100), "CnnPolicy"
 
 
 def main() -> None:

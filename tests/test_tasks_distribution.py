@@ -208,3 +208,38 @@ def test_the_minigrid_oracle_is_gamma_to_the_goal_distance_that_the_env_itself_g
         LayoutOraclePotential(minigrid_layouts(move_actions=False).task(0))
     with pytest.raises(ValueError, match=r"also holds \['door', 'key'\]"):
         LayoutOraclePotential(minigrid_layouts("MiniGrid-DoorKey-5x5-v0").task(0))
+
+
+def test_the_minigrid_oracle_is_the_discounted_return_of_its_greedy_path_under_the_goal_reward():
+    """Under ``goal_reward`` (1 at the goal) the return of the shortest path is ``gamma ** (d - 1)``, the oracle's
+    value at the start; MiniGrid's own reward on that path is smaller and depends on ``max_steps``."""
+    from sb3_metashape.tasks.minigrid import LayoutOraclePotential
+
+    def greedy_path_rewards(task):
+        oracle, env = LayoutOraclePotential(task), task.make_env()
+        start, _ = env.reset()
+        rewards = []
+        for _ in range(100):
+            def value(action, here=env):
+                there = copy.deepcopy(here)
+                obs, _, terminated, _, _ = there.step(action)
+                return 2.0 if terminated else oracle(obs[None])[0]
+            _, reward, terminated, truncated, _ = env.step(max(range(4), key=value))
+            rewards.append(reward)
+            if terminated or truncated:
+                return oracle(start[None])[0], rewards, terminated
+
+    layouts = minigrid_layouts("MiniGrid-SimpleCrossingS9N2-v0", max_steps=40)
+    task = layouts.split(3, 2, seed=0)[1][0]
+    phi_start, rewards, terminated = greedy_path_rewards(task)
+    assert terminated and rewards[-1] == 1.0 and not any(rewards[:-1])
+    assert sum(layouts.gamma ** t * r for t, r in enumerate(rewards)) == pytest.approx(phi_start)
+    own = minigrid_layouts("MiniGrid-SimpleCrossingS9N2-v0", goal_reward=False, max_steps=40).task(task.index)
+    _, own_rewards, _ = greedy_path_rewards(own)
+    assert own_rewards[-1] == pytest.approx(1 - 0.9 * len(rewards) / 40)  # MiniGrid's reward: the time taken counts
+    env = task.make_env()
+    env.reset()
+    steps = [env.step(3) for _ in range(40)]  # up, into the top wall: truncated at max_steps
+    assert [s[3] for s in steps] == [False] * 39 + [True] and not any(s[2] for s in steps)
+    with pytest.raises(ValueError, match="max_steps must be a positive int"):
+        minigrid_layouts(max_steps=0)

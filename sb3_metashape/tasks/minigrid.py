@@ -7,10 +7,13 @@ for every episode. It is a :class:`~sb3_metashape.tasks.TaskDistribution` built 
 * ``FullyObsWrapper`` and ``ImgObsWrapper``: the observation is the whole grid's ``(width, height, 3)`` encoding
   (object, colour, state per cell), without the mission string, so a potential is a function of the state;
 * ``MoveActionWrapper`` (with ``move_actions=True``): actions 0-3 move right, down, left and up, as in GridMazes;
-  the env's own actions are cut to turn-and-forward first, so the wrapper adds no pickup, drop, toggle or done.
+  the env's own actions are cut to turn-and-forward first, so the wrapper adds no pickup, drop, toggle or done;
+* gymnasium's ``TransformReward`` (with ``goal_reward=True``): 1 on reaching the goal, as in GridMazes, instead of
+  MiniGrid's ``1 - 0.9 * steps / max_steps``, which depends on the time taken and not only on the state, so that
+  no potential (``V*`` included) can express it.
 
 Seeds that give the same grid are the same task, so splits hold distinct layouts: ``MiniGrid-SimpleCrossingS9N1-v0``
-holds a few dozen, ``MiniGrid-SimpleCrossingS9N2-v0`` a few hundred.
+holds 42, ``MiniGrid-SimpleCrossingS9N2-v0`` a few hundred.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import gymnasium as gym
 import minigrid  # noqa: F401  (registers the MiniGrid envs)
 import numpy as np
 from minigrid.core.constants import OBJECT_TO_IDX
+from gymnasium.wrappers import TransformReward
 from minigrid.wrappers import FullyObsWrapper, ImgObsWrapper, MoveActionWrapper, ReseedWrapper
 
 from sb3_metashape.common.extractors import MazeCNN
@@ -30,8 +34,8 @@ from sb3_metashape.tasks.base import Task
 from sb3_metashape.tasks.distribution import TaskDistribution
 from sb3_metashape.tasks.mazes import goal_distances
 
-__all__ = ["minigrid_layouts", "layout_params", "make_layout_env", "first_grid", "layout_key", "LayoutOraclePotential",
-           "MINIGRID_POLICY_KWARGS"]
+__all__ = ["minigrid_layouts", "layout_params", "reached_goal", "make_layout_env", "first_grid", "layout_key",
+           "LayoutOraclePotential", "MINIGRID_POLICY_KWARGS"]
 
 #: GridMazes' small MazeCNN (two 16-channel convolutions, 64 features: a second-order meta-update stays cheap on a
 #: CPU) on the raw cell encodings, which are small integers (object, colour, state), not pixels: no division by 255
@@ -40,28 +44,41 @@ MINIGRID_POLICY_KWARGS: dict[str, Any] = {"features_extractor_class": MazeCNN,
                                           "normalize_images": False}
 
 
-def layout_params(env_id: str, move_actions: bool, index: int) -> dict[str, Any]:
+def layout_params(env_id: str, move_actions: bool, index: int, *, goal_reward: bool = True,
+                  max_steps: int | None = None) -> dict[str, Any]:
     """The parameters of layout ``index`` (a module-level function, so that the distribution pickles).
 
     :param env_id: the MiniGrid env id
     :param move_actions: whether the env takes absolute moves
     :param index: the task index, the reset seed of the layout
+    :param goal_reward: whether the reward is 1 on reaching the goal (else MiniGrid's own)
+    :param max_steps: MiniGrid's own time limit (``None``: the env's default)
     """
-    return {"env_id": env_id, "seed": index, "move_actions": bool(move_actions)}
+    return {"env_id": env_id, "seed": index, "move_actions": bool(move_actions), "goal_reward": bool(goal_reward),
+            "max_steps": max_steps}
+
+
+def reached_goal(reward: float) -> float:
+    """1 for MiniGrid's reward on reaching the goal (positive), 0 for any other step's (0).
+
+    :param reward: MiniGrid's reward of one step
+    """
+    return float(reward > 0)
 
 
 def make_layout_env(params: dict[str, Any]) -> gym.Env:
     """The env of one layout.
 
-    :param params: ``env_id``, ``seed`` and ``move_actions`` (:func:`layout_params`)
+    :param params: ``env_id``, ``seed``, ``move_actions``, ``goal_reward`` and ``max_steps`` (:func:`layout_params`)
     """
-    env = gym.make(params["env_id"])
+    env = gym.make(params["env_id"], **({} if params["max_steps"] is None else {"max_steps": params["max_steps"]}))
     if params["move_actions"]:
         # the turn-and-forward actions only (as MiniGrid's Dynamic-Obstacles does), so that MoveActionWrapper gives
         # the four moves and none of the pickup, drop, toggle and done that a layout without objects ignores
         env.unwrapped.action_space = gym.spaces.Discrete(int(env.unwrapped.actions.forward) + 1)
         env = MoveActionWrapper(env)
-    return ImgObsWrapper(FullyObsWrapper(ReseedWrapper(env, seeds=[params["seed"]])))
+    env = ImgObsWrapper(FullyObsWrapper(ReseedWrapper(env, seeds=[params["seed"]])))
+    return TransformReward(env, reached_goal) if params["goal_reward"] else env
 
 
 def first_grid(params: dict[str, Any]) -> np.ndarray:
@@ -86,7 +103,7 @@ def layout_key(params: dict[str, Any]) -> str:
 
 
 def minigrid_layouts(env_id: str = "MiniGrid-SimpleCrossingS9N1-v0", move_actions: bool = True,
-                     gamma: float = 0.99) -> TaskDistribution:
+                     gamma: float = 0.99, goal_reward: bool = True, max_steps: int | None = None) -> TaskDistribution:
     """The layouts of a MiniGrid env as a task distribution (task ``k``: reset seed ``k``).
 
     .. code-block:: python
@@ -94,24 +111,30 @@ def minigrid_layouts(env_id: str = "MiniGrid-SimpleCrossingS9N1-v0", move_action
         from sb3_metashape import MetaDQN
         from sb3_metashape.tasks import minigrid_layouts
 
-        layouts = minigrid_layouts("MiniGrid-SimpleCrossingS9N1-v0")
-        train, test = layouts.split(30, 8, seed=0)
+        layouts = minigrid_layouts("MiniGrid-SimpleCrossingS9N2-v0", max_steps=100)
+        train, test = layouts.split(100, 8, seed=0)
         model = MetaDQN("CnnPolicy", train, policy_kwargs=layouts.policy_kwargs).learn(20_000)
 
     :param env_id: a registered MiniGrid env id whose layout depends on the reset seed
     :param move_actions: absolute moves (``MoveActionWrapper``) instead of MiniGrid's turn-and-forward actions
     :param gamma: the discount factor
+    :param goal_reward: reward 1 on reaching the goal, a function of the state (``TransformReward``), instead of
+        MiniGrid's ``1 - 0.9 * steps / max_steps``
+    :param max_steps: MiniGrid's own time limit: an episode is truncated after this many steps (``None``: the env's
+        default, ``4 * size ** 2`` for the crossings)
     :return: a :class:`~sb3_metashape.tasks.TaskDistribution` named ``"minigrid-<env_id>"``; its ``policy_kwargs``
         are :data:`MINIGRID_POLICY_KWARGS`
     """
     if not env_id.startswith("MiniGrid-") or env_id not in gym.registry:
         known = sorted(e for e in gym.registry if e.startswith("MiniGrid-"))
         raise ValueError(f"{env_id!r} is not a registered MiniGrid env; known: {known}")
+    if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1):
+        raise ValueError(f"max_steps must be a positive int or None, got {max_steps!r}")
 
     return TaskDistribution(
-        f"minigrid-{env_id}", partial(layout_params, env_id, move_actions), make_layout_env, gamma=gamma,
-        task_key=layout_key,
-        policy_kwargs=MINIGRID_POLICY_KWARGS,
+        f"minigrid-{env_id}", partial(layout_params, env_id, move_actions, goal_reward=goal_reward,
+                                      max_steps=max_steps),
+        make_layout_env, gamma=gamma, task_key=layout_key, policy_kwargs=MINIGRID_POLICY_KWARGS,
     )
 
 
@@ -123,8 +146,9 @@ class LayoutOraclePotential:
     """ORACLE shaping on a layout: ``Phi = gamma ** (d - 1)`` at the agent's cell, with ``d`` its BFS distance to the
     goal in moves through cells that are neither wall nor lava (0 where the goal cannot be reached).
 
-    This is ``V*`` of the layout with a reward of 1 at the goal. MiniGrid pays ``1 - 0.9 * steps / max_steps``, which
-    depends on the time and not only on the state, so the true ``V*`` is this value times that factor.
+    This is ``V*`` of the layout with a reward of 1 at the goal (``goal_reward=True``, the default). MiniGrid's own
+    reward, ``1 - 0.9 * steps / max_steps``, depends on the time and not only on the state: no potential is its
+    ``V*``.
 
     :param task: a task of :func:`minigrid_layouts` with ``move_actions``, on a square grid of empty cells, walls,
         lava, one goal and the agent

@@ -1,9 +1,10 @@
-# MiniGrid layouts (not in the paper): task k is the layout of MiniGrid-SimpleCrossingS9N1-v0 for reset seed k (a 9x9
-# room, a wall with one gap between the start at the top left and the goal at the bottom right), the whole grid's
-# cell encoding as observation, absolute moves (sb3_metashape.tasks.minigrid); mD3QN = MazeCNN. A third-party family
-# through the paper's pipeline: every value is our choice, taken from the mazes' file where nothing says otherwise.
+# MiniGrid layouts (not in the paper): task k is the layout of MiniGrid-SimpleCrossingS9N2-v0 for reset seed k (a 9x9
+# room, two walls with one gap each between the start at the top left and the goal at the bottom right; a few hundred
+# distinct layouts), the whole grid's cell encoding as observation, absolute moves, reward 1 at the goal and 100 steps
+# per episode (sb3_metashape.tasks.minigrid); mD3QN = MazeCNN. A third-party family through the paper's pipeline:
+# every value is our choice, taken from the mazes' file where nothing says otherwise.
 defaults:
-  distribution: {env_id: MiniGrid-SimpleCrossingS9N1-v0}
+  distribution: {env_id: MiniGrid-SimpleCrossingS9N2-v0, max_steps: 100}   # the mazes' reward and episode length
   meta:
     learning_rate: 0.001      # the outer step size beta (mazes' value)
     inner_learning_rate: 0.01
@@ -32,7 +33,7 @@ defaults:
   gates:                      # what must hold before a scale can rank methods (docs/experiments.md#gates)
     shaping:                  # the oracle potential must help, and must solve most layouts within the horizon
       - {name: oracle_beats_no_shaping, better: oracle, than: no_shaping, metric: auc}
-      - {name: oracle_solves, method: oracle, metric: final_return, at_least: 0.5, share: 0.8}   # in <= 180 steps
+      - {name: oracle_solves, method: oracle, metric: final_return, at_least: 1.0, share: 0.8}   # return 1 = solved
 
 smoke:                        # the whole pipeline in a minute or two; numbers mean nothing
   split: {n_train: 6, n_test: 2}
@@ -53,7 +54,7 @@ smoke:                        # the whole pipeline in a minute or two; numbers m
     eval_interval: 10
 
 small:                        # OURS against NO SHAPING and ORACLE on held-out layouts, seeds 0-4
-  split: {n_train: 38, n_test: 4}   # the layout family holds 42 distinct layouts: 4 held out per seed
+  split: {n_train: 100, n_test: 4}
   meta: {total_timesteps: 100000, steps_per_task: 50, gradient_steps: 10, batch_size: 32, buffer_size: 5000,
          target_update_interval: 2000}   # 200 meta-iterations of 10 layouts
   test:
@@ -63,14 +64,14 @@ small:                        # OURS against NO SHAPING and ORACLE on held-out l
   stats: {bootstrap_reps: 2000}
   tune:                       # sb3-metashape tune --method <name> --case shaping: each method's own settings over
     grid:                     # test.agent (test.shaping_agents) on 4 held-out layouts, 8 candidates
-      learning_rate: [0.0005, 0.001]
       target_update_interval: [500, 1000]
+      exploration_fraction: [0.1, 0.3]
       n_steps: [1, 3]
     seeds: [0, 1]
     tasks_per_seed: 2
 
 paper:                        # no paper setting: the mazes' paper budget (1000 meta-iterations of 10 tasks)
-  split: {n_train: 38, n_test: 4}
+  split: {n_train: 100, n_test: 4}
   meta: {total_timesteps: 500000, steps_per_task: 50, gradient_steps: 10, batch_size: 32, buffer_size: 5000,
          target_update_interval: 2000}
   test:
