@@ -1,13 +1,16 @@
-"""Meta-train a shaping prior on CartPoles, save it, and train stock SB3 DQN on unseen tasks with and without it.
+"""Meta-train a shaping prior on CartPoles, save it, and train stock SB3 DQN on unseen tasks with and without it,
+and with the prior shipped in the package (``sb3_metashape.priors``, meta-trained at the paper's budget).
 
-    python examples/meta_train_cartpoles.py                  # small default: about 5 minutes on 2 CPU cores
-    python examples/meta_train_cartpoles.py --meta-timesteps 200000 --n-test-tasks 10 --workers 4
+    python examples/meta_train_cartpoles.py                  # the small default (README)
+    python examples/meta_train_cartpoles.py --meta-timesteps 200000 --n-test-tasks 8 --workers 4
 
-DQN uses the tuned settings of the `small` CartPoles sweep (``test.agent`` of the packaged cartpoles.yaml, chosen by
-``sb3-metashape tune``: docs/results/tuning/cartpoles/TUNING.md) and its horizon. Every ``--eval-freq`` env steps the
-greedy policy plays ``--eval-episodes`` episodes of the unshaped task; the script prints each run's AUC (the mean of
-that curve) and final return, their mean and spread over the unseen tasks, and writes ``prior.pt``,
-``meta_dqn.zip``, ``results.json`` and ``learning_curves.png`` under ``--out``.
+The tasks are the shipped prior's split (its record's ``split``): the script meta-trains its own prior on the same
+training tasks, on a far smaller budget, and tests both priors on held-out tasks that neither trained on. DQN uses the
+tuned settings of the `small` CartPoles sweep (``test.agent`` of the packaged cartpoles.yaml, chosen by
+``sb3-metashape tune``: docs/results/tuning/cartpoles/TUNING.md) and its horizon, the same for every variant. Every
+``--eval-freq`` env steps the greedy policy plays ``--eval-episodes`` episodes of the unshaped task; the script prints
+each run's AUC (the mean of that curve) and final return, their mean and spread over the unseen tasks, and writes
+``prior.pt``, ``meta_dqn.zip``, ``results.json`` and ``learning_curves.png`` under ``--out``.
 """
 
 from __future__ import annotations
@@ -22,22 +25,23 @@ from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_metashape import MetaDQN, PotentialShapingWrapper
+from sb3_metashape import MetaDQN, PotentialShapingWrapper, Prior, priors
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.experiments.config import load_config
 from sb3_metashape.tasks import CartPoles
 
-VARIANTS = ("DQN", "DQN + prior")
+VARIANTS = ("DQN", "DQN + prior", "DQN + shipped prior")
+SHIPPED = "cartpoles-ours"  # OURS at the paper's budget (docs/prior.md#shipped-priors)
 
 
-def train_dqn(task_index: int, prior_path: str | None, args: argparse.Namespace) -> np.ndarray:
-    """Stock DQN on unseen task ``task_index`` (shaped by the prior file if given): its learning curve, the mean
-    original return of the greedy policy at each evaluation."""
+def train_dqn(task_index: int, variant: int, prior: str | Prior | None, args: argparse.Namespace) -> np.ndarray:
+    """Stock DQN on unseen task ``task_index`` (shaped by the prior, a file or a ``Prior``, if given): its learning
+    curve, the mean original return of the greedy policy at each evaluation."""
     set_torch_threads(1)
     config = load_config("cartpoles", "small")
     task = CartPoles(**config["distribution"]).task(task_index)
-    env = task.make_env() if prior_path is None else PotentialShapingWrapper(task.make_env(), prior_path)
-    folder = args.out / "evaluations" / f"task{task_index}_{'prior' if prior_path else 'plain'}"
+    env = task.make_env() if prior is None else PotentialShapingWrapper(task.make_env(), prior)
+    folder = args.out / "evaluations" / f"task{task_index}_variant{variant}"
     evaluation = EvalCallback(Monitor(task.make_env()), eval_freq=args.eval_freq, n_eval_episodes=args.eval_episodes,
                               log_path=str(folder), verbose=0)
     evaluation.eval_env.seed(args.seed + 1000)  # the same evaluation episodes with and without the prior
@@ -61,7 +65,8 @@ def main() -> None:
     set_torch_threads(1)
 
     distribution = CartPoles(**load_config("cartpoles", "small")["distribution"])  # 200-step episodes
-    train, test = distribution.split(n_train=100, n_test=args.n_test_tasks, seed=args.seed)
+    split = priors.record(SHIPPED)["split"]  # tasks are drawn one after another: the first test tasks are the same
+    train, test = distribution.split(split["n_train"], args.n_test_tasks, seed=split["seed"])
     meta = MetaDQN("MlpPolicy", train, seed=args.seed, verbose=0, meta_batch_size=10, steps_per_task=50,
                    gradient_steps=10, learning_rate=1e-3, inner_learning_rate=0.01)
     meta.learn(args.meta_timesteps, progress_bar=True)
@@ -71,21 +76,20 @@ def main() -> None:
     print(f"meta-trained on {len(train)} CartPoles tasks: {meta.meta_iterations} meta-iterations, "
           f"prior saved to {args.out / 'prior.pt'}")
 
-    prior_path = str(args.out / "prior.pt")
-    runs = [(task.index, path) for task in test for path in (None, prior_path)]
+    shaping = (None, str(args.out / "prior.pt"), priors.load(SHIPPED))  # one per variant
+    runs = [(task.index, v, prior) for task in test for v, prior in enumerate(shaping)]
     with ProcessPoolExecutor(args.workers) as pool:
         curves = list(pool.map(train_dqn, *zip(*runs), [args] * len(runs)))
     curves = np.array(curves).reshape(len(test), len(VARIANTS), -1)  # task, variant, evaluation
     auc, final = curves.mean(axis=2), curves[:, :, -1]
 
-    header = f"{'unseen task':<22}{'pole length':>12}" + "".join(f"{v + ' AUC':>18}{v + ' final':>20}" for v in VARIANTS)
-    print("\n" + header)
-    for k, task in enumerate(test):
-        print(f"{task.task_id:<22}{task.params['pole_length']:>12.2f}"
-              + "".join(f"{auc[k, v]:>18.1f}{final[k, v]:>20.1f}" for v in range(len(VARIANTS))))
-    print(f"{'mean +- std':<34}" + "".join(f"{auc[:, v].mean():>11.1f} +- {auc[:, v].std():<4.0f}"
-                                           f"{final[:, v].mean():>13.1f} +- {final[:, v].std():<4.0f}"
-                                           for v in range(len(VARIANTS))))
+    columns = [f"{v} AUC / final" for v in VARIANTS]
+    print("\n" + f"{'unseen task':<22}{'pole length':>12}" + "".join(f"{c:>{len(c) + 4}}" for c in columns))
+    table = [(task.task_id, f"{task.params['pole_length']:.2f}", auc[k], final[k]) for k, task in enumerate(test)]
+    table += [("mean", "", auc.mean(axis=0), final.mean(axis=0)), ("std", "", auc.std(axis=0), final.std(axis=0))]
+    for name, length, aucs, finals in table:
+        print(f"{name:<22}{length:>12}" + "".join(f"{f'{a:.1f} / {f:.1f}':>{len(c) + 4}}"
+                                                  for c, a, f in zip(columns, aucs, finals)))
     steps = (np.arange(curves.shape[2]) + 1) * args.eval_freq
     plot_curves(steps, curves, args.out / "learning_curves.png")
     rows = [{"task": task.task_id, "pole_length": task.params["pole_length"],

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sb3_metashape import priors
+
 _EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "meta_train_cartpoles.py"
 
 
@@ -22,13 +24,20 @@ def test_readme_example_reports_auc_and_final_return_of_each_run(tmp_path):
                          capture_output=True, text=True, timeout=600, check=True)
     results = json.loads((out / "results.json").read_text())
     assert results["eval_steps"] == [200, 400, 600] and len(results["tasks"]) == 2
-    for variant in ("DQN", "DQN + prior"):
+    held_out = [row["task_index"] for row in priors.record("cartpoles-ours")["quality"]["tasks"]]
+    assert [task["task"] for task in results["tasks"]] == [f"cartpoles/{k}" for k in held_out[:2]]  # never trained on
+    for variant in ("DQN", "DQN + prior", "DQN + shipped prior"):
         runs = [task[variant] for task in results["tasks"]]
         for entry in runs:  # AUC is the mean of the greedy curve, the final return its last point
             assert len(entry["curve"]) == 3
             assert entry["auc"] == pytest.approx(np.mean(entry["curve"])) and entry["final"] == entry["curve"][-1]
         assert results["mean"][variant]["auc"] == pytest.approx(np.mean([entry["auc"] for entry in runs]))
-    assert "mean +- std" in run.stdout and "DQN + prior AUC" in run.stdout
+    lines = run.stdout.splitlines()
+    assert "DQN + prior AUC / final" in run.stdout and "DQN + shipped prior AUC / final" in run.stdout
+    mean = next(line for line in lines if line.startswith("mean "))  # the table's mean row: AUC / final per variant
+    assert mean.split()[1:] == [token for v in ("DQN", "DQN + prior", "DQN + shipped prior")
+                                for token in (f"{results['mean'][v]['auc']:.1f}", "/",
+                                              f"{results['mean'][v]['final']:.1f}")]
     assert (out / "learning_curves.png").stat().st_size > 1000 and (out / "prior.pt").is_file()
 
 
