@@ -25,8 +25,8 @@ from typing import Any
 import gymnasium as gym
 import minigrid  # noqa: F401  (registers the MiniGrid envs)
 import numpy as np
-from minigrid.core.constants import OBJECT_TO_IDX
 from gymnasium.wrappers import TransformReward
+from minigrid.core.constants import OBJECT_TO_IDX
 from minigrid.wrappers import FullyObsWrapper, ImgObsWrapper, MoveActionWrapper, ReseedWrapper
 
 from sb3_metashape.common.extractors import MazeCNN
