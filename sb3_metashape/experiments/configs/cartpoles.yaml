@@ -114,6 +114,10 @@ paper:                        # paper: 500 meta-train tasks, 200 meta-iterations
       rainbow_naive_averaging: {learning_rate: 0.00025, target_update_interval: 1000, exploration_fraction: 0.3,
                                 n_steps: 1}
       lirpg_meta: {learning_rate: 0.00025, target_update_interval: 250, exploration_fraction: 0.3, n_steps: 3}
+    method_agents:            # each method's own settings of the adaptation case, over test.agent, chosen by
+                              # sb3-metashape tune --method <name> --case adaptation --scale paper:
+                              # docs/results/paper/tuning/cartpoles-adaptation-<name>/TUNING.md
+      vanilla_maml: {learning_rate: 0.00025, target_update_interval: 250, exploration_fraction: 0.1, n_steps: 1}
   stats: {bootstrap_reps: 10000}
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
     shaping:                  # the stock agent learns the raw task within the horizon: final return >= 80% of 200
