@@ -31,7 +31,10 @@ def test_a_shipped_prior_loads_and_matches_its_record_and_the_sweep_records_that
     prior = priors.load(name)
     assert isinstance(prior, Prior) and np.isfinite(prior(prior.observation_space.sample()[None])).all()
     meta = json.loads((ROOT / record["meta_train_record"]["path"]).read_text())  # the sweep's own records
-    assert meta["key"] == record["meta_train_record"]["key"] and meta["weights"]["prior.pt"] == record["sha256"]
+    assert meta["key"] == record["meta_train_record"]["key"]
+    assert meta["weights"]["prior.pt"] == record["sha256"], (
+        f"{record['meta_train_record']['path']} names other weights: the sweep rebuilt that meta-training with a "
+        f"different result, so ship its new prior.pt and record (docs/prior.md#shipped-priors)")
     assert meta["seed"] == record["split"]["seed"] and meta["method"] == record["method"]
     assert meta["config"]["split"] == {"n_train": record["split"]["n_train"], "n_test": record["split"]["n_test"]}
     quality = json.loads((ROOT / record["quality"]["record"]).read_text())
