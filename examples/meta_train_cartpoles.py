@@ -59,7 +59,8 @@ def main() -> None:
     parser.add_argument("--eval-freq", type=int, default=2_000, help="env steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=3)
     parser.add_argument("--workers", type=int, default=2, help="DQN runs side by side")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the meta-training and of each DQN run (the split is the shipped prior's)")
     parser.add_argument("--out", type=Path, default=Path("runs/cartpoles_example"))
     args = parser.parse_args()
     set_torch_threads(1)
