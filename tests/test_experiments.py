@@ -486,6 +486,14 @@ def test_corrupt_or_stale_results_are_refused_by_name(cartpoles, tmp_path):
         reproduce(out, case="adaptation")
 
 
+def _section(report: Path, heading: str) -> list[str]:
+    """The lines of ``report``'s section whose heading starts with ``heading``, up to the next heading."""
+    lines = report.read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(heading)) + 1
+    end = next((i for i in range(start, len(lines)) if lines[i].startswith("#")), len(lines))
+    return [line for line in lines[start:end] if line]
+
+
 @pytest.mark.parametrize("domain, case", [("cartpoles", "adaptation"), ("cartpoles-continuous", "shaping"),
                                           ("mazes", "shaping"), ("mazes", "adaptation")])
 def test_smoke_sweep(domain, case, tmp_path):
@@ -505,6 +513,10 @@ def test_smoke_sweep(domain, case, tmp_path):
         assert all(entry["one_action_falls"] is None for entry in summary["methods"].values())  # no discrete actions
     if (domain, case) == ("mazes", "shaping"):
         assert "figures/figure4a_mazes_hand_designed.png" in summary["figures"]
+        assert "figures/oracle_scale_mazes.png" in summary["figures"]
+        scale_rows = _section(tmp_path / "REPORT.md", "## What a potential's scale costs")[3:]
+        scales = [float(row.split(" | ")[1]) for row in scale_rows]  # c = 0.25, 0.5, 1, 2, then the priors' own
+        assert scales[:4] == [0.25, 0.5, 1.0, 2.0] and len(scales) == 4 + len(quality)
     if case == "adaptation":  # the default methods include PEARL and MQL, with and without OURS
         assert f"figures/figure4c_{domain}_context.png" in summary["figures"]
 

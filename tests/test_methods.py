@@ -6,7 +6,7 @@ import pytest
 from sb3_metashape import Rainbow
 from sb3_metashape.experiments.domains import CASES, DOMAIN_NAMES, get_domain
 from sb3_metashape.experiments.evaluation import meta_test
-from sb3_metashape.experiments.methods import METHODS, OraclePotential
+from sb3_metashape.experiments.methods import METHODS, OraclePotential, ScaledPotential
 from sb3_metashape.tasks import GridMazes
 
 CONFIG = {
@@ -18,7 +18,7 @@ CONFIG = {
 }
 NAMES = ["ours", "no_shaping", "naive_averaging", "rainbow_naive_averaging", "mddqn", "vanilla_maml", "policy_maml",
          "norml", "lirpg_meta", "pearl", "ours_pearl", "mql", "ours_mql", "manhattan", "euclidean", "random_noise",
-         "random_network", "oracle"]
+         "random_network", "oracle", "oracle_x0.25", "oracle_x0.5", "oracle_x2"]
 
 
 def test_registry_holds_the_issue_names():
@@ -29,6 +29,21 @@ def test_registry_holds_the_issue_names():
     assert METHODS["oracle"].applies_to("mazes", "shaping") and not METHODS["oracle"].applies_to("mazes", "adaptation")
     for method in METHODS.values():  # the names a method restricts itself to are domains and cases that exist
         assert set(method.domains or ()) <= set(DOMAIN_NAMES) and set(method.cases) <= set(CASES)
+
+
+def test_the_scaled_oracles_are_c_v_star_on_mazes_only():
+    """``oracle_x<c>`` shapes by ``c V*``: V*'s ranks at another scale, a shaping-only reference of the mazes."""
+    from sb3_metashape.experiments.config import load_config
+
+    ctx = get_domain("mazes").context(load_config("mazes", "smoke"), seed=0)
+    task = ctx.distribution.task(3)
+    cells, observations = GridMazes.free_cell_observations(task)
+    values = GridMazes.optimal_values(task)[cells[:, 0], cells[:, 1]]
+    for name, scale in (("oracle_x0.25", 0.25), ("oracle_x0.5", 0.5), ("oracle_x2", 2.0)):
+        potential, gamma = METHODS[name].potential(ctx, None, task)
+        assert isinstance(potential, ScaledPotential) and gamma == ctx.distribution.gamma
+        np.testing.assert_allclose(potential(observations), scale * values)
+        assert METHODS[name].cases == ("shaping",) and not METHODS[name].applies_to("minigrid", "shaping")
 
 
 def test_oracle_potential_is_v_star_at_the_agent_cell():

@@ -25,21 +25,27 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sb3_metashape.experiments.report import method_label  # noqa: E402
+from sb3_metashape.experiments.methods import ORACLE_SCALES, scaled_oracle_name  # noqa: E402
+from sb3_metashape.experiments.report import LIMITS, method_label  # noqa: E402
 from sb3_metashape.tasks import GridMazes, Task  # noqa: E402
 
-__all__ = ["FIGURE2_FILE", "FIGURE4A_METHODS", "FIGURE4C_METHODS", "learning_curves", "value_map", "domain_figures"]
+__all__ = ["FIGURE2_FILE", "FIGURE4A_METHODS", "FIGURE4C_METHODS", "ORACLE_SCALE_METHODS", "learning_curves", "value_map",
+           "domain_figures"]
 
 #: Figure 2's file under a sweep's ``figures/``
 FIGURE2_FILE = "figure2_mazes_value_map.png"
 FIGURE4A_METHODS = ("ours", "manhattan", "euclidean", "no_shaping", "oracle")
 FIGURE4C_METHODS = ("ours", "pearl", "mql", "ours_pearl", "ours_mql")
+_SCALED_ORACLES = tuple(map(scaled_oracle_name, ORACLE_SCALES))
+#: the figure of what a potential's scale costs: ``Phi = c V*`` beside OURS and NO SHAPING (not in the paper)
+ORACLE_SCALE_METHODS = ("ours", "no_shaping", "oracle", *_SCALED_ORACLES)
 _COLORS = {"ours": "tab:red", "no_shaping": "tab:gray", "naive_averaging": "tab:blue",
            "rainbow_naive_averaging": "tab:cyan", "mddqn": "tab:green", "vanilla_maml": "tab:purple",
            "manhattan": "tab:orange", "euclidean": "tab:brown", "random_noise": "tab:pink",
            "random_network": "tab:olive", "oracle": "black", "policy_maml": "gold", "norml": "navy",
            "lirpg_meta": "lime", "pearl": "teal", "ours_pearl": "darkred",
-           "mql": "magenta", "ours_mql": "indigo"}
+           "mql": "magenta", "ours_mql": "indigo",
+           **dict(zip(_SCALED_ORACLES, ("silver", "darkgray", "dimgray")))}
 
 
 def learning_curves(summary: dict[str, Any], path: Path, title: str, methods: tuple[str, ...] | None = None) -> Path:
@@ -61,7 +67,7 @@ def learning_curves(summary: dict[str, Any], path: Path, title: str, methods: tu
             low, high = centre - spread, centre + spread
         else:
             centre, low, high = (np.asarray(entry["curve"][k]) for k in ("median", "q25", "q75"))
-        style = {"color": _COLORS.get(name), "linestyle": "--" if name == "oracle" else "-"}
+        style = {"color": _COLORS.get(name), "linestyle": "--" if name in LIMITS else "-"}
         ax.plot(x, centre, label=method_label(name), linewidth=2 if name == "ours" else 1.3, **style)
         ax.fill_between(x, low, high, color=style["color"], alpha=0.15, linewidth=0)
     ax.set_xlabel("gradient steps")
@@ -111,7 +117,8 @@ def value_map(values: list[list[float | None]], task: Task, correlation: dict[st
 def domain_figures(summary: dict[str, Any], domain: str, case: str, folder: Path) -> list[Path]:
     """The figures of a domain and case: Figure 3, with Figure 4a for mazes (shaping) and Figure 4c for the
     adaptation case when the sweep ran a context method (PEARL or MQL, alone or with OURS); Figure 4b for continuous
-    CartPoles (the paper's Figure 3 has no continuous column).
+    CartPoles (the paper's Figure 3 has no continuous column). The scaled oracles (``Phi = c V*``) get a figure of
+    their own, beside ORACLE, OURS and NO SHAPING, and stay out of Figure 3.
 
     :param summary: the sweep's summary
     :param domain: domain name
@@ -121,10 +128,14 @@ def domain_figures(summary: dict[str, Any], domain: str, case: str, folder: Path
     if domain == "cartpoles-continuous":
         return [learning_curves(summary, folder / "figure4b_cartpoles_continuous_ddpg.png",
                                 "continuous CartPoles: DDPG, shaping only")]
-    paths = [learning_curves(summary, folder / f"figure3_{domain}_{case}.png", f"{domain}, {case}")]
+    paths = [learning_curves(summary, folder / f"figure3_{domain}_{case}.png", f"{domain}, {case}",
+                             tuple(name for name in summary["methods"] if name not in _SCALED_ORACLES))]
     if domain == "mazes" and case == "shaping":
         paths.append(learning_curves(summary, folder / "figure4a_mazes_hand_designed.png",
                                      "mazes: hand-designed shaping vs OURS", FIGURE4A_METHODS))
+    if set(_SCALED_ORACLES) & set(summary["methods"]):
+        paths.append(learning_curves(summary, folder / f"oracle_scale_{domain}.png",
+                                     f"{domain}: Phi = c V* at several scales c", ORACLE_SCALE_METHODS))
     if case == "adaptation" and set(FIGURE4C_METHODS[1:]) & set(summary["methods"]):
         paths.append(learning_curves(summary, folder / f"figure4c_{domain}_context.png",
                                      f"{domain}: context meta-RL with and without OURS", FIGURE4C_METHODS))

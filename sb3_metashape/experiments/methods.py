@@ -51,10 +51,10 @@ from sb3_metashape.shaping.wrappers import Potential
 from sb3_metashape.tasks import GridMazes, Task, TaskSet
 from sb3_metashape.tasks.meta_batch import MetaBatchVecEnv
 
-__all__ = ["Adaptation", "Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "OWN_AGENT_SECTIONS",
-           "SHARED_META_SETTINGS", "method_meta_settings",
-           "OraclePotential", "SHARED_AGENT_SETTINGS", "PolicyGradientMetaTraining", "agent_arguments", "get_method",
-           "meta_test_agent_kwargs", "method_agent_kwargs", "policy_kwargs"]
+__all__ = ["Adaptation", "Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "ORACLE_SCALES",
+           "OWN_AGENT_SECTIONS", "SHARED_META_SETTINGS", "method_meta_settings", "OraclePotential",
+           "SHARED_AGENT_SETTINGS", "PolicyGradientMetaTraining", "ScaledPotential", "agent_arguments", "get_method",
+           "meta_test_agent_kwargs", "method_agent_kwargs", "policy_kwargs", "scaled_oracle_name"]
 
 MODEL_FILE = "model.zip"
 #: a long meta-training's state while it runs (hidden: not an artifact of the job)
@@ -329,6 +329,38 @@ def _oracle(ctx: Context, folder: Path | None, task: Task) -> tuple[Potential, f
     return ORACLES[ctx.domain.name](task), ctx.distribution.gamma
 
 
+class ScaledPotential:
+    """``Phi = c * potential``: a potential with another scale and the same ranks of states.
+
+    :param potential: the potential to scale
+    :param scale: the factor ``c``
+    """
+
+    def __init__(self, potential: Potential, scale: float) -> None:
+        self.potential = potential
+        self.scale = scale
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        return self.scale * np.asarray(self.potential(observations))
+
+
+#: the factors ``c`` of the scaled oracles ``Phi = c V*``: what a potential's scale alone costs an agent
+ORACLE_SCALES = (0.25, 0.5, 2.0)
+
+
+def scaled_oracle_name(scale: float) -> str:
+    """The registry name of ``Phi = scale * V*``: ``oracle_x0.25``, ``oracle_x2``."""
+    return f"oracle_x{scale:g}"
+
+
+def _scaled_oracle(scale: float) -> PotentialFn:
+    def potential(ctx: Context, folder: Path | None, task: Task) -> tuple[Potential, float]:
+        oracle, gamma = _oracle(ctx, folder, task)
+        return ScaledPotential(oracle, scale), gamma
+
+    return potential
+
+
 def _intrinsic_reward(ctx: Context, folder: Path | None, task: Task) -> IntrinsicReward:
     assert folder is not None
     return LIRPGMeta.load(folder / MODEL_FILE, device="cpu").intrinsic_reward()
@@ -478,6 +510,9 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            description="V head of a randomly initialised MD3QN"),
     Method("oracle", None, _oracle, None, ("shaping",), frozenset(ORACLES),
            description="Phi = V* (the limit; not in the paper)"),
+    *(Method(scaled_oracle_name(scale), None, _scaled_oracle(scale), None, ("shaping",), MAZES,
+             description=f"Phi = {scale:g} V*: V*'s ranks at another scale (a reference; not in the paper)")
+      for scale in ORACLE_SCALES),
 ]}
 
 

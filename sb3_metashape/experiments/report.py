@@ -1,20 +1,22 @@
 """``REPORT.md``: which seeds are in (a sweep in shards), whether the scale can rank methods (its reference gates),
 the summary as a table, how the meta-test agents were set, a plain statement of where OURS does not beat a baseline,
-whether OURS + PEARL / MQL beat PEARL / MQL (Figure 4c), and what the meta-learned priors learned (their prior
-quality)."""
+whether OURS + PEARL / MQL beat PEARL / MQL (Figure 4c), what a potential's scale costs (the scaled oracles), and
+what the meta-learned priors learned (their prior quality)."""
 
 from __future__ import annotations
 
 from typing import Any
 
+from sb3_metashape.experiments.methods import ORACLE_SCALES, scaled_oracle_name
 from sb3_metashape.experiments.prior_quality import METRICS
 from sb3_metashape.experiments.stats import (ONE_ACTION_SHARE, REFERENCE, describe_interval, is_beaten, ours_beats,
                                             separates)
 
 __all__ = ["LIMITS", "method_label", "render_report", "seeds_text"]
 
-#: methods that are limits, not baselines (OURS is not expected to beat them)
-LIMITS = frozenset({"oracle"})
+#: methods that are references, not baselines (OURS is not expected to beat them): ``Phi = V*`` at its own scale
+#: and at others
+LIMITS = frozenset({"oracle", *map(scaled_oracle_name, ORACLE_SCALES)})
 
 
 def _quartile_text(entry: dict[str, Any]) -> str:
@@ -24,7 +26,8 @@ def _quartile_text(entry: dict[str, Any]) -> str:
 #: the paper's names where they are not the registry name in capitals
 PAPER_NAMES = {"rainbow_naive_averaging": "RAINBOW + NAIVE AVERAGING", "policy_maml": "POLICY-BASED MAML",
                "lirpg_meta": "LIRPG-META", "pearl": "PEARL", "ours_pearl": "OURS + PEARL",
-               "mql": "MQL", "ours_mql": "OURS + MQL"}
+               "mql": "MQL", "ours_mql": "OURS + MQL",
+               **{scaled_oracle_name(scale): f"ORACLE x{scale:g}" for scale in ORACLE_SCALES}}
 
 
 def method_label(name: str) -> str:
@@ -40,7 +43,7 @@ def _verdicts(methods: dict[str, Any]) -> list[str]:
         if name == REFERENCE or ours_beats(improvement) is not False:
             continue
         p = describe_interval(improvement)
-        limit = " (a limit, not a baseline)" if name in LIMITS else ""
+        limit = " (a reference, not a baseline)" if name in LIMITS else ""
         if is_beaten(improvement):
             lines.append(f"- **{method_label(name)}{limit} beats OURS**: P(OURS > {method_label(name)}) = {p}, "
                          "the whole 95% CI lies below 0.5.")
@@ -221,6 +224,27 @@ def _prior_quality_text(quality: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _scale_cost_text(summary: dict[str, Any]) -> list[str]:
+    """The oracle at several scales (``Phi = c V*``) beside each meta-learned prior's own scale near the end: what a
+    potential's scale alone costs the agent, and where each prior's scale lies on that line."""
+    methods, scales = summary["methods"], {"oracle": 1.0, **{scaled_oracle_name(c): c for c in ORACLE_SCALES}}
+    lines = ["", "## What a potential's scale costs: Phi = c V*", "",
+             "ORACLE x c has V*'s ranks at c times its scale. Each meta-learned prior's scale is its median value at "
+             "the states one step before termination over the reference's there (prior quality, below). IQM AUC with "
+             "its 95% CI, as in the results.", "",
+             "| potential | scale near end | IQM AUC [95% CI] | final return, median [IQR] |", "|---|---|---|---|"]
+    rows = [(name, c) for name, c in sorted(scales.items(), key=lambda item: item[1]) if name in methods]
+    for name, entry in summary.get("prior_quality", {}).get("methods", {}).items():
+        near, reference = (entry["summary"][k] for k in ("near_termination_prior", "near_termination_reference"))
+        if name in methods and near is not None and reference is not None and reference["median"]:
+            rows.append((name, near["median"] / reference["median"]))
+    for name, scale in rows:
+        entry = methods[name]
+        lines.append(f"| {method_label(name)} | {scale:.2f} | {describe_interval(entry['iqm_auc'])} "
+                     f"| {_quartile_text(entry['final_return'])} |")
+    return lines
+
+
 def render_report(summary: dict[str, Any]) -> str:
     """The Markdown report of a sweep: its first line says which seeds are in and whether the sweep is complete, the
     next whether the scale can rank methods (the gates).
@@ -289,6 +313,8 @@ def render_report(summary: dict[str, Any]) -> str:
                   f"Spearman correlation of the meta-learned V_theta (OURS) with the true V* over the cells of each "
                   f"test maze: median {correlation['median']:.3f}, mean {correlation['mean']:.3f} over "
                   f"{correlation['n_maps']} test mazes of all seeds."]
+    if set(map(scaled_oracle_name, ORACLE_SCALES)) & set(methods):
+        lines += _scale_cost_text(summary)
     if "prior_quality" in summary:
         lines += _prior_quality_text(summary["prior_quality"])
     lines += ["", "## Figures", "", *[f"- `{path}`" for path in summary["figures"]]]

@@ -83,11 +83,20 @@ small:                        # all methods, seeds 0-4, 2 unseen maps per seed (
         grid: {learning_rate: [0.1, 0.01, 0.001, 0.0001, 0.00001]}
 
 paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tasks, 40 test maps
-  split: {n_train: 1000, n_test: 40}
+  split: {n_train: 1000, n_test: 4}   # 4 unseen maps per seed (the paper: 40), 20 in all: what the sweeps afford here
   meta: {total_timesteps: 500000, steps_per_task: 50, gradient_steps: 10, batch_size: 32, buffer_size: 5000,
          target_update_interval: 2000}   # 500000 = 1000 iterations x 10 tasks x 50 steps
   test:
-    total_gradient_steps: 10000
+    total_gradient_steps: 5000  # 20k env steps per map, as at small: ORACLE solves the maps (gate oracle_solves)
     eval_interval: 500
-    n_eval_episodes: 1
+    n_eval_episodes: 3        # random starts: average a few episodes
+    shaping_network: {policy: MlpPolicy}   # shaping only: stock DQN with SB3's MLP on the flattened frame
   stats: {bootstrap_reps: 10000}
+  tune:                       # sb3-metashape tune --method <name> --case <case>: each method's own settings over
+    grid:                     # test.agent, on 4 validation maps, the sweep's horizon (docs/tuning.md); 16 candidates
+      learning_rate: [0.0005, 0.001]
+      target_update_interval: [250, 1000]
+      exploration_fraction: [0.1, 0.3]
+      n_steps: [1, 3]
+    seeds: [0, 1]
+    tasks_per_seed: 2
