@@ -93,9 +93,8 @@ paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tas
     shaping_network: {policy: MlpPolicy}   # shaping only: stock DQN with SB3's MLP on the flattened frame
   stats: {bootstrap_reps: 10000}
   tune:                       # sb3-metashape tune --method <name> --case <case>: each method's own settings over
-    grid:                     # test.agent, on 4 validation maps, the sweep's horizon (docs/tuning.md); 16 candidates
-      learning_rate: [0.0005, 0.001]
-      target_update_interval: [250, 1000]
+    grid:                     # test.agent, on 4 validation maps, the sweep's horizon (docs/tuning.md); 8 candidates,
+      target_update_interval: [250, 1000]   # test.agent's learning rate kept: ~20 method-cases to tune
       exploration_fraction: [0.1, 0.3]
       n_steps: [1, 3]
     seeds: [0, 1]
