@@ -337,6 +337,14 @@ def test_interrupted_sweep_resumes_to_the_same_summary(cartpoles, tmp_path, monk
     assert reproduce(tmp_path)["methods"] == cartpoles[1]["methods"]
 
 
+def test_cancelling_a_pool_that_is_already_down_raises_nothing():
+    """Ctrl-C reaches the workers too: the pool may be broken (or shut down) before the sweep cancels it."""
+    backend = backends.LocalPoolBackend(2)
+    assert backend.submit(_FakeJob("x"), Path("unused")).exception() is not None  # a job that fails in a worker
+    backend.pool.shutdown()
+    backend.shutdown(cancel=True)
+
+
 class _FakeJob:
     """What the scheduler reads of a job: its id, its dependency, where its result is and how to load it."""
 
@@ -444,6 +452,38 @@ def test_sigkilled_command_resumes_to_the_same_summary(cartpoles, tmp_path):
     assert main(["reproduce", "--domain", "cartpoles", "--scale", "smoke", "--seeds", "0", "--workers", "1",
                  "--no-progress", "--out", str(tmp_path)]) == 0
     assert json.loads((tmp_path / "summary.json").read_text())["methods"] == cartpoles[1]["methods"]
+
+
+def _session_alive(session: int) -> bool:
+    try:
+        os.killpg(session, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_sigterm_stops_the_command_and_its_workers(tmp_path):
+    """SIGTERM to the command alone (what ``timeout`` and ``kill`` send) stops its pool's workers too, and keeps the
+    finished jobs' records."""
+    command = [sys.executable, "-m", "sb3_metashape", "reproduce", "--domain", "cartpoles", "--case", "shaping",
+               "--scale", "smoke", "--seeds", "0", "--workers", "2", "--no-progress", "--out", str(tmp_path)]
+    process = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        while len(result_files(tmp_path)) < 2 and process.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert process.poll() is None, process.stderr.read().decode()[-2000:]
+        process.terminate()
+        assert process.wait(timeout=60) == 130
+        assert "stopped; every finished job is recorded" in process.stderr.read().decode()
+        deadline = time.monotonic() + 30
+        while _session_alive(process.pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _session_alive(process.pid), "the pool's workers outlived the command"
+        assert len(result_files(tmp_path)) >= 2
+    finally:
+        if _session_alive(process.pid):
+            os.killpg(process.pid, signal.SIGKILL)
 
 
 def test_a_doctored_count_fails_the_check(cartpoles, tmp_path):

@@ -72,7 +72,7 @@ class LocalPoolBackend(Backend):
 
     def shutdown(self, cancel: bool = False) -> None:
         if cancel:
-            for process in list(getattr(self.pool, "_processes", {}).values()):
+            for process in list((self.pool._processes or {}).values()):  # None once the pool is shut down or broken
                 process.terminate()  # jobs in flight die without a result file: they run again next time
         self.pool.shutdown(wait=not cancel, cancel_futures=True)
 

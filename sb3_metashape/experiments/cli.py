@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import time
 import traceback
@@ -153,6 +154,11 @@ def _prior_quality(args: argparse.Namespace) -> str:
             f"{f'; wrote {args.out}' if args.out else ''}")
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    """SIGTERM stops a run as Ctrl-C does: the pool's workers are stopped with it, finished jobs stay recorded."""
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``sb3-metashape`` console script.
 
@@ -163,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "workers", None) is not None and args.workers < 1:
         build_parser().error("--workers must be >= 1")
     start = time.perf_counter()
+    previous_handler = signal.signal(signal.SIGTERM, _interrupt)
     try:  # the heavy imports only once the arguments are fine
         if args.command == "prior-quality":
             done = _prior_quality(args)
@@ -193,5 +200,11 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         print(f"sb3-metashape: error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("sb3-metashape: stopped; every finished job is recorded, and the same command resumes",
+              file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous_handler)
     print(f"{done} ({time.perf_counter() - start:.1f} s)", file=sys.stderr)
     return 0
