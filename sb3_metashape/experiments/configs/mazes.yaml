@@ -91,6 +91,10 @@ paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tas
     eval_interval: 500
     n_eval_episodes: 3        # random starts: average a few episodes
     shaping_network: {policy: MlpPolicy}   # shaping only: stock DQN with SB3's MLP on the flattened frame
+    shaping_agents:           # each method's own settings of the shaping case, over test.agent, chosen by
+                              # sb3-metashape tune --method <name> --case shaping --scale paper:
+                              # docs/results/paper/tuning/mazes-shaping-<name>/TUNING.md
+      oracle: {target_update_interval: 250, exploration_fraction: 0.1, n_steps: 3}
   stats: {bootstrap_reps: 10000}
   tune:                       # sb3-metashape tune --method <name> --case <case>: each method's own settings over
     grid:                     # test.agent, on 4 validation maps, the sweep's horizon (docs/tuning.md); 8 candidates,
