@@ -86,6 +86,9 @@ paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tas
   split: {n_train: 1000, n_test: 4}   # 4 unseen maps per seed (the paper: 40), 20 in all: what the sweeps afford here
   meta: {total_timesteps: 500000, steps_per_task: 50, gradient_steps: 10, batch_size: 32, buffer_size: 5000,
          target_update_interval: 2000}   # 500000 = 1000 iterations x 10 tasks x 50 steps
+  method_meta:                # each MAML method's own inner step size alpha (eq. 8), chosen by sb3-metashape tune
+    ours: {inner_learning_rate: 0.0001}   # --method <name> --case shaping --grid meta.inner_learning_rate=0.01,0.001,0.0001:
+                                          # docs/results/paper/tuning/mazes-shaping-<name>-meta/TUNING.md (a near tie)
   test:
     total_gradient_steps: 5000  # 20k env steps per map, as at small: ORACLE solves the maps (gate oracle_solves)
     eval_interval: 500
