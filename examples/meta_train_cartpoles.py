@@ -1,7 +1,7 @@
 """Meta-train a shaping prior on CartPoles, save it, and train stock SB3 DQN on unseen tasks with and without it,
 and with the prior shipped in the package (``sb3_metashape.priors``, meta-trained at the paper's budget).
 
-    python examples/meta_train_cartpoles.py                  # the small default (README)
+    python examples/meta_train_cartpoles.py                  # the small default (about 4 min on 2 cores)
     python examples/meta_train_cartpoles.py --meta-timesteps 200000 --n-test-tasks 8 --workers 4
 
 The tasks are the shipped prior's split (its record's ``split``): the script meta-trains its own prior on the same

@@ -1,5 +1,5 @@
-"""The examples on tiny budgets: the README's main example (``examples/meta_train_cartpoles.py``: its table, its
-numbers and its figure), the meta-test examples and the own-tasks walk-through."""
+"""The examples on tiny budgets: the README's main example (``examples/shaping_mazes.py``: its table, its numbers and
+its figure), the CartPoles meta-training example, the meta-test examples and the own-tasks walk-through."""
 
 from __future__ import annotations
 
@@ -17,7 +17,35 @@ from sb3_metashape import priors
 _EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "meta_train_cartpoles.py"
 
 
-def test_readme_example_reports_auc_and_final_return_of_each_run(tmp_path):
+def test_readme_example_shapes_dqn_with_the_shipped_maze_prior_on_maps_it_never_trained_on(tmp_path):
+    out = tmp_path / "example"
+    run = subprocess.run([sys.executable, str(_EXAMPLE.with_name("shaping_mazes.py")), "--maps", "2",
+                          "--test-timesteps", "600", "--eval-freq", "200", "--eval-episodes", "1", "--out", str(out)],
+                         capture_output=True, text=True, timeout=600, check=True)
+    results = json.loads((out / "results.json").read_text())
+    assert results["eval_steps"] == [200, 400, 600] and results["prior"] == "mazes-ours"
+    held_out = [row["task_index"] for row in priors.record("mazes-ours")["quality"]["tasks"]]
+    assert [row["index"] for row in results["maps"]] == held_out[:2]  # the test maps of the prior's split
+    variants = ("DQN", "DQN + prior", "DQN + V* (limit)")
+    for variant in variants:
+        runs = [row[variant] for row in results["maps"]]
+        for entry in runs:  # success AUC is the mean of the greedy success curve, the final rate its last point
+            assert len(entry["curve"]) == 3 and all(0.0 <= x <= 1.0 for x in entry["curve"])
+            assert entry["auc"] == pytest.approx(np.mean(entry["curve"])) and entry["final"] == entry["curve"][-1]
+            assert entry["solved"] == (entry["final"] == 1.0)
+        summary = results["summary"][variant]
+        assert summary["auc_mean"] == pytest.approx(np.mean([entry["auc"] for entry in runs]))
+        assert summary["solved"] == sum(entry["solved"] for entry in runs)
+    lines = run.stdout.splitlines()
+    mean = next(line for line in lines if line.startswith("mean "))  # the table's mean row: AUC / final per variant
+    assert mean.split()[1:] == [token for v in variants for token in (f"{results['summary'][v]['auc_mean']:.2f}", "/",
+                                                                      f"{results['summary'][v]['final_mean']:.2f}")]
+    solved = next(line for line in lines if line.startswith("maps solved"))
+    assert solved.split()[2:] == [token for v in variants for token in (str(results["summary"][v]["solved"]), "of", "2")]
+    assert (out / "learning_curves.png").stat().st_size > 1000
+
+
+def test_cartpoles_example_reports_auc_and_final_return_of_each_run(tmp_path):
     out = tmp_path / "example"
     run = subprocess.run([sys.executable, str(_EXAMPLE), "--meta-timesteps", "1000", "--test-timesteps", "600",
                           "--eval-freq", "200", "--n-test-tasks", "2", "--out", str(out)],

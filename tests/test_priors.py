@@ -15,9 +15,9 @@ ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = priors.names()
 
 
-def test_the_package_ships_the_cartpoles_prior_and_refuses_unknown_names_with_the_known_ones():
-    assert "cartpoles-ours" in SHIPPED
-    with pytest.raises(ValueError, match=r"no shipped prior called 'mazes-nope'.*\['cartpoles-ours'"):
+def test_the_package_ships_the_cartpoles_and_maze_priors_and_refuses_unknown_names_with_the_known_ones():
+    assert SHIPPED == ["cartpoles-ours", "mazes-ours"]
+    with pytest.raises(ValueError, match=r"no shipped prior called 'mazes-nope'.*\['cartpoles-ours', 'mazes-ours'\]"):
         priors.load("mazes-nope")
 
 
