@@ -4,6 +4,9 @@
     python examples/shaping_mazes.py --maps 16 --workers 4
     python examples/shaping_mazes.py --meta-train     # first re-create the prior with MetaDQN (Algorithm 1)
 
+With ``--meta-train`` the script meta-trains the prior itself, as the sweep job that made the shipped one did (the
+same settings, seed and maps; 500k env steps unless ``--meta-timesteps`` says otherwise), and shapes with that.
+
 The shipped prior ``mazes-ours`` (``sb3_metashape.priors``) is the V head of OURS' seed-0 meta-training in the
 paper-budget maze sweep. The maps are the held-out maps of that split (its record's ``split``): maps it never trained
 on. On each map, SB3's DQN (``MlpPolicy`` on the flattened frame) learns three times, each with the settings that the
@@ -60,13 +63,14 @@ def train_dqn(task_index: int, method: str, prior: str | Prior, args: argparse.N
     return np.load(folder / "evaluations.npz")["results"].mean(axis=1)  # return 1 at the goal: the success rate
 
 
-def meta_train(train: list, args: argparse.Namespace) -> Path:
-    """Re-create the shipped prior's meta-training with MetaDQN on its training maps; the prior file's path."""
+def meta_train(train: list, split_seed: int, args: argparse.Namespace) -> Path:
+    """Re-create the shipped prior's meta-training with MetaDQN on its training maps, with the sweep's settings and
+    its seed (that of the split); the prior file's path."""
     config = load_config("mazes", "paper")
     settings = {k: v for k, v in method_meta_settings(config, "ours").items() if k != "total_timesteps"}
     start = time.perf_counter()
-    meta = MetaDQN("CnnPolicy", train, seed=args.seed, verbose=0, **settings)
-    meta.learn(config["meta"]["total_timesteps"], progress_bar=True)
+    meta = MetaDQN("CnnPolicy", train, seed=split_seed, verbose=0, **settings)
+    meta.learn(args.meta_timesteps or config["meta"]["total_timesteps"], progress_bar=True)
     path = args.out / "prior.pt"
     meta.save_prior(path)
     print(f"meta-trained on {len(train)} maps in {time.perf_counter() - start:.0f} s: {meta.meta_iterations} "
@@ -83,6 +87,8 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=3, help="greedy episodes per evaluation")
     parser.add_argument("--meta-train", action="store_true",
                         help="meta-train the prior from scratch (the shipped prior's command) instead of loading it")
+    parser.add_argument("--meta-timesteps", type=int, default=None,
+                        help="env steps of --meta-train (default: the shipped prior's, the paper's 500k)")
     parser.add_argument("--workers", type=int, default=2, help="DQN runs side by side")
     parser.add_argument("--seed", type=int, default=0, help="seed of each DQN run (the split is the shipped prior's)")
     parser.add_argument("--out", type=Path, default=Path("runs/mazes_example"))
@@ -94,7 +100,7 @@ def main() -> None:
     mazes = GridMazes(**load_config("mazes", "paper")["distribution"])
     train, test = mazes.split(split["n_train"], max(args.maps, split["n_test"]), seed=split["seed"])
     test = test[:args.maps]
-    prior = meta_train(train, args) if args.meta_train else priors.load(SHIPPED)
+    prior = meta_train(train, split["seed"], args) if args.meta_train else priors.load(SHIPPED)
 
     runs = [(task.index, method, prior) for task in test for method in VARIANTS.values()]
     with ProcessPoolExecutor(args.workers) as pool:

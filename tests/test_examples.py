@@ -45,6 +45,29 @@ def test_readme_example_shapes_dqn_with_the_shipped_maze_prior_on_maps_it_never_
     assert (out / "learning_curves.png").stat().st_size > 1000
 
 
+def test_the_maze_examples_meta_train_is_the_sweep_job_that_made_the_shipped_prior(tmp_path):
+    """``--meta-train`` (``MetaDQN("CnnPolicy", maps)``, the user-facing path) gives the prior that the runner's
+    meta-training job of the shipped prior gives, at a tiny budget: same settings, seed and maps."""
+    from sb3_metashape import Prior
+    from sb3_metashape.experiments.config import load_config, merge
+    from sb3_metashape.experiments.methods import METHODS
+    from sb3_metashape.experiments.runner import META_TRAIN, Job
+    from sb3_metashape.tasks import TaskSet
+
+    subprocess.run([sys.executable, str(_EXAMPLE.with_name("shaping_mazes.py")), "--meta-train", "--meta-timesteps",
+                    "1000", "--maps", "1", "--test-timesteps", "300", "--eval-freq", "300", "--eval-episodes", "1",
+                    "--workers", "1", "--out", str(tmp_path)], capture_output=True, text=True, timeout=600, check=True)
+    split = priors.record("mazes-ours")["split"]
+    config = merge(load_config("mazes", "paper"), {"meta": {"total_timesteps": 1000}})
+    ctx = Job(META_TRAIN, "mazes", "ours", split["seed"], config).context()
+    train, test = ctx.distribution.split(split["n_train"], split["n_test"], seed=split["seed"])
+    train = TaskSet(ctx.distribution, list(train), name="sweep-train")  # as the runner rebuilds it from the indices
+    METHODS["ours"].meta_train.model(ctx, train).learn(1000).save_prior(tmp_path / "sweep.pt")
+    observations = np.concatenate([ctx.distribution.free_cell_observations(task)[1] for task in test])
+    example, sweep = Prior.load(tmp_path / "prior.pt"), Prior.load(tmp_path / "sweep.pt")
+    np.testing.assert_array_equal(example(observations), sweep(observations))
+
+
 def test_cartpoles_example_reports_auc_and_final_return_of_each_run(tmp_path):
     out = tmp_path / "example"
     run = subprocess.run([sys.executable, str(_EXAMPLE), "--meta-timesteps", "1000", "--test-timesteps", "600",
