@@ -89,9 +89,9 @@ def test_paper_scale_has_the_papers_numbers():
     def iterations(meta):
         return meta["total_timesteps"] // (meta["meta_batch_size"] * meta["steps_per_task"])
 
-    # the paper's task counts and meta-iterations; CartPoles meta-tests 8 of its 40 tasks per seed (what its sweeps
-    # afford on this machine, docs/experiments.md)
-    expected = {"cartpoles": (500, 8, 200), "mazes": (1000, 40, 1000), "coinrun": (2000, 1000, 1500)}
+    # the paper's task counts and meta-iterations; CartPoles meta-tests 8 of its 40 tasks per seed, mazes 4 of its 40
+    # maps (what their sweeps afford on this machine, docs/experiments.md)
+    expected = {"cartpoles": (500, 8, 200), "mazes": (1000, 4, 1000), "coinrun": (2000, 1000, 1500)}
     for domain, (n_train, n_test, n_iterations) in expected.items():
         config = load_config(domain, "paper")
         assert (config["split"]["n_train"], config["split"]["n_test"]) == (n_train, n_test)
