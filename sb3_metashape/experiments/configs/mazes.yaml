@@ -100,6 +100,7 @@ paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tas
       no_shaping: {target_update_interval: 250, exploration_fraction: 0.3, n_steps: 3}
       ours: {target_update_interval: 250, exploration_fraction: 0.1, n_steps: 3}
       manhattan: {target_update_interval: 250, exploration_fraction: 0.1, n_steps: 3}
+      euclidean: {target_update_interval: 250, exploration_fraction: 0.1, n_steps: 3}
       oracle: {target_update_interval: 250, exploration_fraction: 0.1, n_steps: 3}
   stats: {bootstrap_reps: 10000}
   tune:                       # sb3-metashape tune --method <name> --case <case>: each method's own settings over
