@@ -25,7 +25,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sb3_metashape.experiments.methods import ORACLE_SCALES, scaled_oracle_name  # noqa: E402
+from sb3_metashape.experiments.methods import SCALED_ORACLES  # noqa: E402
 from sb3_metashape.experiments.report import LIMITS, method_label  # noqa: E402
 from sb3_metashape.tasks import GridMazes, Task  # noqa: E402
 
@@ -36,16 +36,15 @@ __all__ = ["FIGURE2_FILE", "FIGURE4A_METHODS", "FIGURE4C_METHODS", "ORACLE_SCALE
 FIGURE2_FILE = "figure2_mazes_value_map.png"
 FIGURE4A_METHODS = ("ours", "manhattan", "euclidean", "no_shaping", "oracle")
 FIGURE4C_METHODS = ("ours", "pearl", "mql", "ours_pearl", "ours_mql")
-_SCALED_ORACLES = tuple(map(scaled_oracle_name, ORACLE_SCALES))
 #: the figure of what a potential's scale costs: ``Phi = c V*`` beside OURS and NO SHAPING (not in the paper)
-ORACLE_SCALE_METHODS = ("ours", "no_shaping", "oracle", *_SCALED_ORACLES)
+ORACLE_SCALE_METHODS = ("ours", "no_shaping", "oracle", *SCALED_ORACLES)
 _COLORS = {"ours": "tab:red", "no_shaping": "tab:gray", "naive_averaging": "tab:blue",
            "rainbow_naive_averaging": "tab:cyan", "mddqn": "tab:green", "vanilla_maml": "tab:purple",
            "manhattan": "tab:orange", "euclidean": "tab:brown", "random_noise": "tab:pink",
            "random_network": "tab:olive", "oracle": "black", "policy_maml": "gold", "norml": "navy",
            "lirpg_meta": "lime", "pearl": "teal", "ours_pearl": "darkred",
            "mql": "magenta", "ours_mql": "indigo",
-           **dict(zip(_SCALED_ORACLES, ("silver", "darkgray", "dimgray")))}
+           **dict(zip(SCALED_ORACLES, ("silver", "darkgray", "dimgray")))}
 
 
 def learning_curves(summary: dict[str, Any], path: Path, title: str, methods: tuple[str, ...] | None = None) -> Path:
@@ -129,11 +128,11 @@ def domain_figures(summary: dict[str, Any], domain: str, case: str, folder: Path
         return [learning_curves(summary, folder / "figure4b_cartpoles_continuous_ddpg.png",
                                 "continuous CartPoles: DDPG, shaping only")]
     paths = [learning_curves(summary, folder / f"figure3_{domain}_{case}.png", f"{domain}, {case}",
-                             tuple(name for name in summary["methods"] if name not in _SCALED_ORACLES))]
+                             tuple(name for name in summary["methods"] if name not in SCALED_ORACLES))]
     if domain == "mazes" and case == "shaping":
         paths.append(learning_curves(summary, folder / "figure4a_mazes_hand_designed.png",
                                      "mazes: hand-designed shaping vs OURS", FIGURE4A_METHODS))
-    if set(_SCALED_ORACLES) & set(summary["methods"]):
+    if set(SCALED_ORACLES) & set(summary["methods"]):
         paths.append(learning_curves(summary, folder / f"oracle_scale_{domain}.png",
                                      f"{domain}: Phi = c V* at several scales c", ORACLE_SCALE_METHODS))
     if case == "adaptation" and set(FIGURE4C_METHODS[1:]) & set(summary["methods"]):

@@ -51,10 +51,10 @@ from sb3_metashape.shaping.wrappers import Potential
 from sb3_metashape.tasks import GridMazes, Task, TaskSet
 from sb3_metashape.tasks.meta_batch import MetaBatchVecEnv
 
-__all__ = ["Adaptation", "Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "ORACLE_SCALES",
+__all__ = ["Adaptation", "Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "SCALED_ORACLES",
            "OWN_AGENT_SECTIONS", "SHARED_META_SETTINGS", "method_meta_settings", "OraclePotential",
            "SHARED_AGENT_SETTINGS", "PolicyGradientMetaTraining", "ScaledPotential", "agent_arguments", "get_method",
-           "meta_test_agent_kwargs", "method_agent_kwargs", "policy_kwargs", "scaled_oracle_name"]
+           "meta_test_agent_kwargs", "method_agent_kwargs", "policy_kwargs"]
 
 MODEL_FILE = "model.zip"
 #: a long meta-training's state while it runs (hidden: not an artifact of the job)
@@ -344,13 +344,9 @@ class ScaledPotential:
         return self.scale * np.asarray(self.potential(observations))
 
 
-#: the factors ``c`` of the scaled oracles ``Phi = c V*``: what a potential's scale alone costs an agent
-ORACLE_SCALES = (0.25, 0.5, 2.0)
-
-
-def scaled_oracle_name(scale: float) -> str:
-    """The registry name of ``Phi = scale * V*``: ``oracle_x0.25``, ``oracle_x2``."""
-    return f"oracle_x{scale:g}"
+#: the scaled oracles ``Phi = c V*`` by registry name (``oracle_x0.25``: c = 0.25): what a potential's scale alone
+#: costs an agent
+SCALED_ORACLES = {f"oracle_x{scale:g}": scale for scale in (0.25, 0.5, 2.0)}
 
 
 def _scaled_oracle(scale: float) -> PotentialFn:
@@ -510,9 +506,9 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            description="V head of a randomly initialised MD3QN"),
     Method("oracle", None, _oracle, None, ("shaping",), frozenset(ORACLES),
            description="Phi = V* (the limit; not in the paper)"),
-    *(Method(scaled_oracle_name(scale), None, _scaled_oracle(scale), None, ("shaping",), MAZES,
+    *(Method(name, None, _scaled_oracle(scale), None, ("shaping",), MAZES,
              description=f"Phi = {scale:g} V*: V*'s ranks at another scale (a reference; not in the paper)")
-      for scale in ORACLE_SCALES),
+      for name, scale in SCALED_ORACLES.items()),
 ]}
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sb3_metashape.experiments.methods import ORACLE_SCALES, scaled_oracle_name
+from sb3_metashape.experiments.methods import SCALED_ORACLES
 from sb3_metashape.experiments.prior_quality import METRICS
 from sb3_metashape.experiments.stats import (ONE_ACTION_SHARE, REFERENCE, describe_interval, is_beaten, ours_beats,
                                             separates)
@@ -16,7 +16,7 @@ __all__ = ["LIMITS", "method_label", "render_report", "seeds_text"]
 
 #: methods that are references, not baselines (OURS is not expected to beat them): ``Phi = V*`` at its own scale
 #: and at others
-LIMITS = frozenset({"oracle", *map(scaled_oracle_name, ORACLE_SCALES)})
+LIMITS = frozenset({"oracle", *SCALED_ORACLES})
 
 
 def _quartile_text(entry: dict[str, Any]) -> str:
@@ -27,7 +27,7 @@ def _quartile_text(entry: dict[str, Any]) -> str:
 PAPER_NAMES = {"rainbow_naive_averaging": "RAINBOW + NAIVE AVERAGING", "policy_maml": "POLICY-BASED MAML",
                "lirpg_meta": "LIRPG-META", "pearl": "PEARL", "ours_pearl": "OURS + PEARL",
                "mql": "MQL", "ours_mql": "OURS + MQL",
-               **{scaled_oracle_name(scale): f"ORACLE x{scale:g}" for scale in ORACLE_SCALES}}
+               **{name: f"ORACLE x{scale:g}" for name, scale in SCALED_ORACLES.items()}}
 
 
 def method_label(name: str) -> str:
@@ -227,7 +227,7 @@ def _prior_quality_text(quality: dict[str, Any]) -> list[str]:
 def _scale_cost_text(summary: dict[str, Any]) -> list[str]:
     """The oracle at several scales (``Phi = c V*``) beside each meta-learned prior's own scale near the end: what a
     potential's scale alone costs the agent, and where each prior's scale lies on that line."""
-    methods, scales = summary["methods"], {"oracle": 1.0, **{scaled_oracle_name(c): c for c in ORACLE_SCALES}}
+    methods, scales = summary["methods"], {"oracle": 1.0, **SCALED_ORACLES}
     lines = ["", "## What a potential's scale costs: Phi = c V*", "",
              "ORACLE x c has V*'s ranks at c times its scale. Each meta-learned prior's scale is its median value at "
              "the states one step before termination over the reference's there (prior quality, below). IQM AUC with "
@@ -313,7 +313,7 @@ def render_report(summary: dict[str, Any]) -> str:
                   f"Spearman correlation of the meta-learned V_theta (OURS) with the true V* over the cells of each "
                   f"test maze: median {correlation['median']:.3f}, mean {correlation['mean']:.3f} over "
                   f"{correlation['n_maps']} test mazes of all seeds."]
-    if set(map(scaled_oracle_name, ORACLE_SCALES)) & set(methods):
+    if set(SCALED_ORACLES) & set(methods):
         lines += _scale_cost_text(summary)
     if "prior_quality" in summary:
         lines += _prior_quality_text(summary["prior_quality"])
