@@ -45,6 +45,7 @@ from sb3_metashape.experiments.cli import parse_seeds
 from sb3_metashape.experiments.config import load_config
 from sb3_metashape.experiments.prior_quality import ReferenceValues, controller_actions, reference_values, task_quality
 from sb3_metashape.experiments.stats import quartiles
+from sb3_metashape.shaping import ScaledPotential
 from sb3_metashape.tasks import CartPoles
 from sb3_metashape.tasks.cartpoles import CartPolesVecEnv
 
@@ -82,16 +83,6 @@ VARIANTS: dict[str, Variant] = {
     "prior_alpha_0.1": Variant(meta=MetaVariant(inner_learning_rate=0.1)),
     "prior_alpha_0.001": Variant(meta=MetaVariant(inner_learning_rate=0.001)),
 }
-
-
-class ScaledPotential:
-    """``c * Phi``: still a potential, so shaping by it keeps the optimal policies."""
-
-    def __init__(self, prior: Prior, scale: float) -> None:
-        self.prior, self.scale, self.gamma = prior, scale, prior.gamma
-
-    def __call__(self, observations: np.ndarray) -> np.ndarray:
-        return self.scale * self.prior(observations)
 
 
 def distribution() -> CartPoles:

@@ -35,7 +35,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecTransposeImage
 from sb3_metashape import MetaDQN, PotentialShapingWrapper, Prior, priors
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.experiments.config import load_config
-from sb3_metashape.experiments.methods import OraclePotential, method_agent_kwargs, method_meta_settings
+from sb3_metashape.experiments.methods import method_agent_kwargs, method_meta_settings
+from sb3_metashape.shaping import OraclePotential
 from sb3_metashape.tasks import GridMazes
 
 #: each variant's label and the sweep method whose tuned settings its DQN takes

@@ -6,7 +6,8 @@ import pytest
 from sb3_metashape import Rainbow
 from sb3_metashape.experiments.domains import CASES, DOMAIN_NAMES, get_domain
 from sb3_metashape.experiments.evaluation import meta_test
-from sb3_metashape.experiments.methods import METHODS, OraclePotential, ScaledPotential
+from sb3_metashape.experiments.methods import METHODS
+from sb3_metashape.shaping import ScaledPotential
 from sb3_metashape.tasks import GridMazes
 
 CONFIG = {
@@ -44,14 +45,6 @@ def test_the_scaled_oracles_are_c_v_star_on_mazes_only():
         assert isinstance(potential, ScaledPotential) and gamma == ctx.distribution.gamma
         np.testing.assert_allclose(potential(observations), scale * values)
         assert METHODS[name].cases == ("shaping",) and not METHODS[name].applies_to("minigrid", "shaping")
-
-
-def test_oracle_potential_is_v_star_at_the_agent_cell():
-    dist = GridMazes()
-    task = dist.task(3)
-    values = GridMazes.optimal_values(task)
-    cells, observations = GridMazes.free_cell_observations(task)
-    np.testing.assert_allclose(OraclePotential(task)(observations), values[cells[:, 0], cells[:, 1]])
 
 
 @pytest.mark.parametrize("domain_name", ["cartpoles", "mazes"])

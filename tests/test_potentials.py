@@ -1,4 +1,5 @@
-"""The section 5.2 baselines: RandomNoisePotential and RandomNetworkPotential."""
+"""The section 5.2 baselines (RandomNoisePotential, RandomNetworkPotential) and the references (OraclePotential,
+ScaledPotential)."""
 
 from __future__ import annotations
 
@@ -10,9 +11,15 @@ from gymnasium import spaces
 from stable_baselines3.common.env_checker import check_env
 from torch import nn
 
-from sb3_metashape.shaping.potentials import RandomNetworkPotential, RandomNoisePotential
+from sb3_metashape.shaping.potentials import (
+    OraclePotential,
+    RandomNetworkPotential,
+    RandomNoisePotential,
+    ScaledPotential,
+)
 from sb3_metashape.shaping.prior import Prior
 from sb3_metashape.shaping.wrappers import PotentialShapingWrapper
+from sb3_metashape.tasks import GridMazes
 
 CARTPOLE = gym.make("CartPole-v1").observation_space
 OBS = np.random.default_rng(0).normal(size=(64, 4)).astype(np.float32)
@@ -97,3 +104,41 @@ def test_random_network_in_the_wrapper():
     next_obs, reward, terminated, _, info = env.step(1)
     phi = [prior.value(o) for o in (obs, next_obs)]  # what the wrapper asks; a batch agrees only to float32 rounding
     assert not terminated and reward == info["original_reward"] + 0.9 * phi[1] - phi[0]
+
+
+def test_oracle_potential_is_v_star_at_the_agent_cell():
+    task = GridMazes().task(3)
+    values = GridMazes.optimal_values(task)
+    cells, observations = GridMazes.free_cell_observations(task)
+    np.testing.assert_allclose(OraclePotential(task)(observations), values[cells[:, 0], cells[:, 1]])
+
+
+def test_oracle_shaping_is_gamma_v_star_next_minus_v_star_with_the_mazes_gamma():
+    """The wrapper takes the oracle's own gamma, the one V* discounts with; V* of the goal (terminal) counts as 0."""
+    task = GridMazes(gamma=0.9).task(3)
+    values = GridMazes.optimal_values(task)
+
+    def v_star(observation: np.ndarray) -> float:
+        return float(values.reshape(-1)[observation[..., 2].reshape(-1).argmax()])
+
+    env = PotentialShapingWrapper(task.make_env(), OraclePotential(task))
+    observation, _ = env.reset(seed=0)
+    rng, terminated, steps = np.random.default_rng(0), False, 0
+    while not terminated and steps < 200:
+        next_observation, shaped, terminated, truncated, info = env.step(int(rng.integers(4)))
+        expected = info["original_reward"] + 0.9 * (0.0 if terminated else v_star(next_observation)) - v_star(observation)
+        assert shaped == pytest.approx(expected, abs=1e-12)
+        observation, steps = (env.reset()[0] if truncated else next_observation), steps + 1
+    assert steps > 1
+
+
+def test_scaled_potential_is_c_times_the_potential_and_keeps_its_gamma():
+    prior = RandomNetworkPotential(CARTPOLE, seed=0, gamma=0.95)
+    half = ScaledPotential(prior, 0.5)
+    np.testing.assert_allclose(half(OBS), 0.5 * prior(OBS))
+    assert half.gamma == 0.95 and ScaledPotential(np.sum, 2.0).gamma is None  # a plain callable has none
+    env = PotentialShapingWrapper(gym.make("CartPole-v1"), half)  # the prior's gamma, through the scaled potential
+    assert env.gamma == 0.95
+    for scale in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="finite"):
+            ScaledPotential(prior, scale)

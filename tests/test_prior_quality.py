@@ -20,7 +20,7 @@ from scipy.stats import spearmanr
 from sb3_metashape import MetaDQN, Prior
 from sb3_metashape.experiments.cli import PRIOR_QUALITY_DOMAINS, main
 from sb3_metashape.experiments.config import load_config
-from sb3_metashape.experiments.methods import OraclePotential
+from sb3_metashape.shaping import OraclePotential
 from sb3_metashape.experiments.prior_quality import (
     REFERENCES,
     cartpole_reference_values,

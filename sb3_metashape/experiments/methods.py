@@ -40,20 +40,22 @@ from sb3_metashape.meta_dqn.naive_averaging import NaiveAveragingDQN
 from sb3_metashape.lirpg import IntrinsicReward, LIRPGMeta
 from sb3_metashape.policy_maml import NoRML, PolicyMAML
 from sb3_metashape.shaping.potentials import (
+    OraclePotential,
     RandomNetworkPotential,
     RandomNoisePotential,
+    ScaledPotential,
     euclidean_potential,
     manhattan_potential,
 )
 from sb3_metashape.shaping.prior import Prior
 from sb3_metashape.rainbow import Rainbow
 from sb3_metashape.shaping.wrappers import Potential
-from sb3_metashape.tasks import GridMazes, Task, TaskSet
+from sb3_metashape.tasks import Task, TaskSet
 from sb3_metashape.tasks.meta_batch import MetaBatchVecEnv
 
 __all__ = ["Adaptation", "Method", "MetaTrained", "METHODS", "MultiTaskMetaTraining", "SCALED_ORACLES",
-           "OWN_AGENT_SECTIONS", "SHARED_META_SETTINGS", "method_meta_settings", "OraclePotential",
-           "SHARED_AGENT_SETTINGS", "PolicyGradientMetaTraining", "ScaledPotential", "agent_arguments", "get_method",
+           "OWN_AGENT_SECTIONS", "SHARED_META_SETTINGS", "method_meta_settings",
+           "SHARED_AGENT_SETTINGS", "PolicyGradientMetaTraining", "agent_arguments", "get_method",
            "meta_test_agent_kwargs", "method_agent_kwargs", "policy_kwargs"]
 
 MODEL_FILE = "model.zip"
@@ -300,21 +302,6 @@ def _random_network(ctx: Context, folder: Path | None, task: Task) -> tuple[Pote
     return potential, dist.gamma
 
 
-class OraclePotential:
-    """ORACLE shaping: ``Phi = V*`` of the maze (Theorem 1's best potential), read at the agent's cell.
-
-    :param task: the GridMazes task whose true values are used
-    """
-
-    def __init__(self, task: Task) -> None:
-        self.values = GridMazes.optimal_values(task)
-
-    def __call__(self, observations: np.ndarray) -> np.ndarray:
-        agent = np.asarray(observations)[..., 2] > 0  # channel 2 marks the agent
-        flat = agent.reshape(len(agent), -1).argmax(axis=1)
-        return self.values.reshape(-1)[flat]
-
-
 def _layout_oracle(task: Task) -> Potential:
     from sb3_metashape.tasks.minigrid import LayoutOraclePotential  # only MiniGrid needs minigrid
 
@@ -327,21 +314,6 @@ ORACLES: dict[str, Callable[[Task], Potential]] = {"mazes": OraclePotential, "mi
 
 def _oracle(ctx: Context, folder: Path | None, task: Task) -> tuple[Potential, float]:
     return ORACLES[ctx.domain.name](task), ctx.distribution.gamma
-
-
-class ScaledPotential:
-    """``Phi = c * potential``: a potential with another scale and the same ranks of states.
-
-    :param potential: the potential to scale
-    :param scale: the factor ``c``
-    """
-
-    def __init__(self, potential: Potential, scale: float) -> None:
-        self.potential = potential
-        self.scale = scale
-
-    def __call__(self, observations: np.ndarray) -> np.ndarray:
-        return self.scale * np.asarray(self.potential(observations))
 
 
 #: the scaled oracles ``Phi = c V*`` by registry name (``oracle_x0.25``: c = 0.25): what a potential's scale alone

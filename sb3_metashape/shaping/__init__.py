@@ -1,9 +1,11 @@
-"""Potential-based reward shaping (the paper's Definition 1): the wrappers, the saved prior ``V_theta`` and the
-baseline potentials."""
+"""Potential-based reward shaping (the paper's Definition 1): the wrappers, the saved prior ``V_theta``, the
+baseline potentials and the references (``V*``, a potential at another scale)."""
 
 from sb3_metashape.shaping.potentials import (
+    OraclePotential,
     RandomNetworkPotential,
     RandomNoisePotential,
+    ScaledPotential,
     euclidean_potential,
     manhattan_potential,
 )
@@ -18,6 +20,7 @@ from sb3_metashape.shaping.wrappers import (
 )
 
 __all__ = [
+    "OraclePotential",
     "OuterEpisodeStatisticsWarning",
     "Potential",
     "PotentialShapingWrapper",
@@ -25,6 +28,7 @@ __all__ = [
     "PriorFileError",
     "RandomNetworkPotential",
     "RandomNoisePotential",
+    "ScaledPotential",
     "VecPotentialShaping",
     "euclidean_potential",
     "manhattan_potential",

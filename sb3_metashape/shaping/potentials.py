@@ -1,5 +1,5 @@
-"""Baseline potentials: random noise and a random network (the section 5.2 ablation), and the hand-designed maze
-distances (section 5.4)."""
+"""Baseline potentials: random noise and a random network (the section 5.2 ablation), the hand-designed maze
+distances (section 5.4), the maze's true ``V*`` (ORACLE, the limit) and any potential at another scale."""
 
 from __future__ import annotations
 
@@ -13,9 +13,12 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Flatten
 from stable_baselines3.common.vec_env import VecTransposeImage
 
 from sb3_metashape.shaping.prior import Prior
-from sb3_metashape.tasks.mazes import AGENT, GOAL
+from sb3_metashape.shaping.wrappers import Potential
+from sb3_metashape.tasks.base import Task
+from sb3_metashape.tasks.mazes import AGENT, GOAL, GridMazes
 
-__all__ = ["RandomNoisePotential", "RandomNetworkPotential", "manhattan_potential", "euclidean_potential"]
+__all__ = ["RandomNoisePotential", "RandomNetworkPotential", "manhattan_potential", "euclidean_potential",
+           "OraclePotential", "ScaledPotential"]
 
 
 class RandomNoisePotential:
@@ -118,3 +121,61 @@ def euclidean_potential(obs: np.ndarray) -> np.ndarray:
     """
     offsets, size = _agent_goal_offsets(obs)
     return (-np.sqrt((offsets**2).sum(axis=1)) / (np.sqrt(2.0) * (size - 1))).astype(np.float32)
+
+
+# --- references: the true values, and a potential's scale -----------------------------------------------------
+class OraclePotential:
+    """ORACLE shaping: ``Phi = V*`` of a maze (Theorem 1's best potential), read at the agent's cell.
+
+    It carries the maze distribution's gamma, the one ``V*`` discounts with:
+
+    >>> from sb3_metashape import PotentialShapingWrapper
+    >>> from sb3_metashape.tasks import GridMazes
+    >>> task = GridMazes().task(0)
+    >>> env = PotentialShapingWrapper(task.make_env(), OraclePotential(task))
+
+    :param task: a :class:`~sb3_metashape.tasks.GridMazes` task, whose
+        :meth:`~sb3_metashape.tasks.GridMazes.optimal_values` are the potential
+    """
+
+    def __init__(self, task: Task) -> None:
+        self.values = GridMazes.optimal_values(task)
+        self.gamma = task.distribution.gamma
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        """``V*`` at the agent's cell of each observation.
+
+        :param observations: channel-last maze observations, shape ``(n, size, size, 3)``
+        :return: ``n`` values
+        """
+        agent = np.asarray(observations)[..., AGENT] > 0
+        flat = agent.reshape(len(agent), -1).argmax(axis=1)
+        return self.values.reshape(-1)[flat]
+
+
+class ScaledPotential:
+    """``Phi = c * potential``: the same ranks of states at another scale, still a potential, so shaping by it keeps
+    the optimal policies. It carries the potential's ``gamma`` if it has one (a :class:`~sb3_metashape.Prior` does).
+
+    >>> from sb3_metashape.tasks import GridMazes
+    >>> task = GridMazes().task(0)
+    >>> half_v_star = ScaledPotential(OraclePotential(task), 0.5)   # perfect ranks, half the scale
+
+    :param potential: the potential to scale: a :class:`~sb3_metashape.Prior` or a callable on observation batches
+    :param scale: the factor ``c``, a finite number
+    """
+
+    def __init__(self, potential: Potential, scale: float) -> None:
+        if not np.isfinite(scale):
+            raise ValueError(f"scale must be a finite number, got {scale}")
+        self.potential = potential
+        self.scale = float(scale)
+        self.gamma = getattr(potential, "gamma", None)
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        """``c`` times the potential of each observation.
+
+        :param observations: a batch of observations
+        :return: the scaled values
+        """
+        return self.scale * np.asarray(self.potential(observations))
