@@ -82,10 +82,14 @@ def meta_train(train: list, split_seed: int, args: argparse.Namespace) -> Path:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--maps", type=int, default=8, help="unseen maps, the first of the prior's held-out maps")
-    parser.add_argument("--test-timesteps", type=int, default=20_000,
-                        help="env steps of each DQN run (the paper sweep's 5000 gradient steps x 4)")
-    parser.add_argument("--eval-freq", type=int, default=1_000, help="env steps between evaluations")
-    parser.add_argument("--eval-episodes", type=int, default=3, help="greedy episodes per evaluation")
+    protocol = load_config("mazes", "paper")["test"]
+    env_steps_per_update = protocol["agent"]["train_freq"]  # SB3's DQN: one gradient step per train_freq env steps
+    parser.add_argument("--test-timesteps", type=int, default=protocol["total_gradient_steps"] * env_steps_per_update,
+                        help="env steps of each DQN run (default: the paper sweep's horizon, 20k)")
+    parser.add_argument("--eval-freq", type=int, default=protocol["eval_interval"] * env_steps_per_update,
+                        help="env steps between evaluations (default: the paper sweep's interval, 2000)")
+    parser.add_argument("--eval-episodes", type=int, default=protocol["n_eval_episodes"],
+                        help="greedy episodes per evaluation (default: the paper sweep's, 3)")
     parser.add_argument("--meta-train", action="store_true",
                         help="meta-train the prior from scratch (the shipped prior's command) instead of loading it")
     parser.add_argument("--meta-timesteps", type=int, default=None,
