@@ -5,6 +5,7 @@ from gymnasium import spaces
 
 from sb3_metashape.meta_dqn.maml import double_dqn_targets
 from sb3_metashape.meta_dqn.policies import CnnPolicy, MD3QNPolicy, MlpPolicy, dueling_q
+from sb3_metashape.rainbow import MlpPolicy as RainbowMlpPolicy
 from sb3_metashape.shaping.prior import Prior
 
 OBS = spaces.Box(-5, 5, (4,), np.float32)
@@ -80,3 +81,24 @@ def test_double_dqn_target_matches_hand_computation():
     y = double_dqn_targets(online, target, rewards, dones, discounts)
     # row 0: online argmax = action 1 -> target 20; row 1 terminal -> reward only
     assert y.tolist() == pytest.approx([1.0 + 0.729 * 20.0, 2.0])
+
+
+@pytest.mark.parametrize("policy_class", [MlpPolicy, RainbowMlpPolicy], ids=["md3qn", "rainbow"])
+def test_set_training_mode_sets_every_online_module_and_skips_a_mode_already_set(policy_class, monkeypatch):
+    """Every module of the online network follows the mode, the target network stays in eval mode, and a call that
+    changes nothing does not walk the module tree again."""
+    policy = policy_class(OBS, ACT, lambda _: 1e-3)
+    for mode in (True, False, True):
+        policy.set_training_mode(mode)
+        assert policy.training == mode and all(m.training == mode for m in policy.q_net.modules())
+        assert not any(m.training for m in policy.q_net_target.modules())
+    walks = []
+    monkeypatch.setattr(policy.q_net, "set_training_mode", lambda mode: walks.append(mode))
+    policy.set_training_mode(True)
+    assert walks == []
+    policy.set_training_mode(False)
+    assert walks == [False]
+    policy.q_net.training = True  # the online network's mode changed behind the policy's back: set it again
+    policy.training = False
+    policy.set_training_mode(False)
+    assert walks == [False, False]

@@ -16,6 +16,7 @@ from stable_baselines3.dqn.policies import DQNPolicy, QNetwork
 from torch import nn
 
 from sb3_metashape.common.modules import AppendFixedContext, MaxOverActions, SqueezeLast
+from sb3_metashape.common.policies import OnlineNetworkTrainingMode
 
 __all__ = ["MD3QNetwork", "MD3QNPolicy", "MlpPolicy", "CnnPolicy", "dueling_q"]
 
@@ -114,7 +115,7 @@ class MD3QNetwork(QNetwork):
         return data
 
 
-class MD3QNPolicy(DQNPolicy):
+class MD3QNPolicy(OnlineNetworkTrainingMode, DQNPolicy):
     """DQN policy whose Q-network is an :class:`MD3QNetwork` (online and target), as SB3's ``DQNPolicy``.
 
     :param net_arch: trunk hidden layers; default ``[32, 32]`` for flat observations (the paper's CartPole net) and

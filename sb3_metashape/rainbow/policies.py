@@ -9,6 +9,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Flatten
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
+from sb3_metashape.common.policies import OnlineNetworkTrainingMode
 from sb3_metashape.rainbow.noisy import NoisyMLP
 
 
@@ -133,7 +134,7 @@ class RainbowNetwork(BasePolicy):
         return data
 
 
-class RainbowPolicy(BasePolicy):
+class RainbowPolicy(OnlineNetworkTrainingMode, BasePolicy):
     """
     Policy class with online and target :class:`RainbowNetwork` for Rainbow.
 
@@ -270,16 +271,6 @@ class RainbowPolicy(BasePolicy):
             )
         )
         return data
-
-    def set_training_mode(self, mode: bool) -> None:
-        """
-        Put the policy in either training or evaluation mode (affects batch norm / dropout only;
-        parameter noise is controlled by ``deterministic`` / ``noise``).
-
-        :param mode: if true, set to training mode, else set to evaluation mode
-        """
-        self.q_net.set_training_mode(mode)
-        self.training = mode
 
 
 MlpPolicy = RainbowPolicy
