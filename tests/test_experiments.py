@@ -23,7 +23,7 @@ from sb3_metashape.experiments.domains import DOMAIN_NAMES, get_domain
 from sb3_metashape.experiments.report import method_label, render_report
 from sb3_metashape.experiments.results import CountsMismatchError, ResultFileError
 from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, PRIOR_QUALITY, JobError, plan
-from sb3_metashape.experiments.stats import Curves, auc, ours_beats, summarize
+from sb3_metashape.experiments.stats import Curves, auc, describe_interval, ours_beats, summarize
 
 def reproduce(out: Path, domain: str = "cartpoles", case: str = "shaping", **kwargs):
     kwargs.setdefault("seeds", [0])
@@ -230,6 +230,38 @@ def test_the_greedy_policys_top_action_share_is_measured_on_its_evaluation_steps
         evaluation._evaluate_due()
         shares.append(evaluation.top_action_share[0])
     assert shares[0] == 1.0 and 0.5 <= shares[1] < 0.9
+
+
+def test_share_of_oracle_is_the_iqm_auc_over_oracles(cartpoles):
+    """How close a method comes to the limit: IQM AUC over ORACLE's, the IQM by hand (the mean of the middle half of
+    the 8 AUCs); a CI that holds it; in the report's table; absent without an ORACLE."""
+    steps = np.array([0, 10])
+    rng = np.random.default_rng(0)
+    oracle_returns = rng.uniform(1, 2, size=(2, 4, 2))
+    methods = {"ours": Curves(steps, 0.5 * oracle_returns, (0, 1), np.arange(8).reshape(2, 4)),
+               "oracle": Curves(steps, oracle_returns, (0, 1), np.arange(8).reshape(2, 4)),
+               "no_shaping": Curves(steps, rng.uniform(0, 1, size=(2, 4, 2)), (0, 1), np.arange(8).reshape(2, 4))}
+    counts = {"meta_train": None, "meta_test": {"env_steps": [1, 1], "updates": [1, 1]}}
+    summary = summarize(methods, dict.fromkeys(methods, counts), {"stats": {"bootstrap_reps": 200}})
+
+    def iqm_by_hand(curves):
+        return np.sort(auc(curves).reshape(-1))[2:6].mean()
+
+    for name in ("ours", "no_shaping"):
+        share = summary["methods"][name]["share_of_oracle_auc"]
+        expected = iqm_by_hand(methods[name]) / iqm_by_hand(methods["oracle"])
+        assert share["point"] == pytest.approx(expected, abs=1e-6) and share["ci_low"] <= expected <= share["ci_high"]
+    ours = summary["methods"]["ours"]["share_of_oracle_auc"]
+    assert ours["point"] == 0.5 and ours["ci_low"] < 0.5 < ours["ci_high"]  # half of ORACLE's on every task
+    assert summary["methods"]["oracle"]["share_of_oracle_auc"] is None
+    _, report_summary = cartpoles
+    text = render_report({**report_summary, "methods": {**report_summary["methods"], **{
+        name: {**report_summary["methods"]["ours"], **entry} for name, entry in summary["methods"].items()}}})
+    assert f"| OURS | {describe_interval(ours)} |" in text.split("IQM AUC over ORACLE's")[1]
+    del methods["oracle"]
+    assert all(entry["share_of_oracle_auc"] is None for entry in summarize(
+        methods, dict.fromkeys(methods, counts), {"stats": {"bootstrap_reps": 100}})["methods"].values())
+    assert "over ORACLE's" not in render_report(report_summary)
 
 
 def test_combinations_compare_ours_plus_x_with_x_alone(cartpoles):

@@ -245,6 +245,18 @@ def _scale_cost_text(summary: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _share_of_oracle_text(methods: dict[str, Any]) -> list[str]:
+    """Each method's IQM AUC over ORACLE's: how close it comes to the limit (shaping with ``Phi = V*``)."""
+    lines = ["", "## How close each method comes to the limit: IQM AUC over ORACLE's", "",
+             "Each method's IQM AUC divided by ORACLE's (`Phi = V*`) on the same tasks, with its 95% CI (the two "
+             "resampled on their own, as for P(OURS > method)). 1 learns as fast as the true values make possible.",
+             "",
+             "| method | IQM AUC / ORACLE's [95% CI] |", "|---|---|"]
+    lines += [f"| {method_label(name)} | {describe_interval(entry['share_of_oracle_auc'])} |"
+              for name, entry in methods.items() if entry.get("share_of_oracle_auc")]
+    return lines
+
+
 def render_report(summary: dict[str, Any]) -> str:
     """The Markdown report of a sweep: its first line says which seeds are in and whether the sweep is complete, the
     next whether the scale can rank methods (the gates).
@@ -313,6 +325,8 @@ def render_report(summary: dict[str, Any]) -> str:
                   f"Spearman correlation of the meta-learned V_theta (OURS) with the true V* over the cells of each "
                   f"test maze: median {correlation['median']:.3f}, mean {correlation['mean']:.3f} over "
                   f"{correlation['n_maps']} test mazes of all seeds."]
+    if any(entry.get("share_of_oracle_auc") for entry in methods.values()):
+        lines += _share_of_oracle_text(methods)
     if set(SCALED_ORACLES) & set(methods):
         lines += _scale_cost_text(summary)
     if "prior_quality" in summary:

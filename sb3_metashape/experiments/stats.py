@@ -31,10 +31,13 @@ from sb3_metashape.experiments.domains import CASES
 
 __all__ = ["Curves", "collect_curves", "auc", "final_return", "quartiles", "summarize", "describe_interval",
            "separates", "is_beaten", "ours_beats", "case_gates", "validate_gates", "evaluate_gates", "can_rank",
-           "value_map_statistics", "one_action_falls", "REFERENCE", "COMBINATIONS", "GATE_METRICS", "ONE_ACTION_SHARE"]
+           "value_map_statistics", "one_action_falls", "REFERENCE", "ORACLE", "COMBINATIONS", "GATE_METRICS",
+           "ONE_ACTION_SHARE"]
 
 #: the method whose improvement over the others is measured
 REFERENCE = "ours"
+#: the limit of the shaping case, where a domain has one: ``Phi = V*``
+ORACLE = "oracle"
 #: OURS combined with a context method, and that method alone: the paper's Figure 4c claims each combination beats it
 COMBINATIONS = {"ours_pearl": "pearl", "ours_mql": "mql"}
 
@@ -141,17 +144,33 @@ def _bootstrap(estimates: dict[str, Any], func: Any, reps: int) -> dict[str, dic
     return intervals
 
 
+def _two_sample(pairs: dict[str, tuple[np.ndarray, np.ndarray]], statistic: Any,
+                reps: int) -> dict[str, dict[str, float]]:
+    """``statistic(X, Y)`` with its 95% CI for each ``(X, Y)`` pair of ``(seeds, tasks)`` scores, X and Y each
+    resampled on its own (rliable's stratified independent bootstrap, seeds as strata)."""
+    rliable_pairs = {name: (_rliable_scores(x), _rliable_scores(y)) for name, (x, y) in pairs.items()}
+    return _bootstrap(rliable_pairs, lambda x, y: np.array([statistic(x, y)]), reps)
+
+
 def _improvement(pairs: dict[str, tuple[np.ndarray, np.ndarray]], reps: int) -> dict[str, dict[str, float]]:
-    """P(X > Y) with its 95% CI for each ``(X, Y)`` pair of ``(seeds, tasks)`` scores (rliable, seeds as strata)."""
+    """P(X > Y) with its 95% CI for each ``(X, Y)`` pair of ``(seeds, tasks)`` scores."""
     from rliable import metrics
 
-    rliable_pairs = {name: (_rliable_scores(x), _rliable_scores(y)) for name, (x, y) in pairs.items()}
-    return _bootstrap(rliable_pairs, lambda x, y: np.array([metrics.probability_of_improvement(x, y)]), reps)
+    return _two_sample(pairs, metrics.probability_of_improvement, reps)
+
+
+def _share_of_oracle(aucs: dict[str, np.ndarray], reps: int) -> dict[str, dict[str, float]]:
+    """IQM AUC of each method over ORACLE's on the same tasks, with its 95% CI: how close it comes to the limit."""
+    from rliable import metrics
+
+    pairs = {name: (scores, aucs[ORACLE]) for name, scores in aucs.items() if name != ORACLE}
+    return _two_sample(pairs, lambda x, y: metrics.aggregate_iqm(x) / metrics.aggregate_iqm(y), reps)
 
 
 def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], config: dict[str, Any]) -> dict[str, Any]:
-    """Per method: the paper's aggregate curves, AUC and final-return statistics, IQM with CIs, P(OURS > method);
-    and for each of :data:`COMBINATIONS` in the sweep with its method, P(OURS + X > X).
+    """Per method: the paper's aggregate curves, AUC and final-return statistics, IQM with CIs, P(OURS > method),
+    its IQM AUC over ORACLE's where the sweep has ORACLE (``share_of_oracle_auc``, ``None`` otherwise); and for each of
+    :data:`COMBINATIONS` in the sweep with its method, P(OURS + X > X).
 
     :param curves: each method's curves (all on the same seeds, tasks and checkpoints)
     :param counts: each method's checked counts (``meta_train`` and ``meta_test`` env steps and updates)
@@ -171,6 +190,9 @@ def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], conf
     improvement: dict[str, dict[str, float]] = {}
     if REFERENCE in curves:
         improvement = _improvement({n: (aucs[REFERENCE], a) for n, a in aucs.items() if n != REFERENCE}, reps)
+    share_of_oracle: dict[str, dict[str, float]] = {}
+    if ORACLE in curves and iqm_auc[ORACLE]["point"] > 0:
+        share_of_oracle = _share_of_oracle(aucs, reps)
     methods = {}
     for name, c in curves.items():
         entry: dict[str, Any] = {
@@ -181,6 +203,7 @@ def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], conf
             "iqm_auc": iqm_auc[name],
             "iqm_final_return": iqm_final[name],
             "probability_of_improvement": improvement.get(name),
+            "share_of_oracle_auc": share_of_oracle.get(name),
             "counts": counts[name],
             "n_seeds": len(c.seeds),
             "n_tasks": int(c.pooled.shape[0]),
