@@ -64,6 +64,9 @@ paper:                        # as cartpoles.yaml's paper block: the same meta-t
   split: {n_train: 500, n_test: 8}
   meta: {total_timesteps: 400000, steps_per_task: 200, gradient_steps: 50, batch_size: 32, buffer_size: 10000,
          target_update_interval: 2000}
+  method_meta:                # the inner step sizes tuned on the discrete CartPoles, whose meta-training this is
+    ours: {inner_learning_rate: 0.0003}   # (cartpoles.yaml's paper.method_meta:
+    mddqn: {inner_learning_rate: 0.0001}  # docs/results/paper/tuning/cartpoles-shaping-<name>-meta/TUNING.md)
   test:
     total_gradient_steps: 10000
     eval_interval: 500
