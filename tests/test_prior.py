@@ -20,6 +20,7 @@ from stable_baselines3.common.vec_env import VecTransposeImage
 from torch import nn
 
 import sb3_metashape.common.files
+import sb3_metashape.shaping.prior
 from sb3_metashape.common.extractors import MazeCNN
 from sb3_metashape.context.policies import ContextMD3QNetwork
 from sb3_metashape.meta_dqn.policies import MD3QNetwork
@@ -149,6 +150,40 @@ def test_value_sees_in_place_updates_and_survives_copies():
         np.testing.assert_allclose([clone.value(o) for o in obs], np.add(before, 2.0), rtol=1e-6)
         np.testing.assert_allclose(clone(obs), np.add(before, 2.0), rtol=1e-6)
         np.testing.assert_allclose([prior.value(o) for o in obs], np.add(before, 1.0), rtol=1e-6)
+
+
+def test_value_remembers_small_observations_until_the_weights_change(monkeypatch):
+    """A CNN prior's value() runs the network once per small observation (by shape, dtype and bytes), sees in-place
+    updates of the weights, forgets all at MEMO_SIZE, and does not remember observations of more than
+    MEMO_MAX_BYTES; copies start with nothing remembered."""
+    space = spaces.Box(0, 255, (8, 8, 3), np.uint8)
+    prior = Prior(*maze_cnn_network().prior_modules(), space, 0.9)
+    calls = []
+    prior.value_head.register_forward_hook(lambda module, args, out: calls.append(len(args[0])))
+    frames = batch(space, 3, seed=2)
+    expected = prior(frames)
+    calls.clear()
+    for _ in range(3):  # the value remembered is the one computed
+        assert [prior.value(frame) for frame in frames] == pytest.approx(expected, rel=1e-6, abs=1e-6)
+    assert calls == [1, 1, 1]
+    assert copy.deepcopy(prior)._memo == {}  # as pickle: __getstate__ leaves the memo out
+    first_layout = prior.value(frames[0])
+    assert prior.value(frames[0].transpose(2, 0, 1)) == pytest.approx(first_layout, rel=1e-6)  # channel-first: another key
+    assert prior.value(frames[0].astype(np.float32)) == pytest.approx(first_layout, rel=1e-6)  # another dtype
+    assert calls == [1, 1, 1, 1, 1]
+    with th.no_grad():
+        next(prior.value_head[-2].parameters()).add_(1.0)  # in place: the V layer's weights
+    updated = prior.value(frames[0])
+    assert updated == pytest.approx(prior(frames[:1])[0], rel=1e-6) and abs(updated - first_layout) > 1e-3
+    monkeypatch.setattr(sb3_metashape.shaping.prior, "MEMO_SIZE", 2)
+    prior._forget_values()
+    for frame in frames:  # the third forgets the first two
+        prior.value(frame)
+    assert len(prior._memo) == 1
+    big = RandomNetworkPotential(IMAGE, seed=1, n_actions=4)  # 64x64x3 frames: 12288 bytes, over MEMO_MAX_BYTES
+    frame = batch(IMAGE, 1)[0]
+    assert frame.nbytes > sb3_metashape.shaping.prior.MEMO_MAX_BYTES
+    assert big.value(frame) == big.value(frame) and big._memo == {}
 
 
 def test_networks_numpy_does_not_take_are_evaluated_by_torch():

@@ -38,7 +38,7 @@ from sb3_metashape.shaping._numpy_mlp import NumpyMLP, numpy_mlp
 from sb3_metashape.shaping.architecture import build_network, build_space, describe_network, describe_space
 from sb3_metashape.version import __version__
 
-__all__ = ["Prior", "PriorFileError", "check_gamma", "describe_space_mismatch"]
+__all__ = ["Prior", "PriorFileError", "check_gamma", "describe_space_mismatch", "MEMO_MAX_BYTES", "MEMO_SIZE"]
 
 _FORMAT = "sb3_metashape.Prior"
 _FORMAT_VERSION = 2
@@ -46,6 +46,11 @@ _PICKLED_FORMAT_VERSION = 1  # the networks as pickled modules: unpickling can r
 _HEADER = re.compile(re.escape(_FORMAT).encode("ascii") + rb" (\d+) sha256=([0-9a-f]{64})")
 _NETWORKS = ("features_extractor", "value_head")
 _PAYLOAD_KEYS = (*_NETWORKS, "observation_space", "gamma", "normalize_images", "transpose_images", "metadata")
+
+#: :meth:`Prior.value` remembers the values of observations of at most this many bytes
+MEMO_MAX_BYTES = 4096
+#: values :meth:`Prior.value` remembers before it starts again from none
+MEMO_SIZE = 65536
 
 
 class PriorFileError(ValueError):
@@ -108,8 +113,10 @@ class Prior:
 
     Batches are evaluated by torch under ``inference_mode``. :meth:`value`, the shaping wrapper's call for one
     observation, evaluates MLP priors on the CPU by numpy matrix-vector products
-    (:mod:`sb3_metashape.shaping._numpy_mlp`), every other prior by torch. The value of an observation alone and in
-    a batch agree to float32 rounding (about 1e-7 relative), not bit for bit: the kernels depend on the batch size.
+    (:mod:`sb3_metashape.shaping._numpy_mlp`), every other prior by torch; it remembers the values of observations of
+    at most :data:`MEMO_MAX_BYTES` bytes (a maze's or a MiniGrid layout's frames, which an agent sees again and
+    again). The value of an observation alone and in a batch agree to float32 rounding (about 1e-7 relative), not
+    bit for bit: the kernels depend on the batch size.
 
     :param features_extractor: module mapping preprocessed observations to features
     :param value_head: module mapping features to one value per observation (shape ``(n,)`` or ``(n, 1)``)
@@ -161,6 +168,7 @@ class Prior:
         self.metadata = dict(metadata or {})
         self.metadata.setdefault("package_version", __version__)
         self._mlp = self._compile_mlp()
+        self._forget_values()
         self._probe()
 
     # --- evaluation -----------------------------------------------------------------------------------
@@ -197,9 +205,28 @@ class Prior:
         :return: the value, a float
         """
         obs = np.asarray(observation)
-        if self._mlp is None or obs.shape != self.observation_space.shape:
+        if self._mlp is not None and obs.shape == self.observation_space.shape:
+            return self._mlp(obs.transpose(2, 0, 1) if self.transpose_images else obs, self._scale_images)
+        if obs.nbytes > MEMO_MAX_BYTES:
             return float(self(obs[None])[0])  # torch, and the batch's checks
-        return self._mlp(obs.transpose(2, 0, 1) if self.transpose_images else obs, self._scale_images)
+        version = self._weights_version()
+        if version != self._memo_version or len(self._memo) >= MEMO_SIZE:
+            self._forget_values(version)
+        key = (obs.shape, obs.dtype.str, obs.tobytes())
+        value = self._memo.get(key)
+        if value is None:
+            value = self._memo[key] = float(self(obs[None])[0])
+        return value
+
+    def _weights_version(self) -> tuple[int, ...]:
+        """torch's version counters of the networks' tensors: an in-place update of a weight changes them."""
+        return tuple(tensor._version for module in (self.features_extractor, self.value_head)
+                     for tensor in (*module.parameters(), *module.buffers()))
+
+    def _forget_values(self, version: tuple[int, ...] | None = None) -> None:
+        """Empty :meth:`value`'s memo (values by observation shape, dtype and bytes), made at weights ``version``."""
+        self._memo: dict[tuple[Any, ...], float] = {}
+        self._memo_version = version
 
     def _check_batch(self, obs: np.ndarray) -> bool:
         """Check the batch's shape; return whether it is channel-last images the network takes channel-first."""
@@ -268,17 +295,19 @@ class Prior:
         self.features_extractor.to(self.device)
         self.value_head.to(self.device)
         self._mlp = self._compile_mlp()
+        self._forget_values()
         return self
 
     def __getstate__(self) -> dict[str, Any]:
-        # The numpy layers are views of the parameters: rebuild them from the copied modules, never copy them.
-        state = dict(self.__dict__)
-        del state["_mlp"]
+        # The numpy layers are views of the parameters: rebuild them from the copied modules, never copy them. The
+        # copy remembers no values: its tensors' version counters start again.
+        state = {k: v for k, v in self.__dict__.items() if k not in ("_mlp", "_memo", "_memo_version")}
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._mlp = self._compile_mlp()
+        self._forget_values()
 
     # --- files ----------------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
