@@ -51,13 +51,13 @@ def test_meta_learned_prior_ranks_unseen_maze_cells_like_v_star():
     train, test = mazes.split(100, 10, seed=0)
     model = MetaDQN("CnnPolicy", train, seed=0, meta_batch_size=10, steps_per_task=50, gradient_steps=20,
                     batch_size=32, buffer_size=2000, exploration_fraction=0.5, target_update_interval=500)
-    model.learn(30_000)
+    model.learn(20_000)
     learned = np.mean([rank_correlation(model.prior(), task) for task in test])
     kwargs = mazes.policy_kwargs  # the same network as the meta-learned one
     random = [np.mean([rank_correlation(RandomNetworkPotential(mazes.observation_space, seed=seed, **kwargs), task)
                        for task in test]) for seed in range(3)]
     assert max(random) < 0.15, random
-    # measured with these settings: 0.55, 0.46, 0.28 for seeds 0, 1, 2; random networks: -0.10 to 0.03
+    # measured with these settings: 0.52 (0.29 after 15k env steps, 0.60 after 30k); random networks: -0.10 to 0.03
     assert learned > 0.2, learned
 
 
