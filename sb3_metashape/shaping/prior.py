@@ -2,27 +2,14 @@
 
 A prior holds the features extractor and V head of an MD3QN (or any network mapping preprocessed observations to
 one value), the observation space it was trained on, gamma, the preprocessing SB3 applied during training (image
-scaling, channel order) and metadata (what trained it, its config, the package version).
-
-File format 2 (written by :meth:`Prior.save`, read by :meth:`Prior.load`): one ASCII header line
-``sb3_metashape.Prior 2 sha256=<hex digest of the body>\\n`` followed by the body, a ``torch.save`` archive of data
-only: for each of ``features_extractor`` and ``value_head`` its architecture as data
-(:mod:`sb3_metashape.shaping.architecture`) and its state dict, the observation space as data, ``gamma``,
-``normalize_images``, ``transpose_images`` and the metadata as JSON text. The body is read with
-``torch.load(weights_only=True)``, which unpickles tensors and plain data and refuses anything else, so loading a
-file runs no code from it; the checksum catches truncated and corrupt files first. Format 1 pickled the modules: it
-loads only with ``allow_pickle=True``.
+scaling, channel order) and metadata (what trained it, its config, the package version). Its file format is
+:mod:`sb3_metashape.shaping.prior_file`'s.
 """
 
 from __future__ import annotations
 
 import copy
-import hashlib
-import io
-import json
 import os
-import re
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,28 +20,17 @@ from stable_baselines3.common.vec_env import VecTransposeImage
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_metashape.common.files import atomic_write_bytes
 from sb3_metashape.shaping._numpy_mlp import NumpyMLP, numpy_mlp
-from sb3_metashape.shaping.architecture import build_network, build_space, describe_network, describe_space
+from sb3_metashape.shaping.prior_file import (FIELDS, PriorFileError, decode_body, encode_body, read_prior_file,
+                                              write_prior_file)
 from sb3_metashape.version import __version__
 
 __all__ = ["Prior", "PriorFileError", "check_gamma", "describe_space_mismatch", "MEMO_MAX_BYTES", "MEMO_SIZE"]
-
-_FORMAT = "sb3_metashape.Prior"
-_FORMAT_VERSION = 2
-_PICKLED_FORMAT_VERSION = 1  # the networks as pickled modules: unpickling can run code, so only with allow_pickle
-_HEADER = re.compile(re.escape(_FORMAT).encode("ascii") + rb" (\d+) sha256=([0-9a-f]{64})")
-_NETWORKS = ("features_extractor", "value_head")
-_PAYLOAD_KEYS = (*_NETWORKS, "observation_space", "gamma", "normalize_images", "transpose_images", "metadata")
 
 #: :meth:`Prior.value` remembers the values of observations of at most this many bytes
 MEMO_MAX_BYTES = 4096
 #: values :meth:`Prior.value` remembers before it starts again from none
 MEMO_SIZE = 65536
-
-
-class PriorFileError(ValueError):
-    """A file that cannot be loaded as a :class:`Prior` (not a prior, corrupt, truncated, invalid content)."""
 
 
 def check_gamma(gamma: float) -> float:
@@ -311,7 +287,8 @@ class Prior:
 
     # --- files ----------------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
-        """Write the prior to ``path`` in format 2, atomically (a crash mid-save leaves the old file or none).
+        """Write the prior to ``path`` in format 2 (:mod:`~sb3_metashape.shaping.prior_file`), atomically (a crash
+        mid-save leaves the old file or none).
 
         :param path: destination (conventionally ``*.pt``); missing folders are created
         :raises ValueError: the networks hold non-finite values, a module outside the architecture registry
@@ -321,27 +298,9 @@ class Prior:
         problem = _non_finite({"features_extractor": self.features_extractor, "value_head": self.value_head})
         if problem is not None:
             raise ValueError(f"cannot save a prior with {problem}")
-        try:
-            metadata = json.dumps(self.metadata, sort_keys=True)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"cannot save a prior whose metadata is not JSON data: {exc}") from exc
-        networks = {name: getattr(self, name) for name in _NETWORKS}
-        payload = {
-            **{name: {"architecture": describe_network(network, name),
-                      "state_dict": {key: value.detach().cpu() for key, value in network.state_dict().items()}}
-               for name, network in networks.items()},
-            "observation_space": describe_space(self.observation_space),
-            "gamma": self.gamma,
-            "normalize_images": self.normalize_images,
-            "transpose_images": self.transpose_images,
-            "metadata": metadata,
-        }
-        buffer = io.BytesIO()
-        th.save(payload, buffer)
-        body = buffer.getvalue()
-        self._check_rebuilt(self._from_fields(self._decode(th.load(io.BytesIO(body), weights_only=True)), self.device))
-        header = f"{_FORMAT} {_FORMAT_VERSION} sha256={hashlib.sha256(body).hexdigest()}\n".encode("ascii")
-        atomic_write_bytes(path, header + body)
+        body = encode_body({name: getattr(self, name) for name in FIELDS})
+        self._check_rebuilt(self._from_fields(decode_body(body), self.device))
+        write_prior_file(path, body)
 
     def _check_rebuilt(self, rebuilt: Prior) -> None:
         """Fail unless ``rebuilt`` (this prior through a file) gives this prior's values, bit for bit, on the probe
@@ -355,34 +314,9 @@ class Prior:
                              f"rebuilt ones give {got[:3]} where these give {expected[:3]}. A registered module's "
                              "arguments miss something that its class's constructor sets")
 
-    @staticmethod
-    def _decode(payload: dict[str, Any]) -> dict[str, Any]:
-        """The fields of a format-2 body as the constructor takes them: networks built and loaded, the space built,
-        the metadata parsed.
-
-        :param payload: the body, as ``torch.load(weights_only=True)`` read it
-        :return: the fields
-        :raises ValueError, TypeError, KeyError or RuntimeError: a field is missing, mistyped or invalid
-        """
-        if not isinstance(payload["gamma"], float):
-            raise ValueError(f"gamma is a {type(payload['gamma']).__name__}, not a float")
-        for key in ("normalize_images", "transpose_images"):
-            if not isinstance(payload[key], bool):
-                raise ValueError(f"{key} is a {type(payload[key]).__name__}, not a bool")
-        networks = {}
-        for name in _NETWORKS:
-            network = build_network(payload[name]["architecture"])
-            try:
-                network.load_state_dict(payload[name]["state_dict"], strict=True)
-            except RuntimeError as exc:
-                raise ValueError(f"the weights of {name} do not fit its architecture: {exc}") from exc
-            networks[name] = network
-        return {**payload, **networks, "observation_space": build_space(payload["observation_space"]),
-                "metadata": json.loads(payload["metadata"])}
-
     @classmethod
     def _from_fields(cls, fields: dict[str, Any], device: th.device | str) -> Prior:
-        """The prior of a body's fields (format 1's as unpickled, format 2's :meth:`_decode`-d).
+        """The prior of a body's fields (format 1's as unpickled, format 2's decoded).
 
         :raises ValueError or TypeError: invalid fields
         """
@@ -414,45 +348,10 @@ class Prior:
             or invalid fields, modules outside the architecture registry, non-finite weights, gamma outside (0, 1],
             networks that do not fit the observation space
         """
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no prior file at {path}")
-        data = path.read_bytes()
-        header, newline, body = data.partition(b"\n")
-        if not data.startswith(_FORMAT.encode("ascii")):
-            raise PriorFileError(f"{path} is not an sb3-metashape prior: files written by Prior.save start with "
-                                 f"'{_FORMAT}', this one starts with {data[:24]!r}")
-        match = _HEADER.fullmatch(header)
-        if match is None or not newline:
-            raise PriorFileError(f"{path}: malformed or truncated prior header {header[:120]!r}")
-        version = int(match.group(1))
-        if version not in (_FORMAT_VERSION, _PICKLED_FORMAT_VERSION):
-            raise PriorFileError(f"{path}: prior format version {version} is not supported (this sb3-metashape "
-                                 f"{__version__} reads version {_FORMAT_VERSION}, and {_PICKLED_FORMAT_VERSION} "
-                                 "with allow_pickle=True)")
-        if version == _PICKLED_FORMAT_VERSION and not allow_pickle:
-            raise PriorFileError(
-                f"{path}: prior format version {version} stores the networks as pickled modules, and unpickling a "
-                "file can run any code in it. Load it with Prior.load(path, allow_pickle=True) only if you trust where "
-                f"it came from; prior.save(path) then writes it again in format {_FORMAT_VERSION}, which holds tensors "
-                "and data only"
-            )
-        if hashlib.sha256(body).hexdigest() != match.group(2).decode("ascii"):
-            raise PriorFileError(f"{path} is truncated or corrupt: its content does not match the checksum in its "
-                                 f"header ({len(body)} bytes after the header)")
+        fields = read_prior_file(path, allow_pickle=allow_pickle)
         try:
-            payload = th.load(io.BytesIO(body), map_location="cpu", weights_only=version == _FORMAT_VERSION)
-        except Exception as exc:  # refused globals (weights_only), or unpickling errors of many types
-            raise PriorFileError(f"{path}: the prior's body cannot be read as tensors and plain data, and was not "
-                                 f"unpickled further: {exc}") from exc
-        if not isinstance(payload, dict):
-            raise PriorFileError(f"{path}: the prior body is a {type(payload).__name__}, not a dict")
-        missing = [key for key in _PAYLOAD_KEYS if key not in payload]
-        if missing:
-            raise PriorFileError(f"{path}: prior file lacks {', '.join(missing)}")
-        try:
-            return cls._from_fields(cls._decode(payload) if version == _FORMAT_VERSION else payload, device)
-        except (TypeError, ValueError, KeyError, RuntimeError) as exc:  # RuntimeError: torch's, on tensors
+            return cls._from_fields(fields, device)
+        except (TypeError, ValueError, RuntimeError) as exc:  # RuntimeError: torch's, on format 1's modules
             raise PriorFileError(f"{path}: {exc}") from exc
 
     def __repr__(self) -> str:
