@@ -124,6 +124,7 @@ paper:                        # paper: 500 meta-train tasks, 200 meta-iterations
       rainbow_naive_averaging: {learning_rate: 0.001, target_update_interval: 250, exploration_fraction: 0.1, n_steps: 3}
       pearl: {learning_rate: 0.00025, target_update_interval: 250, exploration_fraction: 0.1, n_steps: 1}
       ours_pearl: {learning_rate: 0.001, target_update_interval: 250, exploration_fraction: 0.3, n_steps: 3}
+      mql: {learning_rate: 0.00025, target_update_interval: 250, exploration_fraction: 0.1, n_steps: 3}
   stats: {bootstrap_reps: 10000}
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
     shaping:                  # the stock agent learns the raw task within the horizon: final return >= 80% of 200
