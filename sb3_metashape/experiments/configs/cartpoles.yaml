@@ -125,6 +125,7 @@ paper:                        # paper: 500 meta-train tasks, 200 meta-iterations
       pearl: {learning_rate: 0.00025, target_update_interval: 250, exploration_fraction: 0.1, n_steps: 1}
       ours_pearl: {learning_rate: 0.001, target_update_interval: 250, exploration_fraction: 0.3, n_steps: 3}
       mql: {learning_rate: 0.00025, target_update_interval: 250, exploration_fraction: 0.1, n_steps: 3}
+      ours_mql: {learning_rate: 0.001, target_update_interval: 1000, exploration_fraction: 0.3, n_steps: 3}
       policy_maml: {learning_rate: 0.001}   # the SGD step size of the policy-gradient meta-test steps
   stats: {bootstrap_reps: 10000}
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
