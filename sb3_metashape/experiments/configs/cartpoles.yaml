@@ -127,6 +127,7 @@ paper:                        # paper: 500 meta-train tasks, 200 meta-iterations
       mql: {learning_rate: 0.00025, target_update_interval: 250, exploration_fraction: 0.1, n_steps: 3}
       ours_mql: {learning_rate: 0.001, target_update_interval: 1000, exploration_fraction: 0.3, n_steps: 3}
       policy_maml: {learning_rate: 0.001}   # the SGD step size of the policy-gradient meta-test steps
+      norml: {learning_rate: 0.000001}      # the smallest of the grid: NORML's steps lower the return at each size
   stats: {bootstrap_reps: 10000}
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
     shaping:                  # the stock agent learns the raw task within the horizon: final return >= 80% of 200
@@ -141,6 +142,6 @@ paper:                        # paper: 500 meta-train tasks, 200 meta-iterations
       n_steps: [1, 3]
     methods:                  # the policy-gradient agents take a step size, not DQN's settings
       policy_maml: {grid: {learning_rate: [0.1, 0.01, 0.001, 0.0001]}}
-      norml: {grid: {learning_rate: [0.001, 0.0001, 0.00001]}}
+      norml: {grid: {learning_rate: [0.001, 0.0001, 0.00001, 0.000001]}}   # 1e-6: 1e-5, the first grid's edge, came first
     seeds: [0, 1]
     tasks_per_seed: 2
