@@ -624,9 +624,9 @@ def test_a_config_that_repeats_a_key_is_refused(tmp_path):
         load_config("cartpoles", "paper", path)
 
 
-def test_both_cases_share_one_meta_training_in_meta_out(tmp_path, monkeypatch):
-    """With the same ``meta_out``, the adaptation sweep meta-tests from the shaping sweep's meta-training: no
-    meta-train job runs again, and the sweep folders hold meta-test results only."""
+def test_both_cases_and_continuous_cartpoles_share_one_meta_training_in_meta_out(tmp_path, monkeypatch):
+    """With the same ``meta_out``, the adaptation sweep and the continuous CartPoles sweep meta-test from the shaping
+    sweep's meta-training: no meta-train job runs again, and the sweep folders hold meta-test results only."""
     meta = tmp_path / "meta"
     shaping = reproduce(tmp_path / "shaping", methods=["ours", "no_shaping"], meta_out=meta)
     trained = (meta / "seed0" / "meta" / "ours" / "result.json").read_bytes()
@@ -635,11 +635,26 @@ def test_both_cases_share_one_meta_training_in_meta_out(tmp_path, monkeypatch):
     monkeypatch.setattr(backends, "execute_job", lambda job, *args: executed.append(job.kind) or real(job, *args))
     adaptation = reproduce(tmp_path / "adaptation", case="adaptation", methods=["ours", "vanilla_maml"],
                            meta_out=meta)
+    continuous = reproduce(tmp_path / "continuous", domain="cartpoles-continuous", methods=["ours", "no_shaping"],
+                           meta_out=meta)
     assert executed and set(executed) == {META_TEST}
     assert (meta / "seed0" / "meta" / "ours" / "result.json").read_bytes() == trained
-    assert not list(tmp_path.glob("shaping/seed0/meta")) and not list(tmp_path.glob("adaptation/seed0/meta"))
-    assert shaping["methods"]["ours"]["counts"]["meta_train"] == adaptation["methods"]["ours"]["counts"]["meta_train"]
+    assert not [path for name in ("shaping", "adaptation", "continuous") for path in tmp_path.glob(f"{name}/seed0/meta")]
+    for summary in (adaptation, continuous):
+        assert summary["methods"]["ours"]["counts"]["meta_train"] == shaping["methods"]["ours"]["counts"]["meta_train"]
     assert json.loads((tmp_path / "adaptation" / "run.json").read_text())["meta_out"] == str(meta)
+
+
+def test_continuous_cartpoles_meta_trains_as_the_discrete_at_every_scale():
+    """The continuous sweep's meta-train jobs are the discrete CartPoles sweep's (the same ids and keys), so the
+    two configs' meta-training settings stay the same at each scale."""
+    for scale in ("smoke", "small", "paper"):
+        jobs = {}
+        for domain in ("cartpoles", "cartpoles-continuous"):
+            planned, _ = plan(domain, "shaping", load_config(domain, scale), [0, 1],
+                                    sweep.default_methods("cartpoles-continuous", "shaping"))
+            jobs[domain] = {job.id: job.key for job in planned if job.kind == META_TRAIN}
+        assert jobs["cartpoles"] and jobs["cartpoles"] == jobs["cartpoles-continuous"], scale
 
 
 # --- a sweep in shards over sessions that do not share a disk ---------------------------------------------------

@@ -39,6 +39,9 @@ class Domain:
     :param test_distribution: tasks of meta-testing when they differ (continuous CartPoles: other actions)
     :param has_optimal_values: whether the true V* is known (GridMazes: oracle shaping, Figure 2)
     :param cases: the meta-testing cases this domain supports
+    :param meta_trains_as: the domain whose meta-training jobs this one's are, where the two meta-train alike
+        (continuous CartPoles: the discrete CartPoles'), so that sweeps of both with one ``--meta-out`` meta-train
+        once; ``None``: its own
     """
 
     name: str
@@ -49,6 +52,12 @@ class Domain:
     test_distribution: type[TaskSampler] | None = None
     has_optimal_values: bool = False
     cases: tuple[str, ...] = CASES
+    meta_trains_as: str | None = None
+
+    @property
+    def meta_training_name(self) -> str:
+        """The domain name of this domain's meta-train jobs (in their keys and records)."""
+        return self.meta_trains_as or self.name
 
     def make_distribution(self, kwargs: dict[str, Any] | None = None) -> TaskSampler:
         """The meta-training distribution."""
@@ -91,7 +100,7 @@ def _cartpoles_continuous() -> Domain:
     from sb3_metashape.tasks import CartPoles, ContinuousCartPoles
 
     return Domain("cartpoles-continuous", CartPoles, "MlpPolicy", DDPG, agent_uses_md3qn_network=False,
-                  test_distribution=ContinuousCartPoles, cases=("shaping",))
+                  test_distribution=ContinuousCartPoles, cases=("shaping",), meta_trains_as="cartpoles")
 
 
 def _mazes() -> Domain:

@@ -223,8 +223,8 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int], metho
         for name in methods:
             artifact = get_method(name).artifact_key
             if artifact is not None and artifact not in meta_jobs:
-                meta_jobs[artifact] = Job(META_TRAIN, domain, artifact, seed, config, train_indices=split.train,
-                                          home=None if meta_out is None else str(meta_out))
+                meta_jobs[artifact] = Job(META_TRAIN, spec.meta_training_name, artifact, seed, config,
+                                          train_indices=split.train, home=None if meta_out is None else str(meta_out))
         trainers += meta_jobs.values()
         if domain in REFERENCES:  # every meta-learned potential against the reference values
             qualities += [Job(PRIOR_QUALITY, domain, artifact, seed, config, test_indices=split.test,

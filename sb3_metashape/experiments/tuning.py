@@ -251,7 +251,8 @@ def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = N
     artifact = get_method(method).artifact_key
     if meta_out is not None and artifact is None:
         raise ConfigError(f"{method} does not meta-train, so there is no meta-training for --meta-out")
-    distribution = get_domain(domain).make_distribution(config.get("distribution"))
+    spec = get_domain(domain)
+    distribution, meta_domain = spec.make_distribution(config.get("distribution")), spec.meta_training_name
     n_train, n_test = config["split"]["n_train"], config["split"]["n_test"]
     splits = {s: distribution.split(n_train, n_test, seed=s) for s in sorted({*seeds, *SWEEP_SEEDS})}
     forbidden = {task.index for _, test in splits.values() for task in test}
@@ -275,9 +276,9 @@ def plan_tuning(domain: str, config: dict[str, Any], seeds: list[int] | None = N
             trainer = None
             if artifact is not None:
                 train = tuple(task.index for task in splits[seed][0])
-                trainer = (Job(META_TRAIN, domain, artifact, seed, config, train_indices=train,
+                trainer = (Job(META_TRAIN, meta_domain, artifact, seed, config, train_indices=train,
                                home=None if meta_out is None else str(meta_out)) if shared else
-                           Job(META_TRAIN, domain, artifact, seed, c.config, train_indices=train, prefix=c.prefix))
+                           Job(META_TRAIN, meta_domain, artifact, seed, c.config, train_indices=train, prefix=c.prefix))
                 trainer = trainers.setdefault(trainer.key, trainer)
             testers += [Job(META_TEST, domain, method, seed, c.config, case=case or CASE, task_index=index,
                             dependency=trainer, prefix=c.prefix) for index in tasks[seed]]

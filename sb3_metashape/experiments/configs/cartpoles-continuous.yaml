@@ -59,7 +59,8 @@ small:                        # all methods, 5 seeds; 3 test tasks per seed, as 
     total_gradient_steps: 12000
     eval_interval: 1000
 
-paper:                        # as cartpoles.yaml's paper block: the same meta-training, 200-step episodes, 8 tasks
+paper:                        # as cartpoles.yaml's paper block: the same meta-training (the same jobs, with its
+                              # --meta-out; a test keeps the two in step), 200-step episodes, 8 tasks
   distribution: {max_episode_steps: 200}
   split: {n_train: 500, n_test: 8}
   meta: {total_timesteps: 400000, steps_per_task: 200, gradient_steps: 50, batch_size: 32, buffer_size: 10000,
