@@ -642,6 +642,9 @@ def test_both_cases_and_continuous_cartpoles_share_one_meta_training_in_meta_out
     assert not [path for name in ("shaping", "adaptation", "continuous") for path in tmp_path.glob(f"{name}/seed0/meta")]
     for summary in (adaptation, continuous):
         assert summary["methods"]["ours"]["counts"]["meta_train"] == shaping["methods"]["ours"]["counts"]["meta_train"]
+    executed.clear()  # a DDPG job's record has the key it was planned with (SB3 writes into the policy_kwargs it gets)
+    assert reproduce(tmp_path / "continuous", domain="cartpoles-continuous", methods=["ours", "no_shaping"],
+                     meta_out=meta)["methods"] == continuous["methods"] and not executed
     assert json.loads((tmp_path / "adaptation" / "run.json").read_text())["meta_out"] == str(meta)
 
 

@@ -113,9 +113,9 @@ def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder:
     network = ctx.config["test"].get("shaping_network")  # the stock agent's own network, e.g. an MLP on maze frames
     if network is not None:
         policy, kwargs["policy_kwargs"] = network["policy"], dict(network.get("policy_kwargs", {}))
-    else:
-        if ctx.domain.agent_uses_md3qn_network:
-            kwargs["policy_kwargs"] = policy_kwargs(ctx)
+    else:  # a copy, never the config's own dict: SB3's agents write into their policy_kwargs (DDPG: n_critics)
+        kwargs["policy_kwargs"] = (policy_kwargs(ctx) if ctx.domain.agent_uses_md3qn_network
+                                   else dict(kwargs.get("policy_kwargs", {})))
         policy = "CnnPolicy" if ctx.domain.policy == "CnnPolicy" else "MlpPolicy"
     return ctx.domain.shaping_agent(policy, env, gamma=ctx.distribution.gamma, seed=ctx.seed, device="cpu", **kwargs)
 
