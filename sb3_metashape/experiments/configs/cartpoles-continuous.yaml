@@ -72,6 +72,14 @@ paper:                        # as cartpoles.yaml's paper block: the same meta-t
     total_gradient_steps: 10000
     eval_interval: 500
     n_eval_episodes: 10
+    shaping_agents:           # each method's own DDPG settings, over test.agent, chosen by
+                              # sb3-metashape tune --method <name> --case shaping --scale paper:
+                              # docs/results/paper/tuning/cartpoles-continuous-shaping-<name>/TUNING.md
+      no_shaping: {learning_rate: 0.001, action_noise: 0.5}
+      ours: {learning_rate: 0.001, action_noise: 0.5}
+      naive_averaging: {learning_rate: 0.001, action_noise: 0.5}
+      mddqn: {learning_rate: 0.001, action_noise: 0.3}
+      rainbow_naive_averaging: {learning_rate: 0.001, action_noise: 0.5}
   stats: {bootstrap_reps: 10000}
   gates:                      # what must hold before this scale can rank methods (docs/experiments.md#gates)
     shaping:                  # stock DDPG learns the raw task within the horizon: final return >= 80% of 200
