@@ -639,7 +639,8 @@ def test_both_cases_and_continuous_cartpoles_share_one_meta_training_in_meta_out
                            meta_out=meta)
     assert executed and set(executed) == {META_TEST}
     assert (meta / "seed0" / "meta" / "ours" / "result.json").read_bytes() == trained
-    assert not [path for name in ("shaping", "adaptation", "continuous") for path in tmp_path.glob(f"{name}/seed0/meta")]
+    assert not [path for sweep_folder in ("shaping", "adaptation", "continuous")
+                for path in tmp_path.glob(f"{sweep_folder}/seed0/meta")]
     for summary in (adaptation, continuous):
         assert summary["methods"]["ours"]["counts"]["meta_train"] == shaping["methods"]["ours"]["counts"]["meta_train"]
     executed.clear()  # a DDPG job's record has the key it was planned with (SB3 writes into the policy_kwargs it gets)
@@ -655,7 +656,7 @@ def test_continuous_cartpoles_meta_trains_as_the_discrete_at_every_scale():
         jobs = {}
         for domain in ("cartpoles", "cartpoles-continuous"):
             planned, _ = plan(domain, "shaping", load_config(domain, scale), [0, 1],
-                                    sweep.default_methods("cartpoles-continuous", "shaping"))
+                              sweep.default_methods("cartpoles-continuous", "shaping"))
             jobs[domain] = {job.id: job.key for job in planned if job.kind == META_TRAIN}
         assert jobs["cartpoles"] and jobs["cartpoles"] == jobs["cartpoles-continuous"], scale
 

@@ -94,9 +94,10 @@ def make_agent(method: Method, ctx: Context, case: str, task_index: int, folder:
     """The agent that ``method`` meta-tests with on task ``task_index`` in ``case``.
 
     In the shaping case it is the domain's stock agent with the arguments of ``test.agent`` and, over them, the
-    method's own ``test.shaping_agents.<method>`` (``action_noise``: the
-    standard deviation of :func:`gaussian_action_noise`), and the meta-trained network's architecture unless ``test.shaping_network`` (``{policy, policy_kwargs}``) names another: shaping only
-    takes any agent, while the prior stays the meta-trained ``V_theta``.
+    method's own ``test.shaping_agents.<method>`` (``action_noise``: the standard deviation of
+    :func:`gaussian_action_noise`), and the meta-trained network's architecture unless ``test.shaping_network``
+    (``{policy, policy_kwargs}``) names another: shaping only takes any agent, while the prior stays the meta-trained
+    ``V_theta``.
     """
     env = ctx.domain.make_test_env(task_index, ctx.config.get("distribution"))
     if case == "adaptation":
