@@ -7,7 +7,8 @@ candidate cause, changed alone, closes the gap.
 Every variant meta-tests from the same meta-trained theta (OURS' ``model.zip`` of each seed under ``--meta``: the
 runner's ``--meta-out`` folder of a CartPoles sweep at ``--scale``) on the seed's first ``--tasks-per-seed``
 meta-test tasks, exactly as the runner does (:func:`~sb3_metashape.experiments.evaluation.meta_test`: the config's
-agent, horizon and evaluation). Every ``eval_interval`` gradient steps it also records, on the task's reference states
+agent, horizon and evaluation; every Algorithm 2 variant with OURS' tuned ``test.method_agents.ours``,
+``vanilla_maml`` with its own). Every ``eval_interval`` gradient steps it also records, on the task's reference states
 (:func:`~sb3_metashape.experiments.prior_quality.cartpole_reference_values`, Monte-Carlo returns of a controller):
 the mean of ``V(s)`` and of ``max_a A(s, a)``, and the MAE and Spearman of ``V`` against the reference.
 
@@ -47,7 +48,8 @@ from sb3_metashape.experiments.cli import parse_seeds
 from sb3_metashape.experiments.config import load_config
 from sb3_metashape.experiments.domains import get_domain
 from sb3_metashape.experiments.evaluation import meta_test
-from sb3_metashape.experiments.methods import MODEL_FILE, Adaptation, Method, meta_test_agent_kwargs
+from sb3_metashape.experiments.methods import (MODEL_FILE, Adaptation, Method, meta_test_agent_kwargs,
+                                              method_agent_kwargs)
 from sb3_metashape.experiments.prior_quality import ReferenceValues, meta_test_tasks, reference_values, task_quality
 from sb3_metashape.experiments.stats import quartiles
 from sb3_metashape.meta_test.vanilla_maml import VanillaMAMLDQN
@@ -111,6 +113,13 @@ VARIANTS: dict[str, tuple[type, dict[str, Any]]] = {
 }
 
 
+def own_settings(config: dict[str, Any], variant: str) -> dict[str, Any]:
+    """The variant's own meta-test agent settings: VANILLA MAML's ``test.method_agents.vanilla_maml``, and OURS'
+    ``test.method_agents.ours`` for Algorithm 2 and each of its one-change variants, so that ``alg2`` and
+    ``vanilla_maml`` meta-test as the runner's OURS and VANILLA MAML do."""
+    return method_agent_kwargs(config, "vanilla_maml" if variant == "vanilla_maml" else "ours")
+
+
 def probed(cls: type, reference: ReferenceValues, every: int) -> type:
     """``cls`` recording :func:`probe` on ``reference`` after each ``every``-th gradient step (and before the first)."""
 
@@ -151,8 +160,8 @@ def run_job(variant: str, seed: int, task_index: int, scale: str, meta: str, out
     agents = []
 
     def adapt(ctx_: Any, folder: Path | None, env: Any, own: dict[str, Any]) -> Any:
-        agents.append(cls.from_meta(Path(meta) / f"seed{seed}" / "meta" / "ours" / MODEL_FILE, env,
-                                    **variant_kwargs, **{**meta_test_agent_kwargs(ctx_), **own}))
+        agents.append(cls.from_meta(Path(meta) / f"seed{seed}" / "meta" / "ours" / MODEL_FILE, env, **variant_kwargs,
+                                    **{**meta_test_agent_kwargs(ctx_), **own_settings(ctx_.config, variant)}))
         return agents[-1]
 
     result = meta_test(Method(variant, None, None, Adaptation(cls, adapt), ("adaptation",)), ctx, "adaptation",

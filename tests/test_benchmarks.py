@@ -264,6 +264,18 @@ def test_probe_reads_the_heads_on_the_reference_states(adaptation_dynamics):
     assert row["mae"] == pytest.approx(np.abs(value.numpy() - reference.values).mean(), rel=1e-5)
 
 
+def test_each_variant_meta_tests_with_the_tuned_settings_of_the_method_it_varies(adaptation_dynamics):
+    from sb3_metashape.experiments.config import load_config
+
+    config = load_config("cartpoles", "paper")
+    agents = config["test"]["method_agents"]
+    assert agents["ours"] != agents["vanilla_maml"]
+    assert adaptation_dynamics.own_settings(config, "vanilla_maml") == agents["vanilla_maml"]
+    for variant in set(adaptation_dynamics.VARIANTS) - {"vanilla_maml"}:
+        assert adaptation_dynamics.own_settings(config, variant) == agents["ours"]
+    assert adaptation_dynamics.own_settings({"test": {}}, "alg2") == {}
+
+
 def test_a_variant_meta_tests_from_the_runners_theta_end_to_end(adaptation_dynamics, tmp_path):
     """``run_job`` (what the benchmark's command runs per job) on a smoke meta-training of the runner: the runner's
     curve at every checkpoint, with a probe row at each evaluation, written to the variant's folder."""
