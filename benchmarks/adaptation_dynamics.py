@@ -121,15 +121,18 @@ def own_settings(config: dict[str, Any], variant: str) -> dict[str, Any]:
 
 
 def probed(cls: type, reference: ReferenceValues, every: int) -> type:
-    """``cls`` recording :func:`probe` on ``reference`` after each ``every``-th gradient step (and before the first)."""
+    """``cls`` recording :func:`probe` on ``reference`` after each ``every``-th gradient step, and before the first
+    (on theta: ``from_meta`` loads it after the model is built)."""
 
     class Probed(cls):  # type: ignore[misc, valid-type]
         def _setup_model(self) -> None:
             super()._setup_model()
-            self.probes = [probe(self, reference)]
+            self.probes: list[dict[str, Any]] = []
 
         def train(self, gradient_steps: int, batch_size: int = 100) -> None:
             before = self._n_updates
+            if not self.probes:
+                self.probes.append(probe(self, reference))
             super().train(gradient_steps, batch_size)
             if self._n_updates // every > before // every:
                 self.probes.append(probe(self, reference))

@@ -278,10 +278,17 @@ def test_each_variant_meta_tests_with_the_tuned_settings_of_the_method_it_varies
 
 def test_a_variant_meta_tests_from_the_runners_theta_end_to_end(adaptation_dynamics, tmp_path):
     """``run_job`` (what the benchmark's command runs per job) on a smoke meta-training of the runner: the runner's
-    curve at every checkpoint, with a probe row at each evaluation, written to the variant's folder."""
+    curve at every checkpoint, with a probe row at each evaluation (the first on theta), written to the variant's
+    folder."""
     import json
 
+    import torch as th
+
+    from sb3_metashape import MetaDQN
     from sb3_metashape.experiments.config import load_config
+    from sb3_metashape.experiments.domains import get_domain
+    from sb3_metashape.experiments.methods import MODEL_FILE
+    from sb3_metashape.experiments.prior_quality import reference_values
     from sb3_metashape.experiments.runner import META_TRAIN, execute_job, plan
 
     config = load_config("cartpoles", "smoke")
@@ -291,7 +298,14 @@ def test_a_variant_meta_tests_from_the_runners_theta_end_to_end(adaptation_dynam
     record = adaptation_dynamics.run_job("alg2", 0, task, "smoke", str(tmp_path / "meta"), str(tmp_path / "out"))
     steps = list(range(0, config["test"]["total_gradient_steps"] + 1, config["test"]["eval_interval"]))
     assert record["gradient_steps"] == steps and len(record["returns"]) == len(steps)
-    assert len(record["probes"]) >= 1 and {"mean_value", "mae"} <= set(record["probes"][0])
+    assert len(record["probes"]) >= 2 and {"mean_value", "mae"} <= set(record["probes"][0])
+    # the first probe reads theta itself, before any update
+    theta = MetaDQN.load(tmp_path / "meta" / "seed0" / "meta" / "ours" / MODEL_FILE, device="cpu")
+    [reference] = reference_values([get_domain("cartpoles").context(config, 0).distribution.task(task)], "cartpoles")
+    with th.no_grad():
+        theta_value = theta.q_net.value(th.as_tensor(reference.observations, dtype=th.float32)).mean().item()
+    assert record["probes"][0]["gradient_steps"] == 0
+    assert record["probes"][0]["mean_value"] == pytest.approx(theta_value, rel=1e-6)
     assert json.loads((tmp_path / "out" / "alg2" / f"seed0_task{task}.json").read_text()) == record
 
 
