@@ -88,7 +88,8 @@ paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tas
          target_update_interval: 2000}   # 500000 = 1000 iterations x 10 tasks x 50 steps
   method_meta:                # each MAML method's own inner step size alpha (eq. 8), chosen by sb3-metashape tune
     ours: {inner_learning_rate: 0.0001}   # --method <name> --case shaping --grid meta.inner_learning_rate=0.01,0.001,0.0001:
-                                          # docs/results/paper/tuning/mazes-shaping-<name>-meta/TUNING.md (a near tie)
+                                          # docs/results/paper/tuning/mazes-shaping-<name>-meta/TUNING.md (a near tie);
+                                          # mddqn: meta.inner_learning_rate's 0.01 (a near tie too)
   test:
     total_gradient_steps: 5000  # 20k env steps per map, as at small: ORACLE solves the maps (gate oracle_solves)
     eval_interval: 500
