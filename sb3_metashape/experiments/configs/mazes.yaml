@@ -111,6 +111,10 @@ paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tas
       naive_averaging: {target_update_interval: 250, exploration_fraction: 0.1, n_steps: 3}
       rainbow_naive_averaging: {target_update_interval: 250, exploration_fraction: 0.1, n_steps: 3}
       mddqn: {target_update_interval: 250, exploration_fraction: 0.1, n_steps: 3}
+    method_agents:            # each method's own settings of the adaptation case, over test.agent, chosen by
+                              # sb3-metashape tune --method <name> --case adaptation --scale paper:
+                              # docs/results/paper/tuning/mazes-adaptation-<name>/TUNING.md
+      naive_averaging: {target_update_interval: 1000, exploration_fraction: 0.1, n_steps: 3}
   stats: {bootstrap_reps: 10000}
   tune:                       # sb3-metashape tune --method <name> --case <case>: each method's own settings over
     grid:                     # test.agent, on 4 validation maps, the sweep's horizon (docs/tuning.md); 8 candidates,
