@@ -114,6 +114,8 @@ paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tas
     method_agents:            # each method's own settings of the adaptation case, over test.agent, chosen by
                               # sb3-metashape tune --method <name> --case adaptation --scale paper:
                               # docs/results/paper/tuning/mazes-adaptation-<name>/TUNING.md
+      ours: {target_update_interval: 1000, exploration_fraction: 0.1, n_steps: 3}
+      vanilla_maml: {target_update_interval: 250, exploration_fraction: 0.3, n_steps: 3}
       naive_averaging: {target_update_interval: 1000, exploration_fraction: 0.1, n_steps: 3}
   stats: {bootstrap_reps: 10000}
   tune:                       # sb3-metashape tune --method <name> --case <case>: each method's own settings over
