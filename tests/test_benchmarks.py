@@ -488,3 +488,32 @@ def test_the_gain_is_what_one_inner_step_does_to_a_q_offset(maml_inner_step):
     assert measured["gain"] > 0.01
     assert float(moved.mean()) / offset == pytest.approx(measured["gain"], rel=1e-2)
     assert measured["td_rms_theta"] == pytest.approx(offset, rel=1e-3)
+
+
+# --- benchmarks/meta_train_cost.py -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def meta_train_cost():
+    yield from _load("meta_train_cost")
+
+
+def test_meta_train_cost_refuses_a_method_without_a_model_to_time(meta_train_cost):
+    for method in ("no_shaping", "rainbow_naive_averaging"):
+        with pytest.raises(ValueError, match=f"'{method}' has no meta-training model to time here"):
+            meta_train_cost.measure("mazes", "smoke", method, warmup=60, steps=60)
+
+
+def test_meta_train_cost_scales_the_measured_rate_to_the_config_total(meta_train_cost, monkeypatch, capsys):
+    """The table's hours are the CPU seconds per 1000 env steps times the scale's ``meta.total_timesteps``."""
+    rates = iter([2.0, 1.5, 4.0, 3.0])  # ours, naive_averaging, then the second repeat
+    monkeypatch.setattr(meta_train_cost, "measure", lambda *args: next(rates))
+    monkeypatch.setattr(sys, "argv", ["meta_train_cost.py", "--domain", "mazes", "--scale", "paper",
+                                      "--methods", "ours", "naive_averaging"])
+    meta_train_cost.main()
+    rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines() if line.startswith("| ")][1:]
+    assert [[cell.strip() for cell in row] for row in rows] == [
+        ["ours", "2.00", f"{2.0 * 500_000 / 1000 / 3600:.2f}"],        # the fastest of its two repeats
+        ["naive_averaging", "1.50", f"{1.5 * 500_000 / 1000 / 3600:.2f}"]]
+
+
+def test_meta_train_cost_times_a_real_meta_training(meta_train_cost):
+    assert meta_train_cost.measure("mazes", "smoke", "ours", warmup=60, steps=60) > 0
