@@ -118,6 +118,7 @@ paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tas
       vanilla_maml: {target_update_interval: 250, exploration_fraction: 0.3, n_steps: 3}
       naive_averaging: {target_update_interval: 1000, exploration_fraction: 0.1, n_steps: 3}
       rainbow_naive_averaging: {target_update_interval: 250, n_steps: 3}   # noisy nets: no epsilon to tune
+      mddqn: {target_update_interval: 1000, exploration_fraction: 0.3, n_steps: 3}
       random_network: {target_update_interval: 1000, exploration_fraction: 0.3, n_steps: 3}
       random_noise: {target_update_interval: 1000, exploration_fraction: 0.3, n_steps: 1}   # learns no map: the ranking is noise
   stats: {bootstrap_reps: 10000}
