@@ -14,6 +14,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_metashape.experiments import backends, evaluation as evaluation_module, runner, stats, sweep
@@ -22,7 +23,7 @@ from sb3_metashape.experiments.config import SCALES, ConfigError, config_path, l
 from sb3_metashape.experiments.domains import DOMAIN_NAMES, get_domain
 from sb3_metashape.experiments.report import method_label, render_report
 from sb3_metashape.experiments.results import CountsMismatchError, ResultFileError
-from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, PRIOR_QUALITY, JobError, plan
+from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, PRIOR_QUALITY, JobError, machine, plan
 from sb3_metashape.experiments.stats import Curves, auc, describe_interval, ours_beats, summarize
 
 def reproduce(out: Path, domain: str = "cartpoles", case: str = "shaping", **kwargs):
@@ -764,4 +765,9 @@ def test_a_rebuilt_meta_training_that_differs_from_its_record_runs_every_job_tha
                                                                          for p in [pending, *readers[:-1]])])
     assert [entry["rebuilds"][0]["weights_matched"] for entry in summary["rebuilds"]] == [False]
     assert "the seed uses one prior" in (records / "REPORT.md").read_text()
+    rebuild = summary["rebuilds"][0]
+    assert rebuild["rebuilds"][0]["weights"]["model.zip"] == "0" * 64  # the weights it replaced, as recorded
+    assert rebuild["machine"] == rebuild["rebuilds"][0]["machine"] == machine()  # both builds ran here
+    assert f"({machine()['cpu']}, {machine()['cpu_capability']}, torch {torch.__version__})" in \
+        (records / "REPORT.md").read_text()
     assert _comparable(summary) == _comparable(uninterrupted)

@@ -156,6 +156,13 @@ def _falls_text(falls: dict[str, dict[str, Any]]) -> list[str]:
     return lines
 
 
+def _machine_text(machine: dict[str, str] | None) -> str:
+    """`` (CPU, kernels torch used, torch version)`` of a record's ``machine``; empty for a record without one."""
+    if not machine:
+        return ""
+    return f" ({machine['cpu']}, {machine['cpu_capability']}, torch {machine['torch']})"
+
+
 def _rebuilds_text(rebuilds: list[dict[str, Any]]) -> list[str]:
     """The meta-trainings that ran again because their artifacts were gone, and whether they matched their record."""
     lines = ["", "## Meta-trainings run again", "",
@@ -167,8 +174,9 @@ def _rebuilds_text(rebuilds: list[dict[str, Any]]) -> list[str]:
                        if rebuild["weights_matched"] else
                        "its weights differ from that record, so every recorded job that read the old artifacts ran "
                        "again with the new ones: the seed uses one prior")
-            lines.append(f"- {method_label(entry['method'])}, seed {entry['seed']}: run again after the record of "
-                         f"{rebuild['finished_at']} on {rebuild['host']}; {outcome}.")
+            lines.append(f"- {method_label(entry['method'])}, seed {entry['seed']}: run again"
+                         f"{_machine_text(entry.get('machine'))} after the record of {rebuild['finished_at']} on "
+                         f"{rebuild['host']}{_machine_text(rebuild.get('machine'))}; {outcome}.")
     return lines
 
 

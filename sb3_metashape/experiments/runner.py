@@ -35,6 +35,7 @@ from __future__ import annotations
 import hashlib
 import heapq
 import json
+import platform
 import socket
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, wait
@@ -42,6 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import torch
 from stable_baselines3.common.utils import set_random_seed
 from tqdm import tqdm
 
@@ -345,8 +347,8 @@ def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int 
                      weights={p.name: weights_digest(p) for p in artifacts})
         if previous is not None:
             extra["rebuilds"] = [*previous.get("rebuilds", []), {
-                "host": previous["host"], "finished_at": previous["finished_at"],
-                "weights_matched": same_weights(previous["weights"], extra["weights"])}]
+                "host": previous["host"], "machine": previous.get("machine"), "finished_at": previous["finished_at"],
+                "weights": previous["weights"], "weights_matched": same_weights(previous["weights"], extra["weights"])}]
     elif job.kind == PRIOR_QUALITY:
         assert method.potential is not None and job.dependency is not None
         tasks = [ctx.distribution.task(k) for k in job.test_indices]
@@ -366,10 +368,26 @@ def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int 
         "format": RESULT_FORMAT, "job": job.id, "kind": job.kind, "key": job.key, "domain": job.domain,
         "method": job.method, "seed": job.seed, "config": job.config, "package_version": __version__,
         "wall_time_s": round(time.perf_counter() - start, 3), "env_steps": int(env_steps), "updates": int(updates),
-        "host": socket.gethostname(), "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **extra,
+        "host": socket.gethostname(), "machine": machine(), "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **extra,
     }
     write_result(job.result_path(out), result)
     return result
+
+
+def machine() -> dict[str, str]:
+    """What a job's floating-point results depend on besides its config and seed: the CPU, the instruction set that
+    torch's kernels use on it, and the versions of torch and Python."""
+    cpu = platform.processor() or platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():  # Linux: the first core's fields
+        first = cpuinfo.read_text().split("\n\n")[0]
+        fields = dict(line.split(":", 1) for line in first.splitlines() if ":" in line)
+        fields = {key.strip(): value.strip() for key, value in fields.items()}
+        if "model name" in fields:
+            cpu = f"{fields['model name']} (family {fields.get('cpu family')}, model {fields.get('model')}, " \
+                  f"stepping {fields.get('stepping')})"
+    return {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__,
+            "python": platform.python_version()}
 
 
 # --- the scheduler -------------------------------------------------------------------------------------------

@@ -119,7 +119,8 @@ def summarize_sweep(jobs: list[Job], results: dict[str, dict[str, Any]], splits:
     summary["can_rank"] = stats.can_rank(summary["gates"])
     summary["wall_time_s"] = {kind: round(sum(r["wall_time_s"] for r in group), 1)
                               for kind, group in (("meta_train", meta), ("meta_test", tests))}
-    summary["rebuilds"] = [{"method": r["method"], "seed": r["seed"], "rebuilds": r["rebuilds"]}
+    summary["rebuilds"] = [{"method": r["method"], "seed": r["seed"], "machine": r.get("machine"),
+                            "rebuilds": r["rebuilds"]}
                            for r in meta if r.get("rebuilds")]
     return summary
 
