@@ -368,7 +368,8 @@ def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int 
         "format": RESULT_FORMAT, "job": job.id, "kind": job.kind, "key": job.key, "domain": job.domain,
         "method": job.method, "seed": job.seed, "config": job.config, "package_version": __version__,
         "wall_time_s": round(time.perf_counter() - start, 3), "env_steps": int(env_steps), "updates": int(updates),
-        "host": socket.gethostname(), "machine": machine(), "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **extra,
+        "host": socket.gethostname(), "machine": machine(), "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        **extra,
     }
     write_result(job.result_path(out), result)
     return result
