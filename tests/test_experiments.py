@@ -771,3 +771,24 @@ def test_a_rebuilt_meta_training_that_differs_from_its_record_runs_every_job_tha
     assert f"({machine()['cpu']}, {machine()['cpu_capability']}, torch {torch.__version__})" in \
         (records / "REPORT.md").read_text()
     assert _comparable(summary) == _comparable(uninterrupted)
+
+
+def test_a_meta_training_whose_artifacts_changed_is_refused_and_runs_again_once_they_are_moved_aside(sharded):
+    """Artifacts on disk that are not the recorded ones (another machine's build): refused, and the error says how to
+    rebuild with the record kept; moving them aside rebuilds the job and compares the weights with the record."""
+    records, meta, executed = sharded
+    pending = sorted(records.glob("seed0/test/shaping/ours/*.json"))
+    pending[0].unlink()
+    reproduce(records, seeds=[0], meta_out=meta)  # rebuilds OURS' seed 0: its artifacts are on disk again
+    folder = meta / "seed0" / "meta" / "ours"
+    with open(folder / "prior.pt", "ab") as file:
+        file.write(b"\0")
+    pending[1].unlink()
+    with pytest.raises(ResultFileError, match="changed since the job wrote it.*move the artifacts of"):
+        reproduce(records, seeds=[0], meta_out=meta)
+    for path in _artifacts(folder):
+        path.unlink()
+    executed.clear()
+    summary = reproduce(records, seeds=[0], meta_out=meta)
+    assert executed == ["seed0/meta/ours", f"seed0/test/shaping/ours/{pending[1].stem}"]
+    assert [rebuild["weights_matched"] for rebuild in summary["rebuilds"][0]["rebuilds"]] == [True, True]

@@ -126,8 +126,10 @@ def read_result(path: Path, job_id: str, key: str, checkpoints: int | None = Non
     for name, digest in result.get("artifacts", {}).items():
         artifact = path.parent / name
         if artifact.is_file() and file_digest(artifact) != digest:
-            raise ResultFileError(f"{path}: its artifact {artifact} changed since the job wrote it; "
-                                  f"delete {path} to run the job again")
+            raise ResultFileError(
+                f"{path}: its artifact {artifact} changed since the job wrote it (another run's, or another "
+                f"machine's); move the artifacts of {path.parent} aside to run the job again and compare its weights "
+                f"with this record, or delete {path} too to run it as new")
     return result
 
 
