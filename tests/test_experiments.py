@@ -23,7 +23,8 @@ from sb3_metashape.experiments.config import SCALES, ConfigError, config_path, l
 from sb3_metashape.experiments.domains import DOMAIN_NAMES, get_domain
 from sb3_metashape.experiments.report import method_label, render_report
 from sb3_metashape.experiments.results import CountsMismatchError, ResultFileError
-from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, PRIOR_QUALITY, JobError, machine, plan
+from sb3_metashape.common.machine import machine
+from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, PRIOR_QUALITY, JobError, plan
 from sb3_metashape.experiments.stats import Curves, auc, describe_interval, ours_beats, summarize
 
 def reproduce(out: Path, domain: str = "cartpoles", case: str = "shaping", **kwargs):

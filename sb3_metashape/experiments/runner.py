@@ -35,7 +35,6 @@ from __future__ import annotations
 import hashlib
 import heapq
 import json
-import platform
 import socket
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, wait
@@ -43,7 +42,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import torch
 from stable_baselines3.common.utils import set_random_seed
 from tqdm import tqdm
 
@@ -58,6 +56,7 @@ from sb3_metashape.experiments.results import (CURVE_FIELDS, RESULT_FORMAT, arti
                                               read_result, same_weights, weights_digest, write_result)
 from sb3_metashape.tasks import TaskSet
 from sb3_metashape.common.files import atomic_write_text
+from sb3_metashape.common.machine import machine
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
 
@@ -373,22 +372,6 @@ def execute_job(job: Job, out: str | Path, torch_threads: int = 1, verbose: int 
     }
     write_result(job.result_path(out), result)
     return result
-
-
-def machine() -> dict[str, str]:
-    """What a job's floating-point results depend on besides its config and seed: the CPU, the instruction set that
-    torch's kernels use on it, and the versions of torch and Python."""
-    cpu = platform.processor() or platform.machine()
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():  # Linux: the first core's fields
-        first = cpuinfo.read_text().split("\n\n")[0]
-        fields = dict(line.split(":", 1) for line in first.splitlines() if ":" in line)
-        fields = {key.strip(): value.strip() for key, value in fields.items()}
-        if "model name" in fields:
-            cpu = f"{fields['model name']} (family {fields.get('cpu family')}, model {fields.get('model')}, " \
-                  f"stepping {fields.get('stepping')})"
-    return {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__,
-            "python": platform.python_version()}
 
 
 # --- the scheduler -------------------------------------------------------------------------------------------
