@@ -123,6 +123,8 @@ paper:                        # paper: 1000 maps, 1000 meta-iterations of 10 tas
       random_noise: {target_update_interval: 1000, exploration_fraction: 0.3, n_steps: 1}   # learns no map: the ranking is noise
       pearl: {target_update_interval: 250, exploration_fraction: 0.1, n_steps: 3}
       ours_pearl: {target_update_interval: 1000, exploration_fraction: 0.3, n_steps: 3}
+      mql: {target_update_interval: 1000, exploration_fraction: 0.1, n_steps: 1}
+      ours_mql: {target_update_interval: 250, exploration_fraction: 0.3, n_steps: 3}
   stats: {bootstrap_reps: 10000}
   tune:                       # sb3-metashape tune --method <name> --case <case>: each method's own settings over
     grid:                     # test.agent, on 4 validation maps, the sweep's horizon (docs/tuning.md); 8 candidates,
