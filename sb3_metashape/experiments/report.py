@@ -164,10 +164,11 @@ def _machine_text(machine: dict[str, str] | None) -> str:
 
 
 def _rebuilds_text(rebuilds: list[dict[str, Any]]) -> list[str]:
-    """The meta-trainings that ran again because their artifacts were gone, and whether they matched their record."""
+    """The meta-trainings that ran again because their artifacts were gone or moved aside, and whether they matched
+    their record."""
     lines = ["", "## Meta-trainings run again", "",
-             "Their artifacts were gone (another session's clone holds the records only), and a job that reads them "
-             "had to run. The runs are deterministic on one machine, not across CPUs.", ""]
+             "Their artifacts were gone (another session's clone holds the records only) or moved aside (they were "
+             "not the recorded ones), and a job that reads them had to run. The runs are deterministic on one machine, not across CPUs.", ""]
     for entry in rebuilds:
         for rebuild in entry["rebuilds"]:
             outcome = ("its weights matched that record, so the jobs recorded from the old artifacts stand"
