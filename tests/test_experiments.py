@@ -707,8 +707,23 @@ def test_shards_with_their_artifacts_gone_run_no_job_again_and_sum_up_to_one_run
                                    "incomplete": {}}
     assert (records / "REPORT.md").read_text().startswith(
         "**Partial sweep**: seeds 0-1 of the protocol's 0-4 are in")
-    with pytest.raises(sweep.SweepFolderError, match="same --methods"):
+    with pytest.raises(sweep.SweepFolderError, match=r"leaves out \['no_shaping'\]"):
         reproduce(records, seeds=[0], methods=["ours"], meta_out=meta)
+
+
+def test_a_method_added_to_a_sharded_sweep_leaves_the_seeds_without_its_jobs_out_until_they_run(sharded):
+    records, meta, executed = sharded
+    added = [*SHARD_METHODS, "naive_averaging"]
+    summary = reproduce(records, seeds=[1], methods=added, meta_out=meta)
+    assert executed and all("naive_averaging" in job_id and "seed1" in job_id for job_id in executed)
+    assert summary["run"]["methods"] == added and summary["coverage"]["seeds"] == [1]
+    seed0 = summary["coverage"]["incomplete"][0]
+    assert seed0 == {"recorded": 6, "jobs": 6 + len(executed)}  # its ours and no_shaping jobs, none of the added
+    assert json.loads((records / "run.json").read_text())["methods"] == added
+    executed.clear()
+    summary = reproduce(records, seeds=[0], meta_out=meta)  # the folder's methods, now with the added one
+    assert executed and all("naive_averaging" in job_id and "seed0" in job_id for job_id in executed)
+    assert summary["coverage"]["seeds"] == [0, 1] and summary["coverage"]["incomplete"] == {}
 
 
 def test_a_shard_whose_records_are_deleted_runs_again_on_its_own(uninterrupted, sharded):

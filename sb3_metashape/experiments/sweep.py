@@ -146,7 +146,8 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     :param seeds: the runs to run now, the shard (default 0-4, as the paper); the summary covers every seed recorded
         in ``out``
     :param methods: the methods (default: the folder's, else all that take part in the domain and case); every shard
-        of a folder has the same
+        of a folder has the folder's methods, and may add methods to them: the summary then covers the seeds whose
+        jobs of every method are recorded
     :param out: output folder (one per domain and case); finished jobs found there are not run again
     :param workers: parallel jobs (default: the machine's CPUs; 1 runs the jobs in this process)
     :param backend: ``local`` or ``ray``
@@ -160,7 +161,8 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     :param agent_settings: ``per-method`` (each method's own settings of the case over ``test.agent``, chosen by
         ``sb3-metashape tune --method``) or ``shared`` (``test.agent`` for every method, the own settings ignored)
     :return: the summary (as written to ``summary.json``)
-    :raises SweepFolderError: ``out`` holds a sweep of another domain, case, scale or method list
+    :raises SweepFolderError: ``out`` holds a sweep of another domain, case or scale, or of methods that ``methods``
+        leaves out
     """
     set_torch_threads(torch_threads)
     spec = get_domain(domain)
@@ -175,9 +177,10 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     shard = list(PROTOCOL_SEEDS) if seeds is None else list(seeds)
     if methods is None:
         methods = previous["methods"] if previous else default_methods(domain, case)
-    elif previous and list(methods) != previous["methods"]:
-        raise SweepFolderError(f"{out} holds a sweep of the methods {previous['methods']}; run every shard with "
-                               f"the same --methods, or use another --out")
+    elif previous and (dropped := [name for name in previous["methods"] if name not in methods]):
+        raise SweepFolderError(f"{out} holds a sweep of the methods {previous['methods']}, and --methods leaves out "
+                               f"{dropped}; run every shard with the folder's methods (more may be added), or use "
+                               f"another --out")
     methods = list(methods)
     all_seeds = sorted({*shard, *(previous["seeds"] if previous else [])})
     jobs, splits = plan(domain, case, config, all_seeds, methods, meta_out)
