@@ -168,7 +168,8 @@ def _rebuilds_text(rebuilds: list[dict[str, Any]]) -> list[str]:
     their record."""
     lines = ["", "## Meta-trainings run again", "",
              "Their artifacts were gone (another session's clone holds the records only) or moved aside (they were "
-             "not the recorded ones), and a job that reads them had to run. The runs are deterministic on one machine, not across CPUs.", ""]
+             "not the recorded ones), and a job that reads them had to run. The runs are deterministic on one "
+             "machine, not across CPUs.", ""]
     for entry in rebuilds:
         for rebuild in entry["rebuilds"]:
             outcome = ("its weights matched that record, so the jobs recorded from the old artifacts stand"
