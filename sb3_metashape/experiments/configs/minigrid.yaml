@@ -57,6 +57,9 @@ small:                        # OURS against NO SHAPING and ORACLE on held-out l
   split: {n_train: 100, n_test: 4}
   meta: {total_timesteps: 100000, steps_per_task: 50, gradient_steps: 10, batch_size: 32, buffer_size: 5000,
          target_update_interval: 2000}   # 200 meta-iterations of 10 layouts
+  method_meta:                # OURS' inner step size alpha (eq. 8), chosen by sb3-metashape tune --method ours --case
+    ours: {inner_learning_rate: 0.01}   # shaping --grid meta.inner_learning_rate=0.01,0.001,0.0003:
+                                        # docs/results/tuning/minigrid-ours-meta/TUNING.md
   test:
     total_gradient_steps: 5000  # 20k env steps per layout
     eval_interval: 500
