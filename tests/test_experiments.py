@@ -168,6 +168,8 @@ def test_plan_shares_the_split_and_schedules_meta_training_first():
     assert not set(splits[0].train) & set(splits[0].test) and splits[0] != splits[1]
     with pytest.raises(ValueError, match="does not take part"):
         plan("cartpoles", "shaping", config, [0], ["vanilla_maml"])
+    with pytest.raises(ValueError, match=r"named more than once: \['ours'\]"):
+        plan("cartpoles", "shaping", config, [0], ["ours", "no_shaping", "ours"])
 
 
 def test_command_line_arguments(tmp_path, capsys):

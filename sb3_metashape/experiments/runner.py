@@ -199,12 +199,16 @@ def plan(domain: str, case: str, config: dict[str, Any], seeds: list[int], metho
     :param methods: the methods to meta-test (all must apply to the domain and case)
     :param meta_out: the folder of the meta-train jobs (``None``: the sweep's output folder); give the sweeps of
         both cases of a domain the same one, and they meta-train once
-    :raises ValueError: a method that does not take part in ``case`` on ``domain``, ``test.method_agents`` naming
-        one that has no adaptation agent on ``domain``, or bad ``method_meta`` (:func:`check_method_meta`)
+    :raises ValueError: a method named twice, a method that does not take part in ``case`` on ``domain``,
+        ``test.method_agents`` naming one that has no adaptation agent on ``domain``, or bad ``method_meta``
+        (:func:`check_method_meta`)
     """
     spec = get_domain(domain)
     if case not in spec.cases:
         raise ValueError(f"{domain} has no {case!r} case; its cases are {list(spec.cases)}")
+    repeated = sorted({name for name in methods if methods.count(name) > 1})
+    if repeated:
+        raise ValueError(f"methods named more than once: {repeated}")
     for name in methods:
         if not get_method(name).applies_to(domain, case):
             raise ValueError(f"method {name!r} does not take part in {domain}/{case}")
