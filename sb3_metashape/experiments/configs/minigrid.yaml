@@ -68,6 +68,7 @@ small:                        # OURS against NO SHAPING and ORACLE on held-out l
                               # <name> --case shaping: docs/results/tuning/minigrid-<name>/TUNING.md
       oracle: {target_update_interval: 500, exploration_fraction: 0.1, n_steps: 3}
       no_shaping: {target_update_interval: 500, exploration_fraction: 0.3, n_steps: 3}
+      ours: {target_update_interval: 500, exploration_fraction: 0.1, n_steps: 3}
   stats: {bootstrap_reps: 2000}
   tune:                       # sb3-metashape tune --method <name> --case shaping: each method's own settings over
     grid:                     # test.agent (test.shaping_agents) on 4 held-out layouts, 8 candidates
