@@ -17,14 +17,15 @@ import pytest
 import torch
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_metashape.experiments import backends, evaluation as evaluation_module, runner, stats, sweep
+from sb3_metashape.experiments import backends, evaluation as evaluation_module, runner, scheduler, stats, sweep
 from sb3_metashape.experiments.cli import main, parse_seeds
 from sb3_metashape.experiments.config import SCALES, ConfigError, config_path, load_config
 from sb3_metashape.experiments.domains import DOMAIN_NAMES, get_domain
 from sb3_metashape.experiments.report import method_label, render_report
 from sb3_metashape.experiments.results import CountsMismatchError, ResultFileError
 from sb3_metashape.common.machine import machine
-from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, PRIOR_QUALITY, JobError, plan
+from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, PRIOR_QUALITY, plan
+from sb3_metashape.experiments.scheduler import JobError
 from sb3_metashape.experiments.stats import Curves, auc, describe_interval, ours_beats, summarize
 
 def reproduce(out: Path, domain: str = "cartpoles", case: str = "shaping", **kwargs):
@@ -268,27 +269,6 @@ def test_share_of_oracle_is_the_iqm_auc_over_oracles(cartpoles):
     assert "over ORACLE's" not in render_report(report_summary)
 
 
-def test_combinations_compare_ours_plus_x_with_x_alone(cartpoles):
-    """Figure 4c's claim: P(OURS + X > X) for each combination whose method also ran, in summary and report."""
-    steps = np.array([0, 10, 20])
-    returns = np.random.default_rng(0).uniform(0, 10, size=(2, 3, 3))
-    make = lambda shift: Curves(steps, returns + shift, (0, 1), np.arange(6).reshape(2, 3))  # noqa: E731
-    counts = {"meta_train": None, "meta_test": {"env_steps": [1, 1], "updates": [1, 1]}}
-    methods = {"ours": make(0), "pearl": make(0), "ours_pearl": make(5), "mql": make(0), "ours_mql": make(-5)}
-    summary = summarize(methods, dict.fromkeys(methods, counts), {"stats": {"bootstrap_reps": 100}})
-    rows = {row["method"]: row for row in summary["combinations"]}
-    assert rows["ours_pearl"]["over"] == "pearl" and rows["ours_pearl"]["probability_of_improvement"]["point"] == 1.0
-    assert rows["ours_mql"]["over"] == "mql" and rows["ours_mql"]["probability_of_improvement"]["point"] == 0.0
-    del methods["mql"]  # a combination is compared only with its method in the sweep
-    assert [r["method"] for r in summarize(methods, dict.fromkeys(methods, counts), {"stats": {"bootstrap_reps": 100}})[
-        "combinations"]] == ["ours_pearl"]
-    _, report_summary = cartpoles
-    text = render_report({**report_summary, "combinations": summary["combinations"]})
-    assert "| OURS + PEARL | PEARL | 1.00 [1.00, 1.00] | beats it |" in text
-    assert "| OURS + MQL | MQL | 0.00 [0.00, 0.00] | is beaten |" in text
-    assert "## OURS + X against X" not in render_report({**report_summary, "combinations": []})
-
-
 def test_report_states_where_ours_does_not_beat_a_baseline(cartpoles):
     _, summary = cartpoles
     doctored = json.loads(json.dumps(summary))
@@ -428,7 +408,7 @@ def _two_seeds():
 
 def test_scheduler_starts_jobs_in_priority_order_once_their_training_is_done(tmp_path):
     backend = _InlineBackend()
-    results = runner.run_jobs(_two_seeds(), tmp_path, backend, progress=False)
+    results = scheduler.run_jobs(_two_seeds(), tmp_path, backend, progress=False)
     assert backend.started == ["train0", "train1", "test0-0", "test0-1", "test1-0", "test1-1"]
     assert sorted(results) == sorted(backend.started)
 
@@ -436,14 +416,14 @@ def test_scheduler_starts_jobs_in_priority_order_once_their_training_is_done(tmp
 def test_scheduler_starts_nothing_after_a_failure_and_no_test_of_a_failed_training(tmp_path):
     backend = _InlineBackend(fail={"train0"})
     with pytest.raises(JobError, match="train0 broke"):
-        runner.run_jobs(_two_seeds(), tmp_path, backend, progress=False)
+        scheduler.run_jobs(_two_seeds(), tmp_path, backend, progress=False)
     assert backend.started == ["train0"]
 
 
 def test_scheduler_resumes_with_the_tests_of_a_finished_training(tmp_path):
     (tmp_path / "train0").write_text("{}")  # train0's result is on disk: its tests can start at once
     backend = _InlineBackend()
-    results = runner.run_jobs(_two_seeds(), tmp_path, backend, progress=False)
+    results = scheduler.run_jobs(_two_seeds(), tmp_path, backend, progress=False)
     assert backend.started == ["train1", "test0-0", "test0-1", "test1-0", "test1-1"]
     assert results["train0"]["loaded"]
 
@@ -451,7 +431,7 @@ def test_scheduler_resumes_with_the_tests_of_a_finished_training(tmp_path):
 def test_scheduler_refuses_tests_whose_training_is_not_in_the_sweep_before_running_anything(tmp_path):
     backend = _InlineBackend()
     with pytest.raises(RuntimeError, match="not part of the sweep: test0"):
-        runner.run_jobs([_FakeJob("train1"), _FakeJob("test0", _FakeJob("elsewhere"))], tmp_path, backend,
+        scheduler.run_jobs([_FakeJob("train1"), _FakeJob("test0", _FakeJob("elsewhere"))], tmp_path, backend,
                         progress=False)
     assert backend.started == []
 
@@ -460,7 +440,7 @@ def test_scheduler_refuses_jobs_that_can_never_start(tmp_path):
     first, second = _FakeJob("a"), _FakeJob("b")
     first.dependency, second.dependency = second, first
     with pytest.raises(RuntimeError, match="can never start"):
-        runner.run_jobs([first, second], tmp_path, _InlineBackend(), progress=False)
+        scheduler.run_jobs([first, second], tmp_path, _InlineBackend(), progress=False)
 
 
 def test_scheduler_is_linear_in_the_number_of_jobs(tmp_path):
@@ -468,7 +448,7 @@ def test_scheduler_is_linear_in_the_number_of_jobs(tmp_path):
     train = [_FakeJob(f"train{s}") for s in range(5)]
     jobs = [*train, *(_FakeJob(f"test{s}-{k}", train[s]) for s in range(5) for k in range(8000))]
     start = time.perf_counter()
-    runner.run_jobs(jobs, tmp_path, _InlineBackend(), progress=False)
+    scheduler.run_jobs(jobs, tmp_path, _InlineBackend(), progress=False)
     assert time.perf_counter() - start < 10.0  # a rescan of the pending jobs per start took 45 s here
 
 

@@ -1,16 +1,20 @@
 """Reference gates (docs/experiments.md#gates): the comparisons and learning bars a sweep must pass before it ranks
-methods, in summary.json and at the top of REPORT.md."""
+methods, in summary.json and at the top of REPORT.md; and the config's comparisons (docs/experiments.md#comparisons),
+P(A > B) for pairs of methods such as the paper's claims without OURS."""
 
 import json
 
 import numpy as np
 import pytest
+import yaml
 
 from sb3_metashape.experiments import sweep
-from sb3_metashape.experiments.config import SCALES, ConfigError, load_config
+from sb3_metashape.experiments.config import SCALES, ConfigError, config_path, load_config
 from sb3_metashape.experiments.domains import DOMAIN_NAMES, get_domain
 from sb3_metashape.experiments.report import render_report
-from sb3_metashape.experiments.stats import Curves, can_rank, case_gates, evaluate_gates, summarize, validate_gates
+from sb3_metashape.experiments.gates import (can_rank, case_comparisons, case_gates, evaluate_comparisons,
+                                            evaluate_gates, validate_gates)
+from sb3_metashape.experiments.stats import Curves, summarize
 
 CONFIG = {"stats": {"bootstrap_reps": 200}}
 STEPS = np.array([0, 10, 20])
@@ -130,19 +134,72 @@ def test_invalid_gate_sections_are_refused():
 
 
 @pytest.mark.parametrize("domain", DOMAIN_NAMES)
-def test_the_packaged_gates_are_valid(domain):
+def test_the_packaged_gates_and_comparisons_are_valid(domain):
     for scale in SCALES:
         config = load_config(domain, scale)
         for case in get_domain(domain).cases:
             sweep.check_gates(config, domain, case)
+            sweep.check_comparisons(config, domain, case)
+
+
+# --- the config's comparisons --------------------------------------------------------------------------------------
+def mann_whitney(x: np.ndarray, y: np.ndarray) -> float:
+    """P(X > Y) by hand: over the pairs of tasks of each seed, 1 where x wins and 1/2 at a tie, averaged over seeds."""
+    per_seed = [np.mean((xs[:, None] > ys[None, :]) + 0.5 * (xs[:, None] == ys[None, :])) for xs, ys in zip(x, y)]
+    return float(np.mean(per_seed))
+
+
+def test_a_comparison_gives_p_and_which_side_its_ci_puts_ahead():
+    rng = np.random.default_rng(2)
+    low, noise = rng.uniform(0, 10, size=(3, 6)), rng.uniform(0, 10, size=(3, 6))
+    methods = {"a": curves(low + 50), "b": curves(low), "c": curves(noise)}
+    specs = [comparison(), comparison("b", "a", name="b_beats_a"), comparison("c", "b", name="c_beats_b"),
+             comparison("oracle", "b", name="oracle_beats_b")]
+    ahead, behind, tie, skipped = evaluate_comparisons(methods, specs, CONFIG)
+    assert (ahead["outcome"], ahead["probability"], ahead["ci"]) == ("ahead", 1.0, [1.0, 1.0])
+    assert (behind["outcome"], behind["probability"], behind["ci"]) == ("behind", 0.0, [0.0, 0.0])
+    assert tie["probability"] == pytest.approx(mann_whitney(noise / 2, low / 2))  # AUC = final / 2
+    assert tie["outcome"] == "tie" and tie["ci"][0] < 0.5 < tie["ci"][1]
+    assert skipped["outcome"] is None and skipped["probability"] is None
+    assert skipped["skipped"] == "oracle did not run in this sweep"
+    gate, = evaluate_gates(methods, [specs[2]], CONFIG)  # computed as a comparison gate is
+    assert (gate["probability"], gate["ci"]) == (tie["probability"], tie["ci"])
+    assert "passed" not in tie
+
+
+def test_comparison_sections_refuse_bars_and_methods_outside_the_sweeps_domain(tmp_path):
+    assert case_comparisons({}, "shaping") == []
+    with pytest.raises(ConfigError, match=r"comparisons\.adaptation: 'a_learns' is a bar, not a comparison"):
+        case_comparisons({"comparisons": {"shaping": [comparison()], "adaptation": [bar()]}}, "shaping")
+    with pytest.raises(ConfigError, match="'a_learns' is a bar, not a comparison"):  # before its share is checked
+        evaluate_comparisons({"a": curves(np.ones((1, 2)))}, [bar(share=2.0)], CONFIG)
+    with pytest.raises(ConfigError, match="mapping from cases"):
+        case_comparisons({"comparisons": [comparison()]}, "shaping")
+    with pytest.raises(ConfigError, match=r"comparisons\.shaping: comparison 'a_beats_b' compares 'a' with itself"):
+        case_comparisons({"comparisons": {"shaping": [comparison("a", "a")]}}, "shaping")
+    config = {"comparisons": {"shaping": [comparison("manhattan", "no_shaping", name="manhattan_helps")]}}
+    with pytest.raises(ConfigError, match=r"comparisons\.shaping: 'manhattan_helps' names 'manhattan', which does "
+                                          "not take part in cartpoles/shaping"):
+        sweep.check_comparisons(config, "cartpoles", "shaping")
+    assert sweep.check_comparisons(config, "mazes", "shaping")[0]["better"] == "manhattan"
+    other_case = {"comparisons": {"adaptation": [comparison("pearl", "no_such_method")]}}
+    with pytest.raises(ConfigError, match=r"comparisons\.adaptation: 'a_beats_b' names 'no_such_method'"):
+        sweep.check_comparisons(other_case, "mazes", "shaping")  # the other case's comparisons too
+    with pytest.raises(ConfigError, match=r"gates\.adaptation: cartpoles-continuous has no adaptation case"):
+        sweep.check_gates({"gates": {"adaptation": [bar("ours")]}}, "cartpoles-continuous", "shaping")
+    misspelt = tmp_path / "mazes.yaml"  # a misspelt section name is refused, not silently dropped
+    misspelt.write_text(config_path("mazes").read_text().replace("  comparisons:", "  comparison:"))
+    with pytest.raises(ConfigError, match=r"unknown sections \['comparison'\]"):
+        load_config("mazes", "smoke", misspelt)
 
 
 # --- REPORT.md -----------------------------------------------------------------------------------------------------
-def report(gates: list) -> str:
+def report(gates: list, comparisons: list = ()) -> str:
     methods = {"a": curves(np.full((1, 2), 100.0)), "b": curves(np.zeros((1, 2)))}
     counts = {"meta_train": None, "meta_test": {"env_steps": [1], "updates": [1]}}
     summary = summarize(methods, dict.fromkeys(methods, counts), CONFIG)
     summary["gates"] = evaluate_gates(methods, gates, CONFIG)
+    summary["comparisons"] = evaluate_comparisons(methods, list(comparisons), CONFIG)
     summary["can_rank"] = can_rank(summary["gates"])
     summary.update(wall_time_s={"meta_train": 0.0, "meta_test": 1.0}, figures=[],
                    run={"domain": "cartpoles", "case": "shaping", "scale": "small", "seeds": [0],
@@ -182,20 +239,57 @@ def test_report_first_line_without_gates():
     assert "## Reference gates" not in text
 
 
+def test_report_lists_the_configs_comparisons_with_the_side_ahead():
+    text = report([bar("a")], [comparison(), comparison("b", "a", name="b_beats_a"),
+                               comparison("oracle", "a", name="oracle_beats_a")])
+    section = text.split("## The config's comparisons")[1]
+    assert "| `a_beats_b`: P(A > B) on the AUC | 1.00 [1.00, 1.00] | A beats B |" in section
+    assert "| `b_beats_a`: P(B > A) on the AUC | 0.00 [0.00, 0.00] | A beats B |" in section
+    assert "| `oracle_beats_a`: P(ORACLE > A) on the AUC | - | skipped: oracle did not run in this sweep |" in section
+    assert "## The config's comparisons" not in report([bar("a")])
+
+
 # --- a sweep end to end --------------------------------------------------------------------------------------------
-def test_a_smoke_sweep_writes_its_gates(tmp_path):
+@pytest.mark.parametrize("section, spec", [
+    ("gates", bar("oracle", at_least=1.0, name="oracle_solves")),
+    ("comparisons", comparison("manhattan", "no_shaping", name="manhattan_helps")),
+])
+def test_a_sweep_refuses_a_spec_it_could_never_evaluate_before_any_job_runs(tmp_path, section, spec):
+    document = yaml.safe_load(config_path("cartpoles").read_text())
+    document["smoke"].setdefault(section, {})["shaping"] = [spec]  # ORACLE and MANHATTAN are not on CartPoles
+    config = tmp_path / "cartpoles.yaml"
+    config.write_text(yaml.safe_dump(document))
+    named = spec.get("better", spec.get("method"))
+    with pytest.raises(ConfigError, match=rf"{section}\.shaping: '{spec['name']}' names '{named}', which does not "
+                                          "take part in cartpoles/shaping"):
+        sweep.reproduce("cartpoles", "shaping", "smoke", seeds=[0], methods=["ours", "no_shaping"],
+                        out=tmp_path / "sweep", workers=1, progress=False, config_file=config)
+    assert not list(tmp_path.glob("sweep/**/*.json"))  # no job ran
+
+
+def test_a_smoke_sweep_writes_its_gates_and_comparisons(tmp_path):
+    config = tmp_path / "cartpoles.yaml"  # the packaged config with one comparison in the shaping case
+    config.write_text(config_path("cartpoles").read_text().replace(
+        "  comparisons:", "  comparisons:\n    shaping:\n"
+        "      - {name: no_shaping_beats_ours, better: no_shaping, than: ours, metric: auc}"))
+    out = tmp_path / "sweep"
     summary = sweep.reproduce("cartpoles", "shaping", "smoke", seeds=[0], methods=["ours", "no_shaping"],
-                              out=tmp_path, workers=1, progress=False)
-    on_disk = json.loads((tmp_path / "summary.json").read_text())
+                              out=out, workers=1, progress=False, config_file=config)
+    on_disk = json.loads((out / "summary.json").read_text())
     assert on_disk["gates"] == summary["gates"] and on_disk["can_rank"] == summary["can_rank"]
+    assert on_disk["comparisons"] == summary["comparisons"]
+    compared, = summary["comparisons"]  # P(NO SHAPING > OURS) = 1 - P(OURS > NO SHAPING), the table's
+    ours_over = summary["methods"]["no_shaping"]["probability_of_improvement"]["point"]
+    assert compared["name"] == "no_shaping_beats_ours" and compared["probability"] == pytest.approx(1 - ours_over)
+    assert "| `no_shaping_beats_ours`: P(NO SHAPING > OURS) on the AUC |" in (out / "REPORT.md").read_text()
     gate, = summary["gates"]
     assert (gate["name"], gate["kind"], gate["method"], gate["at_least"]) == ("no_shaping_learns", "bar",
                                                                               "no_shaping", 80)
-    results = [json.loads(path.read_text()) for path in (tmp_path / "seed0/test/shaping/no_shaping").glob("*.json")]
+    results = [json.loads(path.read_text()) for path in (out / "seed0/test/shaping/no_shaping").glob("*.json")]
     finals = np.array([result["curve"]["returns"][-1] for result in results])
     assert len(finals) == 2 and gate["probability"] == np.mean(finals >= 80)
     assert gate["passed"] is (gate["probability"] >= 0.5) and summary["can_rank"] is gate["passed"]
-    coverage, _, first = (tmp_path / "REPORT.md").read_text().splitlines()[:3]
+    coverage, _, first = (out / "REPORT.md").read_text().splitlines()[:3]
     assert coverage == "**Partial sweep**: seed 0 of the protocol's 0-4 is in; every number below is over it only."
     assert first.startswith("The references separate") if summary["can_rank"] else \
         first.startswith("**This scale cannot rank methods**")

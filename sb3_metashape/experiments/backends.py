@@ -1,7 +1,7 @@
 """Where a sweep's jobs run: in this process, a pool of local processes, or a Ray cluster.
 
 Each backend runs :func:`~sb3_metashape.experiments.runner.execute_job` and returns a future of its result; the
-scheduler (:func:`~sb3_metashape.experiments.runner.run_jobs`) keeps at most :attr:`Backend.slots` in flight.
+scheduler (:func:`~sb3_metashape.experiments.scheduler.run_jobs`) keeps at most :attr:`Backend.slots` in flight.
 """
 
 from __future__ import annotations

@@ -18,7 +18,9 @@ resolved config are:
 - ``tune``: the grid searches that choose ``test.agent`` and ``test.method_agents``
   (:mod:`~sb3_metashape.experiments.tuning`);
 - ``gates``: the reference comparisons a sweep must pass before it ranks methods, per case
-  (:func:`~sb3_metashape.experiments.stats.evaluate_gates`).
+  (:func:`~sb3_metashape.experiments.gates.evaluate_gates`);
+- ``comparisons``: pairs of methods whose P(better > than) the report gives beside P(OURS > method), per case, such
+  as the paper's claims of Figure 4c and C5 (:func:`~sb3_metashape.experiments.gates.evaluate_comparisons`).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ SCALES = ("smoke", "small", "paper")
 AGENT_SETTINGS = ("per-method", "shared")
 #: ``method_meta``: each meta-trained method's own meta-training settings over ``meta`` (``{method: {key: value}}``)
 SECTIONS = frozenset({"distribution", "split", "meta", "method_meta", "rainbow", "policy_maml", "pearl", "mql", "test",
-                      "random_noise_scale", "stats", "tune", "gates"})
+                      "random_noise_scale", "stats", "tune", "gates", "comparisons"})
 REQUIRED = {
     "split": ("n_train", "n_test"),
     "meta": ("total_timesteps", "meta_batch_size", "steps_per_task", "gradient_steps", "batch_size", "buffer_size"),

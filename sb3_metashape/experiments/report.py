@@ -1,7 +1,8 @@
 """``REPORT.md``: which seeds are in (a sweep in shards), whether the scale can rank methods (its reference gates),
 the summary as a table, how the meta-test agents were set, a plain statement of where OURS does not beat a baseline,
-whether OURS + PEARL / MQL beat PEARL / MQL (Figure 4c), what a potential's scale costs (the scaled oracles), and
-what the meta-learned priors learned (their prior quality)."""
+the config's comparisons (pairs beside P(OURS > method), such as OURS + PEARL / MQL over PEARL / MQL in Figure 4c),
+what a potential's scale costs (the scaled oracles), and what the meta-learned priors learned (their prior
+quality)."""
 
 from __future__ import annotations
 
@@ -9,8 +10,7 @@ from typing import Any
 
 from sb3_metashape.experiments.methods import SCALED_ORACLES
 from sb3_metashape.experiments.prior_quality import METRICS
-from sb3_metashape.experiments.stats import (ONE_ACTION_SHARE, REFERENCE, describe_interval, is_beaten, ours_beats,
-                                            separates)
+from sb3_metashape.experiments.stats import ONE_ACTION_SHARE, REFERENCE, describe_interval, is_beaten, ours_beats
 
 __all__ = ["LIMITS", "method_label", "render_report", "seeds_text"]
 
@@ -53,16 +53,21 @@ def _verdicts(methods: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _combinations_text(combinations: list[dict[str, Any]]) -> list[str]:
-    """The Figure 4c claim, one row per combination: P(OURS + X > X) on the AUC."""
-    lines = ["", "## OURS + X against X (Figure 4c)", "",
-             "The paper's claim: OURS' shaping in meta-testing improves each context method. P on the AUC, rliable's.", "",
-             "| combination | over | P(combination > method) [95% CI] | result |", "|---|---|---|---|"]
-    for row in combinations:
-        p = row["probability_of_improvement"]
-        result = "beats it" if separates(p) else ("is beaten" if is_beaten(p) else "no significant difference")
-        lines.append(f"| {method_label(row['method'])} | {method_label(row['over'])} | {describe_interval(p)} "
-                     f"| {result} |")
+_OUTCOMES = {"ahead": "{better} beats {than}", "behind": "{than} beats {better}", "tie": "no significant difference"}
+
+
+def _comparisons_text(comparisons: list[dict[str, Any]]) -> list[str]:
+    """The config's comparisons, one row each: P(better > than) and which side the CI puts ahead."""
+    lines = ["", "## The config's comparisons", "",
+             "Pairs of methods declared in the config's `comparisons`, computed as P(OURS > method) is (rliable, 95% "
+             "CI). A side is ahead when the whole CI lies on its side of 0.5.", "",
+             "| comparison | P(A > B) [95% CI] | result |", "|---|---|---|"]
+    for row in comparisons:
+        better, than = method_label(row["better"]), method_label(row["than"])
+        pair = f"`{row['name']}`: P({better} > {than}) on the {_METRIC_LABELS[row['metric']]}"
+        result = (f"skipped: {row['skipped']}" if "skipped" in row
+                  else _OUTCOMES[row["outcome"]].format(better=better, than=than))
+        lines.append(f"| {pair} | {_record_figure(row)} | {result} |")
     return lines
 
 
@@ -91,6 +96,13 @@ def _counts_text(methods: dict[str, Any]) -> list[str]:
 
 
 _METRIC_LABELS = {"auc": "AUC", "final_return": "final return"}
+
+
+def _record_figure(record: dict[str, Any]) -> str:
+    """A gate's or a comparison's figure with its 95% CI (``"-"`` where it was skipped)."""
+    if "skipped" in record:
+        return "-"
+    return describe_interval({"point": record["probability"], "ci_low": record["ci"][0], "ci_high": record["ci"][1]})
 
 
 def _gate_name(gate: dict[str, Any]) -> str:
@@ -213,9 +225,7 @@ def _gates_text(summary: dict[str, Any]) -> list[str]:
               "Figures are rliable's, with 95% stratified-bootstrap CIs (seeds as strata).", "",
               "| gate | what is compared | figure [95% CI] | result |", "|---|---|---|---|"]
     for gate in gates:
-        figure = "-" if gate["ci"] is None else describe_interval(
-            {"point": gate["probability"], "ci_low": gate["ci"][0], "ci_high": gate["ci"][1]})
-        lines.append(f"| {_gate_name(gate)} | {_gate_compares(gate)} | {figure} | {_gate_result(gate)} |")
+        lines.append(f"| {_gate_name(gate)} | {_gate_compares(gate)} | {_record_figure(gate)} | {_gate_result(gate)} |")
     return lines + [""]
 
 
@@ -322,8 +332,8 @@ def render_report(summary: dict[str, Any]) -> str:
         verdicts = _verdicts(methods)
         lines += verdicts or ["OURS beats every other method here: the 95% CI of P(OURS > method) lies above 0.5 "
                               "for all of them."]
-    if summary.get("combinations"):
-        lines += _combinations_text(summary["combinations"])
+    if summary.get("comparisons"):
+        lines += _comparisons_text(summary["comparisons"])
     falls = {name: entry["one_action_falls"] for name, entry in methods.items() if entry.get("one_action_falls")}
     if falls:
         lines += _falls_text(falls)

@@ -7,10 +7,8 @@ curve is reduced to its area under the curve (AUC, normalised by the x-range: th
 and its final return, and ``rliable`` gives their interquartile mean (IQM) with 95% stratified-bootstrap confidence
 intervals and the probability of improvement of OURS over each baseline, P(OURS > baseline).
 
-A sweep ranks methods only once its config's reference gates hold (:func:`evaluate_gates`): sanity comparisons
-(e.g. ORACLE > NO SHAPING on mazes) and learning bars (e.g. NO SHAPING's final return reaches 80% of the maximum on
-the median CartPole), computed with the same seeded stratified bootstrap. A gate is a check that the scale is long
-enough to tell methods apart, not a claim of the paper.
+A sweep ranks methods only once its config's reference gates hold, and its config may name pairs of methods to
+compare beside P(OURS > method) (:mod:`~sb3_metashape.experiments.gates`); both are computed with the bootstrap here.
 
 For rliable a method's scores are a matrix of shape ``(tasks per seed, seeds)``: the seeds are the strata (each
 seed has its own split, so the bootstrap resamples the tasks of a seed among themselves), and P(X > Y) is the
@@ -26,20 +24,15 @@ from typing import Any
 import numpy as np
 from scipy import integrate
 
-from sb3_metashape.experiments.config import ConfigError
-from sb3_metashape.experiments.domains import CASES
 
 __all__ = ["Curves", "collect_curves", "auc", "final_return", "quartiles", "summarize", "describe_interval",
-           "separates", "is_beaten", "ours_beats", "case_gates", "validate_gates", "evaluate_gates", "can_rank",
-           "value_map_statistics", "one_action_falls", "REFERENCE", "ORACLE", "COMBINATIONS", "GATE_METRICS",
-           "ONE_ACTION_SHARE"]
+           "separates", "is_beaten", "ours_beats", "rliable_scores", "bootstrap_interval", "probability_of_improvement",
+           "value_map_statistics", "one_action_falls", "REFERENCE", "ORACLE", "ONE_ACTION_SHARE"]
 
 #: the method whose improvement over the others is measured
 REFERENCE = "ours"
 #: the limit of the shaping case, where a domain has one: ``Phi = V*``
 ORACLE = "oracle"
-#: OURS combined with a context method, and that method alone: the paper's Figure 4c claims each combination beats it
-COMBINATIONS = {"ours_pearl": "pearl", "ours_mql": "mql"}
 
 
 @dataclass(frozen=True)
@@ -99,10 +92,6 @@ def final_return(curves: Curves) -> np.ndarray:
     return curves.returns[..., -1]
 
 
-#: the per-task scores a gate can compare: name -> ``curves -> (seeds, tasks)``
-GATE_METRICS = {"auc": auc, "final_return": final_return}
-
-
 def quartiles(values: np.ndarray, axis: int | None = None) -> dict[str, Any]:
     """``median``, ``q25`` and ``q75`` of ``values`` (along ``axis``; all: ``None``), rounded to 6 decimals."""
     q25, median, q75 = np.percentile(values, [25, 50, 75], axis=axis)
@@ -119,12 +108,19 @@ def _interval(point: Any, interval: np.ndarray) -> dict[str, float]:
             "ci_high": round(float(interval[1].reshape(-1)[0]), 6)}
 
 
-def _rliable_scores(scores: np.ndarray) -> np.ndarray:
+def rliable_scores(scores: np.ndarray) -> np.ndarray:
     """``(seeds, tasks)`` -> rliable's ``(runs, tasks)`` with the seeds as strata: ``(tasks per seed, seeds)``."""
     return np.ascontiguousarray(scores.T)
 
 
-def _bootstrap(estimates: dict[str, Any], func: Any, reps: int) -> dict[str, dict[str, float]]:
+def bootstrap_interval(estimates: dict[str, Any], func: Any, reps: int) -> dict[str, dict[str, float]]:
+    """``func`` of each named rliable score matrix (or pair of them), with its 95% stratified-bootstrap CI, seeded.
+
+    :param estimates: name -> rliable scores (:func:`rliable_scores`), or a tuple of them for a two-sample ``func``
+    :param func: scores -> a 1-element array
+    :param reps: bootstrap resamples
+    :return: name -> ``{"point", "ci_low", "ci_high"}``
+    """
     from rliable import library as rly
 
     intervals = {}
@@ -148,11 +144,12 @@ def _two_sample(pairs: dict[str, tuple[np.ndarray, np.ndarray]], statistic: Any,
                 reps: int) -> dict[str, dict[str, float]]:
     """``statistic(X, Y)`` with its 95% CI for each ``(X, Y)`` pair of ``(seeds, tasks)`` scores, X and Y each
     resampled on its own (rliable's stratified independent bootstrap, seeds as strata)."""
-    rliable_pairs = {name: (_rliable_scores(x), _rliable_scores(y)) for name, (x, y) in pairs.items()}
-    return _bootstrap(rliable_pairs, lambda x, y: np.array([statistic(x, y)]), reps)
+    rliable_pairs = {name: (rliable_scores(x), rliable_scores(y)) for name, (x, y) in pairs.items()}
+    return bootstrap_interval(rliable_pairs, lambda x, y: np.array([statistic(x, y)]), reps)
 
 
-def _improvement(pairs: dict[str, tuple[np.ndarray, np.ndarray]], reps: int) -> dict[str, dict[str, float]]:
+def probability_of_improvement(pairs: dict[str, tuple[np.ndarray, np.ndarray]],
+                               reps: int) -> dict[str, dict[str, float]]:
     """P(X > Y) with its 95% CI for each ``(X, Y)`` pair of ``(seeds, tasks)`` scores."""
     from rliable import metrics
 
@@ -168,15 +165,13 @@ def _share_of_oracle(aucs: dict[str, np.ndarray], reps: int) -> dict[str, dict[s
 
 
 def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], config: dict[str, Any]) -> dict[str, Any]:
-    """Per method: the paper's aggregate curves, AUC and final-return statistics, IQM with CIs, P(OURS > method),
-    its IQM AUC over ORACLE's where the sweep has ORACLE (``share_of_oracle_auc``, ``None`` otherwise); and for each of
-    :data:`COMBINATIONS` in the sweep with its method, P(OURS + X > X).
+    """Per method: the paper's aggregate curves, AUC and final-return statistics, IQM with CIs, P(OURS > method) and
+    its IQM AUC over ORACLE's where the sweep has ORACLE (``share_of_oracle_auc``, ``None`` otherwise).
 
     :param curves: each method's curves (all on the same seeds, tasks and checkpoints)
     :param counts: each method's checked counts (``meta_train`` and ``meta_test`` env steps and updates)
     :param config: the sweep's config (``stats.bootstrap_reps``; ``stats.solved_return`` adds CoinRun's solve ratios)
-    :return: ``{"gradient_steps": [...], "reference": "ours", "methods": {name: {...}}, "combinations": [...]}``,
-        each combination ``{"method", "over", "probability_of_improvement"}`` (on the AUC)
+    :return: ``{"gradient_steps": [...], "reference": "ours", "aggregation": ..., "methods": {name: {...}}}``
     """
     from rliable import metrics
 
@@ -185,11 +180,12 @@ def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], conf
     aucs = {name: auc(c) for name, c in curves.items()}
     finals = {name: final_return(c) for name, c in curves.items()}
     iqm = lambda scores: np.array([metrics.aggregate_iqm(scores)])  # noqa: E731
-    iqm_auc = _bootstrap({n: _rliable_scores(a) for n, a in aucs.items()}, iqm, reps)
-    iqm_final = _bootstrap({n: _rliable_scores(f) for n, f in finals.items()}, iqm, reps)
+    iqm_auc = bootstrap_interval({n: rliable_scores(a) for n, a in aucs.items()}, iqm, reps)
+    iqm_final = bootstrap_interval({n: rliable_scores(f) for n, f in finals.items()}, iqm, reps)
     improvement: dict[str, dict[str, float]] = {}
     if REFERENCE in curves:
-        improvement = _improvement({n: (aucs[REFERENCE], a) for n, a in aucs.items() if n != REFERENCE}, reps)
+        improvement = probability_of_improvement(
+            {n: (aucs[REFERENCE], a) for n, a in aucs.items() if n != REFERENCE}, reps)
     share_of_oracle: dict[str, dict[str, float]] = {}
     if ORACLE in curves and iqm_auc[ORACLE]["point"] > 0:
         share_of_oracle = _share_of_oracle(aucs, reps)
@@ -212,14 +208,9 @@ def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], conf
             ratios = (c.returns >= solved).mean(axis=1)  # per seed: the fraction of test levels solved
             entry["solve_ratio"] = {"mean": _list(ratios.mean(axis=0)), "std": _list(ratios.std(axis=0))}
         methods[name] = entry
-    pairs = {combined: (aucs[combined], aucs[alone]) for combined, alone in COMBINATIONS.items()
-             if combined in curves and alone in curves}
-    combinations = [{"method": combined, "over": COMBINATIONS[combined], "probability_of_improvement": p}
-                    for combined, p in _improvement(pairs, reps).items()]
     first = next(iter(curves.values()))
     return {"gradient_steps": first.gradient_steps.tolist(), "reference": REFERENCE,
-            "aggregation": "solve_ratio" if solved is not None else "median_iqr", "methods": methods,
-            "combinations": combinations}
+            "aggregation": "solve_ratio" if solved is not None else "median_iqr", "methods": methods}
 
 
 def separates(improvement: dict[str, float]) -> bool:
@@ -235,125 +226,6 @@ def is_beaten(improvement: dict[str, float]) -> bool:
 def ours_beats(improvement: dict[str, float] | None) -> bool | None:
     """Whether OURS beats a method: the 95% CI of P(OURS > method) lies above 0.5 (``None``: not measured)."""
     return None if improvement is None else separates(improvement)
-
-
-# --- reference gates ---------------------------------------------------------------------------------------------
-_GATE_KEYS = {"comparison": ("name", "better", "than", "metric"),
-              "bar": ("name", "method", "metric", "at_least", "share")}
-
-
-def _gate_kind(spec: Any, where: str) -> str:
-    if not isinstance(spec, dict):
-        raise ConfigError(f"{where}: a gate is a mapping, got {spec!r}")
-    kinds = [kind for kind, key in (("comparison", "better"), ("bar", "method")) if key in spec]
-    if len(kinds) != 1 or spec.get("kind", kinds[0]) != kinds[0]:  # "kind" is optional: the keys tell it
-        raise ConfigError(f"{where}: unknown kind of gate {spec!r}: a comparison has the keys "
-                          f"{list(_GATE_KEYS['comparison'])}, a bar {list(_GATE_KEYS['bar'])}")
-    return kinds[0]
-
-
-def validate_gates(specs: Any, where: str = "gates") -> list[dict[str, Any]]:
-    """Check a case's gate specs (``[{name, better, than, metric}, {name, method, metric, at_least, share}, ...]``).
-
-    :param specs: the case's list of gates, as in the config
-    :param where: what the errors name (e.g. ``gates.shaping``)
-    :return: the specs, each with its ``kind`` added
-    :raises ConfigError: not a list, a gate of no or both kinds, unknown or missing keys, an unknown metric, a bad
-        bar or share, a comparison of a method with itself, or two gates of one name
-    """
-    if not isinstance(specs, list):
-        raise ConfigError(f"{where}: a list of gates, got {specs!r}")
-    checked, names = [], set()
-    for spec in specs:
-        kind = _gate_kind(spec, where)
-        keys = _GATE_KEYS[kind]
-        unknown, missing = sorted(set(spec) - {"kind", *keys}), [key for key in keys if key not in spec]
-        if unknown or missing:
-            raise ConfigError(f"{where}: the {kind} gate {spec.get('name', spec)!r} has "
-                              f"{f'unknown keys {unknown}' if unknown else ''}{' and ' if unknown and missing else ''}"
-                              f"{f'no {missing}' if missing else ''}; a {kind} has exactly {list(keys)}")
-        name = spec["name"]
-        if not isinstance(name, str) or not name or name in names:
-            raise ConfigError(f"{where}: gate names must be distinct non-empty strings, got {name!r}")
-        names.add(name)
-        if spec["metric"] not in GATE_METRICS:
-            raise ConfigError(f"{where}: gate {name!r}: unknown metric {spec['metric']!r}; choose from "
-                              f"{sorted(GATE_METRICS)}")
-        if kind == "comparison" and spec["better"] == spec["than"]:
-            raise ConfigError(f"{where}: gate {name!r} compares {spec['better']!r} with itself")
-        if kind == "bar":
-            if isinstance(spec["at_least"], bool) or not isinstance(spec["at_least"], (int, float)):
-                raise ConfigError(f"{where}: gate {name!r}: at_least must be a number, got {spec['at_least']!r}")
-            share = spec["share"]
-            if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 < share <= 1:
-                raise ConfigError(f"{where}: gate {name!r}: share must be in (0, 1], got {share!r}")
-        checked.append({**spec, "kind": kind})
-    return checked
-
-
-def case_gates(config: dict[str, Any], case: str) -> list[dict[str, Any]]:
-    """The validated gates of ``case`` in a config's ``gates`` section (``{case: [gate, ...]}``; none: ``[]``).
-
-    :raises ConfigError: a section that is not a mapping of cases, or a bad gate (:func:`validate_gates`)
-    """
-    section = config.get("gates") or {}
-    if not isinstance(section, dict) or set(section) - set(CASES):
-        raise ConfigError(f"gates: a mapping from cases {list(CASES)} to lists of gates, got {section!r}")
-    for other, specs in section.items():  # a bad gate of the other case is refused too
-        validate_gates(specs, f"gates.{other}")
-    return validate_gates(section.get(case, []), f"gates.{case}")
-
-
-def _gate_record(spec: dict[str, Any]) -> dict[str, Any]:
-    return {key: spec[key] for key in ("name", "kind", "metric", *_GATE_KEYS[spec["kind"]][1:]) if key in spec}
-
-
-def evaluate_gates(curves: dict[str, Curves], gate_specs: list[dict[str, Any]],
-                   config: dict[str, Any]) -> list[dict[str, Any]]:
-    """The reference gates of a sweep, each with its figure, 95% CI and verdict.
-
-    A comparison ``{name, better: A, than: B, metric}`` is P(A > B) on the metric (AUC or final return), computed as
-    P(OURS > method) is in :func:`summarize`; it passes when its 95% CI lies above 0.5. A bar ``{name, method: M,
-    metric, at_least: X, share: s}`` is the share of M's meta-test tasks (all seeds pooled) whose metric is ``>= X``,
-    with a 95% stratified-bootstrap CI (seeds as strata); it passes when the share is ``>= s`` (``s = 0.5``: the
-    median task reaches the bar). A gate whose methods did not run in the sweep is skipped (``passed: None`` and a
-    ``skipped`` reason); it does not count as passed.
-
-    :param curves: each method's curves
-    :param gate_specs: the case's gates (:func:`case_gates`)
-    :param config: the sweep's config (``stats.bootstrap_reps``)
-    :return: per gate ``name``, ``kind``, ``metric``, ``better`` and ``than`` or ``method``, ``at_least`` and
-        ``share``, ``probability`` (P(A > B) or the share), ``ci`` (``[low, high]``) and ``passed``
-    :raises ConfigError: a bad gate spec
-    """
-    reps = int(config["stats"]["bootstrap_reps"])
-    records = []
-    for spec in validate_gates(gate_specs):
-        record = _gate_record(spec)
-        needed = [spec["better"], spec["than"]] if spec["kind"] == "comparison" else [spec["method"]]
-        absent = [name for name in needed if name not in curves]
-        if absent:
-            records.append({**record, "probability": None, "ci": None, "passed": None,
-                            "skipped": f"{' and '.join(absent)} did not run in this sweep"})
-            continue
-        metric = GATE_METRICS[spec["metric"]]
-        if spec["kind"] == "comparison":
-            estimate = _improvement({spec["name"]: (metric(curves[spec["better"]]), metric(curves[spec["than"]]))},
-                                    reps)[spec["name"]]
-            passed = separates(estimate)
-        else:
-            bar = float(spec["at_least"])
-            estimate = _bootstrap({spec["name"]: _rliable_scores(metric(curves[spec["method"]]))},
-                                  lambda scores: np.array([np.mean(scores >= bar)]), reps)[spec["name"]]
-            passed = estimate["point"] >= spec["share"]
-        records.append({**record, "probability": estimate["point"], "ci": [estimate["ci_low"], estimate["ci_high"]],
-                        "passed": bool(passed)})
-    return records
-
-
-def can_rank(gates: list[dict[str, Any]]) -> bool:
-    """Whether a sweep can rank methods: it has at least one gate and every gate passed (a skipped one did not)."""
-    return bool(gates) and all(gate["passed"] is True for gate in gates)
 
 
 #: a greedy policy that takes one action on this share of its evaluation steps or more is a one-action policy

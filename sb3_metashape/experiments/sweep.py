@@ -3,9 +3,11 @@
 :func:`reproduce` is what ``sb3-metashape reproduce`` runs. Its outputs under ``out``: the per-job result files
 (:mod:`~sb3_metashape.experiments.runner`), ``run.json`` (what the folder holds: domain, case, scale, methods, the
 seeds run so far and their splits), ``summary.json``, ``REPORT.md`` and ``figures/*.png``. ``summary.json`` also holds
-the reference gates of the sweep's case (``gates``, :func:`~sb3_metashape.experiments.stats.evaluate_gates`) and
-``can_rank``: whether they all passed; on mazes and CartPoles, the prior quality of every meta-learned prior on its
-seed's test tasks (``prior_quality``, :func:`~sb3_metashape.experiments.prior_quality.sweep_prior_quality`).
+the reference gates of the sweep's case (``gates``, :func:`~sb3_metashape.experiments.gates.evaluate_gates`),
+``can_rank`` (whether they all passed) and the case's ``comparisons``
+(:func:`~sb3_metashape.experiments.gates.evaluate_comparisons`); on mazes and CartPoles, the prior quality of every
+meta-learned prior on its seed's test tasks (``prior_quality``,
+:func:`~sb3_metashape.experiments.prior_quality.sweep_prior_quality`).
 
 **Shards.** ``seeds`` is the shard: a call runs the jobs of those seeds that have no record, then builds the summary
 from every recorded job of the folder, the seeds of earlier calls included (``coverage``: the seeds in, those still
@@ -20,20 +22,21 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from sb3_metashape.experiments import figures, prior_quality, stats
+from sb3_metashape.experiments import figures, gates, prior_quality, stats
 from sb3_metashape.experiments.config import AGENT_SETTINGS, ConfigError, load_config
-from sb3_metashape.experiments.domains import get_domain
+from sb3_metashape.experiments.domains import CASES, get_domain
 from sb3_metashape.experiments.methods import METHODS, OWN_AGENT_SECTIONS, method_agent_kwargs
 from sb3_metashape.experiments.report import render_report
 from sb3_metashape.experiments.results import check_counts
 from sb3_metashape.experiments.backends import make_backend
-from sb3_metashape.experiments.runner import (META_TEST, META_TRAIN, PRIOR_QUALITY, Job, Split, load_records, plan,
-                                             run_jobs)
+from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, PRIOR_QUALITY, Job, Split, plan
+from sb3_metashape.experiments.scheduler import load_records, run_jobs
 from sb3_metashape.common.files import atomic_write_text
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
 
-__all__ = ["PROTOCOL_SEEDS", "SweepFolderError", "check_gates", "default_methods", "reproduce", "summarize_sweep"]
+__all__ = ["PROTOCOL_SEEDS", "SweepFolderError", "check_comparisons", "check_gates", "default_methods", "reproduce",
+           "summarize_sweep"]
 
 #: the seeds of the paper's protocol: a sweep is complete when all of them are in
 PROTOCOL_SEEDS = tuple(range(5))
@@ -67,19 +70,41 @@ def _previous_run(out: Path, domain: str, case: str, scale: str, agent_settings:
     return previous
 
 
-def check_gates(config: dict[str, Any], domain: str, case: str) -> list[dict[str, Any]]:
-    """The validated gates of ``case``: each names registered methods that take part in ``domain`` and ``case``.
+def _check_methods(section: str, specs: dict[str, list[dict[str, Any]]], domain: str) -> None:
+    """Refuse specs for a case the domain lacks, and a spec that names a method which is not registered or does not
+    take part in ``domain`` and its case: they could never be evaluated."""
+    for case, listed in specs.items():
+        if listed and case not in get_domain(domain).cases:
+            raise ConfigError(f"{section}.{case}: {domain} has no {case} case (its cases: "
+                              f"{list(get_domain(domain).cases)})")
+        for spec in listed:
+            for name in (spec["better"], spec["than"]) if spec["kind"] == "comparison" else (spec["method"],):
+                if name not in METHODS or not METHODS[name].applies_to(domain, case):
+                    raise ConfigError(f"{section}.{case}: {spec['name']!r} names {name!r}, which does not take part "
+                                      f"in {domain}/{case}; methods: {default_methods(domain, case)}")
 
-    :raises ConfigError: a bad gate (:func:`~sb3_metashape.experiments.stats.case_gates`) or one naming a method
-        that is not registered or does not take part in this domain and case (it could never be evaluated)
+
+def check_gates(config: dict[str, Any], domain: str, case: str) -> list[dict[str, Any]]:
+    """The validated gates of ``case``, once the gates of every case name registered methods that take part in
+    ``domain`` and that case.
+
+    :raises ConfigError: a bad gate (:func:`~sb3_metashape.experiments.gates.case_gates`) or one naming a method
+        that is not registered or does not take part in this domain and its case (it could never be evaluated)
     """
-    gates = stats.case_gates(config, case)
-    for gate in gates:
-        for name in (gate["better"], gate["than"]) if gate["kind"] == "comparison" else (gate["method"],):
-            if name not in METHODS or not METHODS[name].applies_to(domain, case):
-                raise ConfigError(f"gates.{case}: gate {gate['name']!r} names {name!r}, which does not take part in "
-                                  f"{domain}/{case}; methods: {default_methods(domain, case)}")
-    return gates
+    specs = {c: gates.case_gates(config, c) for c in CASES}
+    _check_methods("gates", specs, domain)
+    return specs[case]
+
+
+def check_comparisons(config: dict[str, Any], domain: str, case: str) -> list[dict[str, Any]]:
+    """The validated comparisons of ``case``, checked as :func:`check_gates` checks the gates.
+
+    :raises ConfigError: a bad comparison (:func:`~sb3_metashape.experiments.gates.case_comparisons`) or one naming a
+        method that is not registered or does not take part in this domain and its case
+    """
+    specs = {c: gates.case_comparisons(config, c) for c in CASES}
+    _check_methods("comparisons", specs, domain)
+    return specs[case]
 
 
 def summarize_sweep(jobs: list[Job], results: dict[str, dict[str, Any]], splits: list[Split],
@@ -115,8 +140,9 @@ def summarize_sweep(jobs: list[Job], results: dict[str, dict[str, Any]], splits:
     for name, method_results in by_method.items():
         summary["methods"][name]["one_action_falls"] = stats.one_action_falls(method_results)
     case = next(job.case for job in jobs if job.kind == META_TEST)
-    summary["gates"] = stats.evaluate_gates(curves, stats.case_gates(config, case), config)
-    summary["can_rank"] = stats.can_rank(summary["gates"])
+    summary["gates"] = gates.evaluate_gates(curves, gates.case_gates(config, case), config)
+    summary["can_rank"] = gates.can_rank(summary["gates"])
+    summary["comparisons"] = gates.evaluate_comparisons(curves, gates.case_comparisons(config, case), config)
     summary["wall_time_s"] = {kind: round(sum(r["wall_time_s"] for r in group), 1)
                               for kind, group in (("meta_train", meta), ("meta_test", tests))}
     summary["rebuilds"] = [{"method": r["method"], "seed": r["seed"], "machine": r.get("machine"),
@@ -185,6 +211,7 @@ def reproduce(domain: str, case: str = "shaping", scale: str = "smoke", seeds: l
     all_seeds = sorted({*shard, *(previous["seeds"] if previous else [])})
     jobs, splits = plan(domain, case, config, all_seeds, methods, meta_out)
     check_gates(config, domain, case)  # before any job runs
+    check_comparisons(config, domain, case)
     out.mkdir(parents=True, exist_ok=True)
     agents = {"shared": config["test"]["agent"], "own": {name: own for name in methods
                                                           if (own := method_agent_kwargs(config, name, case))}}

@@ -48,8 +48,8 @@ from sb3_metashape.experiments.domains import CASES, get_domain
 from sb3_metashape.experiments.methods import OWN_AGENT_SECTIONS, agent_arguments, get_method, method_meta_settings
 from sb3_metashape.experiments.report import method_label, seeds_text
 from sb3_metashape.experiments.backends import make_backend
-from sb3_metashape.experiments.runner import (META_TEST, META_TRAIN, Job, check_method_agents, check_method_meta,
-                                             run_jobs)
+from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, Job, check_method_agents, check_method_meta
+from sb3_metashape.experiments.scheduler import run_jobs
 from sb3_metashape.common.files import atomic_write_text
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__

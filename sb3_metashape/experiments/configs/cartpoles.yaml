@@ -27,6 +27,10 @@ defaults:
       exploration_fraction: 0.3   # of the run's env-step budget: the tuned schedule at a 10000-gradient-step horizon
       exploration_final_eps: 0.05
   stats: {bootstrap_reps: 2000}
+  comparisons:                # the paper's pairwise claims beside P(OURS > method) (docs/experiments.md#comparisons)
+    adaptation:               # Figure 4c: OURS' shaping at meta-test improves each context method
+      - {name: ours_pearl_beats_pearl, better: ours_pearl, than: pearl, metric: auc}
+      - {name: ours_mql_beats_mql, better: ours_mql, than: mql, metric: auc}
 
 smoke:                        # the whole pipeline in a minute or two; numbers mean nothing
   distribution: {max_episode_steps: 100}

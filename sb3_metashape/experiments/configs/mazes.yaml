@@ -33,6 +33,13 @@ defaults:
       - {name: oracle_solves, method: oracle, metric: final_return, at_least: 1.0, share: 0.8}
     adaptation:               # no oracle here: plain Q-learning from OURS' theta solves most maps within the horizon
       - {name: vanilla_maml_solves, method: vanilla_maml, metric: final_return, at_least: 1.0, share: 0.5}
+  comparisons:                # the paper's pairwise claims beside P(OURS > method) (docs/experiments.md#comparisons)
+    adaptation:               # Figure 4c: OURS' shaping at meta-test improves each context method
+      - {name: ours_pearl_beats_pearl, better: ours_pearl, than: pearl, metric: auc}
+      - {name: ours_mql_beats_mql, better: ours_mql, than: mql, metric: auc}
+    shaping:                  # C5 (Figure 4a): the hand-designed potentials beat no shaping
+      - {name: manhattan_beats_no_shaping, better: manhattan, than: no_shaping, metric: auc}
+      - {name: euclidean_beats_no_shaping, better: euclidean, than: no_shaping, metric: auc}
 
 smoke:                        # 5x5 mazes: the whole pipeline in a minute or two; numbers mean nothing
   distribution: {size: 5, max_episode_steps: 25}

@@ -34,6 +34,12 @@ defaults:
     shaping:                  # the oracle potential must help, and must solve most layouts within the horizon
       - {name: oracle_beats_no_shaping, better: oracle, than: no_shaping, metric: auc}
       - {name: oracle_solves, method: oracle, metric: final_return, at_least: 1.0, share: 0.8}   # return 1 = solved
+  comparisons:                # the paper's pairwise claims beside P(OURS > method) (docs/experiments.md#comparisons)
+    adaptation:               # Figure 4c: OURS' shaping at meta-test improves each context method
+      - {name: ours_pearl_beats_pearl, better: ours_pearl, than: pearl, metric: auc}
+      - {name: ours_mql_beats_mql, better: ours_mql, than: mql, metric: auc}
+    shaping:                  # not a claim of the paper: whether a prior meta-trained without MAML's inner step helps
+      - {name: naive_averaging_beats_no_shaping, better: naive_averaging, than: no_shaping, metric: auc}
 
 smoke:                        # the whole pipeline in a minute or two; numbers mean nothing
   split: {n_train: 6, n_test: 2}
@@ -69,6 +75,7 @@ small:                        # OURS against NO SHAPING and ORACLE on held-out l
       oracle: {target_update_interval: 500, exploration_fraction: 0.1, n_steps: 3}
       no_shaping: {target_update_interval: 500, exploration_fraction: 0.3, n_steps: 3}
       ours: {target_update_interval: 500, exploration_fraction: 0.1, n_steps: 3}
+      naive_averaging: {target_update_interval: 500, exploration_fraction: 0.1, n_steps: 3}
   stats: {bootstrap_reps: 2000}
   tune:                       # sb3-metashape tune --method <name> --case shaping: each method's own settings over
     grid:                     # test.agent (test.shaping_agents) on 4 held-out layouts, 8 candidates
