@@ -1,13 +1,14 @@
 """Your own task distribution, from a gymnasium env with a parameter to a saved prior that shapes a new task.
 
-    python examples/own_tasks.py                        # CartPole with gravity in [5, 15]: about 2 minutes on 2 cores
+    python examples/own_tasks.py                        # CartPole with gravity in [5, 15]
     python examples/own_tasks.py --family minigrid      # MiniGrid two-wall crossing layouts (pip install "sb3-metashape[minigrid]")
 
 The family is a :class:`~sb3_metashape.tasks.TaskDistribution`: ``params(k)`` gives task ``k``'s parameters and
 ``make_env(params)`` builds its env. The script splits it, meta-trains ``MetaDQN`` on the training tasks, saves the
-prior, and trains stock SB3 DQN on a held-out task with and without ``PotentialShapingWrapper(env, prior)``. It prints
-the greedy policy's original return after training, averaged over ``--eval-episodes`` episodes. The default budgets
-show the path, not what a prior can do: one task and one seed rank nothing (``sb3-metashape reproduce`` does).
+prior, and trains stock SB3 DQN on a held-out task with and without ``PotentialShapingWrapper(env, prior)``, both
+with :data:`DQN_SETTINGS`. It prints the greedy policy's original return after training, averaged over
+``--eval-episodes`` episodes. One task and one seed rank nothing (``sb3-metashape reproduce`` does): the script shows
+the path.
 """
 
 from __future__ import annotations
@@ -24,6 +25,12 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from sb3_metashape import MetaDQN, PotentialShapingWrapper
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.tasks import TaskDistribution, TaskSampler
+
+
+#: the stock DQN of both runs, with and without the prior: SB3's DQN at the MiniGrid sweep's shaping-case settings
+#: (configs/minigrid.yaml's test.agent, and the 3-step returns and target update that tuning chose for every method)
+DQN_SETTINGS = {"learning_starts": 200, "learning_rate": 5e-4, "buffer_size": 50_000, "n_steps": 3,
+                "target_update_interval": 500}
 
 
 def gravity(index: int) -> dict[str, float]:
@@ -71,9 +78,11 @@ def main() -> None:
     task = test[0]  # a task meta-training never saw
     print(f"held-out task {task.task_id} {task.params}: greedy return after {args.test_timesteps} DQN steps")
     for label, env in (("DQN", task.make_env()), ("DQN + prior", PotentialShapingWrapper(task.make_env(), prior_path))):
-        model = DQN(policy, env, policy_kwargs=tasks.policy_kwargs, learning_starts=200, seed=args.seed, device="cpu")
+        model = DQN(policy, env, policy_kwargs=tasks.policy_kwargs, seed=args.seed, device="cpu", **DQN_SETTINGS)
         model.learn(args.test_timesteps)
-        mean, std = evaluate_policy(model, task.make_env(), n_eval_episodes=args.eval_episodes)  # the unshaped task
+        eval_env = task.make_env()  # the unshaped task, its episodes seeded: the same output for the same --seed
+        eval_env.reset(seed=args.seed)
+        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes)
         print(f"  {label:<12} {mean:8.2f} +- {std:.2f}")
 
 
