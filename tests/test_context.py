@@ -335,7 +335,7 @@ def test_mql_keeps_and_reloads_its_meta_training_sample(mql_on_bandits):
 def test_mql_meta_test_loss_against_an_independent_computation(mql_on_bandits):
     """L_new at the new task's history z + mean(beta * L_meta) at each row's task z + (1 - ESS) / 2 * ||theta -
     theta_meta||^2, with beta the clipped propensity ratio; the proximal term is 0 at theta_meta."""
-    from sb3_metashape.context import PropensityClassifier, effective_sample_size
+    from sb3_metashape.context import effective_sample_size
     from sb3_metashape.meta_dqn.policies import dueling_q
     from sb3_metashape.meta_test import MQLMetaTestDQN
 

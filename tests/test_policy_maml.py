@@ -21,7 +21,6 @@ from sb3_metashape.policy_maml.maml_rl import (
     MetaObjective,
     PGBatch,
     adapted_params,
-    categorical_kl,
     inner_step,
     trpo_step,
 )

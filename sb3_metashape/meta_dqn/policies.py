@@ -15,7 +15,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.dqn.policies import DQNPolicy, QNetwork
 from torch import nn
 
-from sb3_metashape.common.modules import AppendFixedContext, MaxOverActions, SqueezeLast
+from sb3_metashape.common.modules import MaxOverActions, SqueezeLast
 from sb3_metashape.common.policies import OnlineNetworkTrainingMode
 
 __all__ = ["MD3QNetwork", "MD3QNPolicy", "MlpPolicy", "CnnPolicy", "dueling_q"]
