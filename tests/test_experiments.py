@@ -579,11 +579,17 @@ def test_smoke_sweep(domain, case, tmp_path):
 
 def test_a_task_distribution_of_the_factory_runs_the_protocol(tmp_path):
     """MiniGrid (a TaskDistribution) through the runner: meta-training, shaping by the prior and by the oracle, its
-    gates."""
+    gates, and its curves as the share of layouts solved (``stats.solved_return: 1``) at each checkpoint."""
     pytest.importorskip("minigrid")
     summary = reproduce(tmp_path, "minigrid", "shaping", methods=["no_shaping", "ours", "oracle"])
     assert set(summary["methods"]) == {"no_shaping", "ours", "oracle"}
     assert [gate["name"] for gate in summary["gates"]] == ["oracle_beats_no_shaping", "oracle_solves"]
+    assert summary["aggregation"] == "solve_ratio"
+    for name, entry in summary["methods"].items():
+        returns = np.array([json.loads(f.read_text())["curve"]["returns"]
+                            for f in tmp_path.glob(f"seed0/test/shaping/{name}/task*.json")])
+        np.testing.assert_allclose(entry["solve_ratio"]["mean"], (returns >= 1.0).mean(axis=0))  # one seed: std 0
+        assert entry["solve_ratio"]["std"] == [0.0] * returns.shape[1]
     assert len(list(tmp_path.glob("seed0/test/shaping/oracle/task*.json"))) == load_config("minigrid", "smoke")[
         "split"]["n_test"]
     assert (tmp_path / "seed0/meta/ours/prior.pt").is_file()

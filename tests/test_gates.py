@@ -13,7 +13,7 @@ from sb3_metashape.experiments.config import SCALES, ConfigError, config_path, l
 from sb3_metashape.experiments.domains import DOMAIN_NAMES, get_domain
 from sb3_metashape.experiments.report import render_report
 from sb3_metashape.experiments.gates import (can_rank, case_comparisons, case_gates, evaluate_comparisons,
-                                            evaluate_gates, validate_gates)
+                                            evaluate_gates, validate_comparisons, validate_gates)
 from sb3_metashape.experiments.stats import Curves, summarize
 
 CONFIG = {"stats": {"bootstrap_reps": 200}}
@@ -40,7 +40,7 @@ def test_a_comparison_passes_when_a_clearly_beats_b_and_fails_the_other_way():
     rng = np.random.default_rng(0)
     low = rng.uniform(0, 10, size=(3, 6))
     methods = {"a": curves(low + 50), "b": curves(low)}
-    forward, reverse = evaluate_gates(methods, [comparison(), comparison("b", "a", name="b_beats_a")], CONFIG)
+    (forward,), (reverse,) = (evaluate_gates(methods, [spec], CONFIG) for spec in (comparison(), comparison("b", "a")))
     assert forward["kind"] == "comparison" and (forward["better"], forward["than"]) == ("a", "b")
     assert forward["probability"] == 1.0 and forward["ci"] == [1.0, 1.0] and forward["passed"] is True
     assert reverse["probability"] == 0.0 and reverse["passed"] is False
@@ -153,7 +153,8 @@ def test_a_comparison_gives_p_and_which_side_its_ci_puts_ahead():
     rng = np.random.default_rng(2)
     low, noise = rng.uniform(0, 10, size=(3, 6)), rng.uniform(0, 10, size=(3, 6))
     methods = {"a": curves(low + 50), "b": curves(low), "c": curves(noise)}
-    specs = [comparison(), comparison("b", "a", name="b_beats_a"), comparison("c", "b", name="c_beats_b"),
+    specs = [comparison("a", "c", name="a_beats_c"), comparison("b", "a", name="b_beats_a"),
+             comparison("c", "b", name="c_beats_b"),
              comparison("oracle", "b", name="oracle_beats_b")]
     ahead, behind, tie, skipped = evaluate_comparisons(methods, specs, CONFIG)
     assert (ahead["outcome"], ahead["probability"], ahead["ci"]) == ("ahead", 1.0, [1.0, 1.0])
@@ -165,6 +166,22 @@ def test_a_comparison_gives_p_and_which_side_its_ci_puts_ahead():
     gate, = evaluate_gates(methods, [specs[2]], CONFIG)  # computed as a comparison gate is
     assert (gate["probability"], gate["ci"]) == (tie["probability"], tie["ci"])
     assert "passed" not in tie
+
+
+@pytest.mark.parametrize("specs, message", [
+    ([{**comparison(), "typo": 1}], r"the comparison 'a_beats_b' has unknown keys \['typo'\]"),
+    ([{"name": "x", "better": "a", "metric": "auc"}], r"no \['than'\]"),
+    ([comparison(metric="median")], "unknown metric 'median'"),
+    ([comparison(better=["a"])], r"better must be a name, got \['a'\]"),
+    ([comparison(metric=None)], "metric must be a name, got None"),
+    ([comparison(), comparison(better="c")], "names must be distinct"),
+    ([comparison(), comparison(name="again")], "'again' repeats the pair 'a' and 'b' on 'auc'"),
+    ([comparison(), comparison("b", "a", name="mirror")], "'mirror' repeats the pair 'b' and 'a'"),
+])
+def test_invalid_comparison_specs_are_refused(specs, message):
+    with pytest.raises(ConfigError, match=message):
+        case_comparisons({"comparisons": {"shaping": specs}}, "shaping")
+    assert len(validate_comparisons([comparison(), comparison(metric="final_return", name="f")])) == 2
 
 
 def test_comparison_sections_refuse_bars_and_methods_outside_the_sweeps_domain(tmp_path):
@@ -240,11 +257,11 @@ def test_report_first_line_without_gates():
 
 
 def test_report_lists_the_configs_comparisons_with_the_side_ahead():
-    text = report([bar("a")], [comparison(), comparison("b", "a", name="b_beats_a"),
-                               comparison("oracle", "a", name="oracle_beats_a")])
+    text = report([bar("a")], [comparison(), comparison("oracle", "a", name="oracle_beats_a")])
     section = text.split("## The config's comparisons")[1]
     assert "| `a_beats_b`: P(A > B) on the AUC | 1.00 [1.00, 1.00] | A beats B |" in section
-    assert "| `b_beats_a`: P(B > A) on the AUC | 0.00 [0.00, 0.00] | A beats B |" in section
+    behind = report([bar("a")], [comparison("b", "a", name="b_beats_a")]).split("## The config's comparisons")[1]
+    assert "| `b_beats_a`: P(B > A) on the AUC | 0.00 [0.00, 0.00] | A beats B |" in behind
     assert "| `oracle_beats_a`: P(ORACLE > A) on the AUC | - | skipped: oracle did not run in this sweep |" in section
     assert "## The config's comparisons" not in report([bar("a")])
 

@@ -3,8 +3,8 @@ meta-learned prior).
 
 - Figure 2: the meta-learned ``V_theta`` beside the true ``V*`` on an unseen maze, with the Spearman correlation
   over all test mazes;
-- Figure 3: per domain and case, the learning curves (median and interquartile band; CoinRun: mean and std of the
-  solve ratio) of every method;
+- Figure 3: per domain and case, the learning curves (median and interquartile band; with ``stats.solved_return``,
+  on CoinRun and MiniGrid: mean and std of the solve ratio) of every method;
 - Figure 4a: hand-designed shaping (Manhattan, Euclidean) against OURS, NO SHAPING and the ORACLE ``Phi = V*`` on
   mazes;
 - Figure 4b: DDPG on continuous CartPoles;

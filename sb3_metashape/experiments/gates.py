@@ -38,8 +38,10 @@ def _spec_kind(spec: Any, where: str, noun: str, kinds: tuple[str, ...]) -> str:
         raise ConfigError(f"{where}: unknown kind of {noun} {spec!r}: "
                           + ", ".join(f"a {kind} has the keys {list(_GATE_KEYS[kind])}" for kind in kinds))
     if found[0] not in kinds:
-        raise ConfigError(f"{where}: {spec.get('name', spec)!r} is a bar, not a comparison; a comparison has the "
-                          f"keys {list(_GATE_KEYS['comparison'])} (bars belong in gates)")
+        allowed = " or ".join(kinds)
+        raise ConfigError(f"{where}: {spec.get('name', spec)!r} is a {found[0]}, not a {allowed}; "
+                          + ", ".join(f"a {kind} has the keys {list(_GATE_KEYS[kind])}" for kind in kinds)
+                          + " (bars belong in gates)")
     return found[0]
 
 
@@ -47,7 +49,7 @@ def _validate_specs(specs: Any, where: str, noun: str, kinds: tuple[str, ...]) -
     """Gate or comparison specs, checked (:func:`validate_gates`), each with its ``kind`` added."""
     if not isinstance(specs, list):
         raise ConfigError(f"{where}: a list of {noun}s, got {specs!r}")
-    checked, names = [], set()
+    checked, names, pairs = [], set(), set()
     for spec in specs:
         kind = _spec_kind(spec, where, noun, kinds)
         keys = _GATE_KEYS[kind]
@@ -61,11 +63,20 @@ def _validate_specs(specs: Any, where: str, noun: str, kinds: tuple[str, ...]) -
         if not isinstance(name, str) or not name or name in names:
             raise ConfigError(f"{where}: {noun} names must be distinct non-empty strings, got {name!r}")
         names.add(name)
+        for key in ("better", "than", "method", "metric"):
+            if key in keys and (not isinstance(spec[key], str) or not spec[key]):
+                raise ConfigError(f"{where}: {noun} {name!r}: {key} must be a name, got {spec[key]!r}")
         if spec["metric"] not in GATE_METRICS:
             raise ConfigError(f"{where}: {noun} {name!r}: unknown metric {spec['metric']!r}; choose from "
                               f"{sorted(GATE_METRICS)}")
-        if kind == "comparison" and spec["better"] == spec["than"]:
-            raise ConfigError(f"{where}: {noun} {name!r} compares {spec['better']!r} with itself")
+        if kind == "comparison":
+            pair = (spec["better"], spec["than"], spec["metric"])
+            if spec["better"] == spec["than"]:
+                raise ConfigError(f"{where}: {noun} {name!r} compares {spec['better']!r} with itself")
+            if pair in pairs or (pair[1], pair[0], pair[2]) in pairs:  # P(B > A) = 1 - P(A > B): the same figure
+                raise ConfigError(f"{where}: {noun} {name!r} repeats the pair {spec['better']!r} and "
+                                  f"{spec['than']!r} on {spec['metric']!r} of an earlier {noun}")
+            pairs.add(pair)
         if kind == "bar":
             if isinstance(spec["at_least"], bool) or not isinstance(spec["at_least"], (int, float)):
                 raise ConfigError(f"{where}: {noun} {name!r}: at_least must be a number, got {spec['at_least']!r}")
@@ -82,8 +93,9 @@ def validate_gates(specs: Any, where: str = "gates") -> list[dict[str, Any]]:
     :param specs: the case's list of gates, as in the config
     :param where: what the errors name (e.g. ``gates.shaping``)
     :return: the specs, each with its ``kind`` added
-    :raises ConfigError: not a list, a gate of no or both kinds, unknown or missing keys, an unknown metric, a bad
-        bar or share, a comparison of a method with itself, or two gates of one name
+    :raises ConfigError: not a list, a gate of no or both kinds, unknown or missing keys, a method or metric that is
+        not a name, an unknown metric, a bad bar or share, a comparison of a method with itself, two gates of one
+        name, or two comparisons of one pair (either way round) on one metric
     """
     return _validate_specs(specs, where, "gate", ("comparison", "bar"))
 
@@ -149,7 +161,7 @@ def _estimate(curves: dict[str, Curves], spec: dict[str, Any],
     else:
         bar = float(spec["at_least"])
         estimate = bootstrap_interval({spec["name"]: rliable_scores(metric(curves[spec["method"]]))},
-                              lambda scores: np.array([np.mean(scores >= bar)]), reps)[spec["name"]]
+                                      lambda scores: np.array([np.mean(scores >= bar)]), reps)[spec["name"]]
     return {**record, "probability": estimate["point"], "ci": [estimate["ci_low"], estimate["ci_high"]]}, estimate
 
 
@@ -158,10 +170,10 @@ def evaluate_gates(curves: dict[str, Curves], gate_specs: list[dict[str, Any]],
     """The reference gates of a sweep, each with its figure, 95% CI and verdict.
 
     A comparison ``{name, better: A, than: B, metric}`` is P(A > B) on the metric (AUC or final return), computed as
-    P(OURS > method) is in :func:`summarize`; it passes when its 95% CI lies above 0.5. A bar ``{name, method: M,
-    metric, at_least: X, share: s}`` is the share of M's meta-test tasks (all seeds pooled) whose metric is ``>= X``,
-    with a 95% stratified-bootstrap CI (seeds as strata); it passes when the share is ``>= s`` (``s = 0.5``: the
-    median task reaches the bar). A gate whose methods did not run in the sweep is skipped (``passed: None`` and a
+    P(OURS > method) is in :func:`~sb3_metashape.experiments.stats.summarize`; it passes when its 95% CI lies above
+    0.5. A bar ``{name, method: M, metric, at_least: X, share: s}`` is the share of M's meta-test tasks (all seeds
+    pooled) whose metric is ``>= X``, with a 95% stratified-bootstrap CI (seeds as strata); it passes when the share
+    is ``>= s`` (``s = 0.5``: the median task reaches the bar). A gate whose methods did not run in the sweep is skipped (``passed: None`` and a
     ``skipped`` reason); it does not count as passed.
 
     :param curves: each method's curves

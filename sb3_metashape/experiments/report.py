@@ -286,7 +286,7 @@ def render_report(summary: dict[str, Any]) -> str:
     methods = summary["methods"]
     run = summary["run"]
     any_entry = next(iter(methods.values()))
-    solve_header = " final solve ratio, mean ± std over runs (the paper's statistic) |" \
+    solve_header = " final solve ratio, mean ± std over runs (the paper's statistic on CoinRun) |" \
         if summary["aggregation"] == "solve_ratio" else ""
     lines = [
         _coverage_line(summary), "",

@@ -47,12 +47,12 @@ def run_jobs(jobs: list[Job], out: Path, backend: Backend, progress: bool = True
 
     A meta-train job with a record but without its artifacts runs again only if a job that reads it has to run.
     When a meta-training finishes, the records of the jobs that read it are checked against its weights, and those
-    made from other weights run again (see the module's docstring).
+    made from other weights run again (see :mod:`~sb3_metashape.experiments.runner`).
 
     On a failing job no new job starts; the jobs in flight finish (and keep their results), then :class:`JobError`
     is raised. An interrupt (Ctrl-C) stops the jobs in flight.
 
-    :param jobs: the jobs, in priority order (:func:`plan`)
+    :param jobs: the jobs, in priority order (:func:`~sb3_metashape.experiments.runner.plan`)
     :param out: the output folder
     :param backend: where the jobs run
     :param progress: show a tqdm progress bar over the jobs

@@ -24,7 +24,6 @@ from typing import Any
 import numpy as np
 from scipy import integrate
 
-
 __all__ = ["Curves", "collect_curves", "auc", "final_return", "quartiles", "summarize", "describe_interval",
            "separates", "is_beaten", "ours_beats", "rliable_scores", "bootstrap_interval", "probability_of_improvement",
            "value_map_statistics", "one_action_falls", "REFERENCE", "ORACLE", "ONE_ACTION_SHARE"]
@@ -170,7 +169,7 @@ def summarize(curves: dict[str, Curves], counts: dict[str, dict[str, Any]], conf
 
     :param curves: each method's curves (all on the same seeds, tasks and checkpoints)
     :param counts: each method's checked counts (``meta_train`` and ``meta_test`` env steps and updates)
-    :param config: the sweep's config (``stats.bootstrap_reps``; ``stats.solved_return`` adds CoinRun's solve ratios)
+    :param config: the sweep's config (``stats.bootstrap_reps``; ``stats.solved_return`` adds the solve ratios)
     :return: ``{"gradient_steps": [...], "reference": "ours", "aggregation": ..., "methods": {name: {...}}}``
     """
     from rliable import metrics

@@ -109,7 +109,8 @@ def check_comparisons(config: dict[str, Any], domain: str, case: str) -> list[di
 
 def summarize_sweep(jobs: list[Job], results: dict[str, dict[str, Any]], splits: list[Split],
                     config: dict[str, Any]) -> dict[str, Any]:
-    """Check the counts, compute the statistics of every meta-tested method and evaluate the case's gates.
+    """Check the counts, compute the statistics of every meta-tested method, and evaluate the case's gates and
+    comparisons.
 
     :param jobs: the sweep's jobs
     :param results: their results, by job id

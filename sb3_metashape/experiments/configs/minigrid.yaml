@@ -29,7 +29,7 @@ defaults:
       exploration_fraction: 0.1   # of the run's env-step budget
       exploration_final_eps: 0.05
   random_noise_scale: 1.0
-  stats: {bootstrap_reps: 2000}
+  stats: {bootstrap_reps: 2000, solved_return: 1.0}   # the return of a layout solved (the figure: its solve ratio)
   gates:                      # what must hold before a scale can rank methods (docs/experiments.md#gates)
     shaping:                  # the oracle potential must help, and must solve most layouts within the horizon
       - {name: oracle_beats_no_shaping, better: oracle, than: no_shaping, metric: auc}
