@@ -14,8 +14,9 @@ any method is compared. :func:`tune` is what ``sb3-metashape tune`` runs:
 
 The jobs are the runner's (:class:`~sb3_metashape.experiments.runner.Job`, one per candidate, seed and task, under
 ``candidates/<id>/``), so tuning runs on the same backends and resumes the same way. Outputs under ``out``:
-``tuning.json`` (every candidate), ``TUNING.md`` (the ranked table) and ``tuning_curves.png``. The chosen values are
-copied into the config's ``test.agent`` by hand, with a comment naming the table.
+``tuning.json`` (every candidate), ``TUNING.md`` (the ranked table) and ``tuning_curves.png``
+(:mod:`~sb3_metashape.experiments.tuning_report`). The chosen values are copied into the config's ``test.agent`` by
+hand, with a comment naming the table.
 
 The adaptation agents (:mod:`~sb3_metashape.experiments.methods`) read the same ``test.agent`` block, so one tuning
 per domain sets the agent of both cases.
@@ -46,16 +47,18 @@ from sb3_metashape.experiments import stats
 from sb3_metashape.experiments.config import ConfigError, load_config, merge
 from sb3_metashape.experiments.domains import CASES, get_domain
 from sb3_metashape.experiments.methods import OWN_AGENT_SECTIONS, agent_arguments, get_method, method_meta_settings
-from sb3_metashape.experiments.report import method_label, seeds_text
+from sb3_metashape.experiments.report import seeds_text
 from sb3_metashape.experiments.backends import make_backend
 from sb3_metashape.experiments.runner import META_TEST, META_TRAIN, Job, check_method_agents, check_method_meta
 from sb3_metashape.experiments.scheduler import run_jobs
+from sb3_metashape.experiments.tuning_report import (FIGURE_FILE, TABLE_FILE, TUNING_FILE, render_tuning,
+                                                    show_value, tuning_curves)
 from sb3_metashape.common.files import atomic_write_text
 from sb3_metashape.common.threads import set_torch_threads
 from sb3_metashape.version import __version__
 
 __all__ = ["CASE", "METHOD", "SWEEP_SEEDS", "Candidate", "expand_grid", "plan_tuning", "rank", "tune",
-           "reaches_fraction", "render_tuning"]
+           "reaches_fraction"]
 
 #: tuning meta-tests this method in this case: the domain's stock agent on the raw task
 METHOD = "no_shaping"
@@ -64,9 +67,6 @@ CASE = "shaping"
 SWEEP_SEEDS = tuple(range(5))
 #: how far from its first to its final value a curve has risen at the step TUNING.md reports (to set horizons)
 PLATEAU_FRACTION = 0.8
-TUNING_FILE = "tuning.json"
-TABLE_FILE = "TUNING.md"
-FIGURE_FILE = "tuning_curves.png"
 _HORIZON = ("total_gradient_steps", "eval_interval", "n_eval_episodes")
 _KEYS = frozenset({"grid", "methods", "seeds", "tasks_per_seed", *_HORIZON})
 #: a grid key ``meta.<setting>`` tunes the method's own meta-training setting (``method_meta.<method>``)
@@ -127,10 +127,6 @@ class Candidate:
     @property
     def prefix(self) -> str:
         return f"candidates/{self.id}"
-
-
-def _show(value: Any) -> str:
-    return json.dumps(value) if isinstance(value, (list, dict)) else str(value)
 
 
 def expand_grid(grid: dict[str, list[Any]], name: str = "tune.grid") -> list[dict[str, Any]]:
@@ -346,90 +342,6 @@ def rank(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [{**record, "rank": i + 1} for i, record in enumerate(ordered)]
 
 
-def render_tuning(record: dict[str, Any]) -> str:
-    """``TUNING.md``: the ranked table of ``record`` (``tuning.json``), the chosen settings and the horizon."""
-    chosen = record["candidates"][0]
-    horizon = record["horizon"]
-    settings_key = record.get("settings_key", "test.agent")
-    tuned = settings_key != "test.agent"
-    if record["case"] == "adaptation":
-        origin = ", from each seed's meta-trained model"
-    else:  # the stock agent, shaped by the method's potential (from each seed's meta-training where it has one)
-        trained = get_method(record["method"]).artifact_key is not None
-        origin = ", with the potential of each seed's meta-training" if trained else ""
-    who = (f"{record['agent'][0].upper()}{record['agent'][1:]}{origin}, on tasks held out from meta-training and "
-           "meta-testing (neither the seed's meta-training tasks nor any seed's meta-test task)"
-           if tuned else f"NO SHAPING ({record['agent']} on the raw task) on meta-training tasks only")
-    lines = [
-        f"# Tuning the meta-test agent: {record['domain']} ({record['scale']})"
-        + (f", the settings of {method_label(record['method'])} ({record['case']} case)" if tuned else ""), "",
-        f"Produced by `{record['command']}` (sb3-metashape {record['package_version']}; "
-        f"{record['wall_time_s']:.0f} s of job time, summed over jobs).", "",
-        f"{who}: seeds "
-        f"{seeds_text(record['seeds'])}, tasks {', '.join(f'{s}: {list(t)}' for s, t in record['tasks'].items())} "
-        f"(seed: task indices). Horizon: {horizon['total_gradient_steps']} gradient steps, evaluated every "
-        f"{horizon['eval_interval']} on {horizon['n_eval_episodes']} episodes. Every candidate is "
-        f"`{settings_key}` with the values in its row"
-        + (f" (a `meta.` value: of `{record['meta_key']}`, over `meta`; each such candidate meta-trains the method "
-           "once per seed)" if record.get("meta_key") else "")
-        + ". Ranked by the mean AUC over tasks (the average original return over the horizon, the sweep's metric), "
-        "ties by the mean final return. \"80% at\" is the first "
-        "gradient step at which the candidate's median curve (over tasks) has risen 80% of the way from its first to "
-        "its final value (-: it ends no higher than it starts).", "",
-        "| rank | settings | AUC mean | AUC median | final mean | final median | 80% at | env steps | job time (s) |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for c in record["candidates"]:
-        mark = " **(chosen)**" if c is chosen else ""
-        lines.append(f"| {c['rank']} | {_label(c['overrides'])}{mark} | {c['auc']['mean']:.2f} | "
-                     f"{c['auc']['median']:.2f} | {c['final_return']['mean']:.2f} | {c['final_return']['median']:.2f} "
-                     f"| {c['reaches_80pct_at'] if c['reaches_80pct_at'] is not None else '-'} | {c['env_steps']} | "
-                     f"{c['wall_time_s']:.0f} |")
-    step, (first, final) = chosen["reaches_80pct_at"], (chosen["curve"]["median"][0], chosen["curve"]["median"][-1])
-    if step is None:
-        course = f"goes from {first:.2f} to {final:.2f}: it ends no higher than it starts"
-    else:
-        course = f"rises from {first:.2f} to {final:.2f}; it is 80% of the way at gradient step {step}"
-    lines += [
-        "", "## Chosen", "",
-        f"Candidate `{chosen['id']}`: {_label(chosen['overrides'])}. Its median curve {course}. As "
-        f"`{settings_key}`:", "",
-        "```yaml", *(f"{key}: {_show(value)}" for key, value in chosen["agent"].items()), "```", "",
-        *([f"and as `{record['meta_key']}` (its own meta-training settings over `meta`):", "", "```yaml",
-           *(f"{key}: {_show(value)}" for key, value in chosen["meta"].items()), "```", ""]
-          if record.get("meta_key") else []),
-        f"Curves: [{FIGURE_FILE}]({FIGURE_FILE}); every candidate's per-task numbers: [{TUNING_FILE}]({TUNING_FILE}).",
-        "",
-    ]
-    return "\n".join(lines)
-
-
-def _label(overrides: dict[str, Any]) -> str:
-    return ", ".join(f"{key}={_show(value)}" for key, value in overrides.items())
-
-
-def _figure(record: dict[str, Any], path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    from sb3_metashape.experiments.figures import _save
-
-    fig, ax = plt.subplots(figsize=(13.0, 5.0))
-    colors = plt.get_cmap("tab20").colors
-    for c in reversed(record["candidates"]):  # the chosen one drawn last, on top
-        chosen = c["rank"] == 1
-        ax.plot(c["curve"]["gradient_steps"], c["curve"]["mean"], linewidth=2.6 if chosen else 1.0,
-                color="black" if chosen else colors[(c["rank"] - 2) % len(colors)], alpha=1.0 if chosen else 0.8,
-                label=f"{c['rank']}. {_label(c['overrides'])}{' (chosen)' if chosen else ''}")
-    ax.set_xlabel("gradient steps")
-    ax.set_ylabel("return (mean over tuning tasks)")
-    who = record["method"] if record.get("settings_key", "test.agent") != "test.agent" else "NO SHAPING"
-    ax.set_title(f"{record['domain']} ({record['scale']}, {record['case']}): {who}, tuning candidates by rank")
-    ax.grid(alpha=0.3)
-    handles, labels = ax.get_legend_handles_labels()
-    ax.legend(handles[::-1], labels[::-1], fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return _save(fig, path)
-
-
 def tune(domain: str, scale: str = "smoke", out: str | Path = "tune", seeds: list[int] | None = None,
          workers: int | None = None, backend: str = "local", ray_address: str | None = None, torch_threads: int = 1,
          verbose: int = 0, progress: bool = True, config_file: str | Path | None = None, method: str | None = None,
@@ -470,7 +382,7 @@ def tune(domain: str, scale: str = "smoke", out: str | Path = "tune", seeds: lis
                + (f" --method {chosen.method} --case {chosen.case}" if own else "")
                + (f" --meta-out {meta_out}" if meta_out else "") + (f" --workers {workers}" if workers else "")
                + (f" --config {config_file}" if config_file else "")
-               + "".join(f" --grid {key}={','.join(map(_show, values))}" for key, values in (grid or {}).items()))
+               + "".join(f" --grid {key}={','.join(map(show_value, values))}" for key, values in (grid or {}).items()))
     horizon = chosen.config["test"]
     stock = get_domain(domain).shaping_agent.__name__
     if chosen.case == "adaptation":
@@ -497,5 +409,5 @@ def tune(domain: str, scale: str = "smoke", out: str | Path = "tune", seeds: lis
     }
     atomic_write_text(out / TUNING_FILE, json.dumps(record, indent=1) + "\n")
     atomic_write_text(out / TABLE_FILE, render_tuning(record))
-    _figure(record, out / FIGURE_FILE)
+    tuning_curves(record, out / FIGURE_FILE)
     return record
