@@ -20,7 +20,7 @@ from sb3_metashape.experiments.stats import (Curves, auc, bootstrap_interval, fi
                                             probability_of_improvement, rliable_scores, separates)
 
 __all__ = ["GATE_METRICS", "validate_gates", "validate_comparisons", "case_gates", "case_comparisons",
-           "evaluate_gates", "evaluate_comparisons", "can_rank"]
+           "evaluate_gates", "evaluate_comparisons", "can_rank", "spec_methods"]
 
 #: the per-task scores a gate can compare: name -> ``curves -> (seeds, tasks)``
 GATE_METRICS = {"auc": auc, "final_return": final_return}
@@ -140,6 +140,11 @@ def case_comparisons(config: dict[str, Any], case: str) -> list[dict[str, Any]]:
     return _case_specs(config, "comparisons", validate_comparisons)[case]
 
 
+def spec_methods(spec: dict[str, Any]) -> tuple[str, ...]:
+    """The methods a checked gate or comparison names: ``better`` and ``than``, or a bar's ``method``."""
+    return (spec["better"], spec["than"]) if spec["kind"] == "comparison" else (spec["method"],)
+
+
 def _gate_record(spec: dict[str, Any]) -> dict[str, Any]:
     return {key: spec[key] for key in ("name", "kind", "metric", *_GATE_KEYS[spec["kind"]][1:]) if key in spec}
 
@@ -149,8 +154,7 @@ def _estimate(curves: dict[str, Curves], spec: dict[str, Any],
     """A gate's or a comparison's record with its figure (``probability``) and 95% CI, and the estimate itself; where
     a method it names did not run, ``None`` for all three and a ``skipped`` reason in the record."""
     record = _gate_record(spec)
-    needed = [spec["better"], spec["than"]] if spec["kind"] == "comparison" else [spec["method"]]
-    absent = [name for name in needed if name not in curves]
+    absent = [name for name in spec_methods(spec) if name not in curves]
     if absent:
         return {**record, "probability": None, "ci": None,
                 "skipped": f"{' and '.join(absent)} did not run in this sweep"}, None
@@ -173,8 +177,8 @@ def evaluate_gates(curves: dict[str, Curves], gate_specs: list[dict[str, Any]],
     P(OURS > method) is in :func:`~sb3_metashape.experiments.stats.summarize`; it passes when its 95% CI lies above
     0.5. A bar ``{name, method: M, metric, at_least: X, share: s}`` is the share of M's meta-test tasks (all seeds
     pooled) whose metric is ``>= X``, with a 95% stratified-bootstrap CI (seeds as strata); it passes when the share
-    is ``>= s`` (``s = 0.5``: the median task reaches the bar). A gate whose methods did not run in the sweep is skipped (``passed: None`` and a
-    ``skipped`` reason); it does not count as passed.
+    is ``>= s`` (``s = 0.5``: the median task reaches the bar). A gate whose methods did not run in the sweep is
+    skipped (``passed: None`` and a ``skipped`` reason); it does not count as passed.
 
     :param curves: each method's curves
     :param gate_specs: the case's gates (:func:`case_gates`)

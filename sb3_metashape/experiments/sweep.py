@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -70,18 +71,22 @@ def _previous_run(out: Path, domain: str, case: str, scale: str, agent_settings:
     return previous
 
 
-def _check_methods(section: str, specs: dict[str, list[dict[str, Any]]], domain: str) -> None:
-    """Refuse specs for a case the domain lacks, and a spec that names a method which is not registered or does not
-    take part in ``domain`` and its case: they could never be evaluated."""
-    for case, listed in specs.items():
-        if listed and case not in get_domain(domain).cases:
-            raise ConfigError(f"{section}.{case}: {domain} has no {case} case (its cases: "
+def _checked_specs(section: str, case_specs: Callable[[dict[str, Any], str], list[dict[str, Any]]],
+                   config: dict[str, Any], domain: str, case: str) -> list[dict[str, Any]]:
+    """``case``'s validated specs of ``section``, once no case has specs for a case the domain lacks or a spec that
+    names a method which is not registered or does not take part in ``domain`` and its case: they could never be
+    evaluated."""
+    specs = {c: case_specs(config, c) for c in CASES}
+    for spec_case, listed in specs.items():
+        if listed and spec_case not in get_domain(domain).cases:
+            raise ConfigError(f"{section}.{spec_case}: {domain} has no {spec_case} case (its cases: "
                               f"{list(get_domain(domain).cases)})")
         for spec in listed:
-            for name in (spec["better"], spec["than"]) if spec["kind"] == "comparison" else (spec["method"],):
-                if name not in METHODS or not METHODS[name].applies_to(domain, case):
-                    raise ConfigError(f"{section}.{case}: {spec['name']!r} names {name!r}, which does not take part "
-                                      f"in {domain}/{case}; methods: {default_methods(domain, case)}")
+            for name in gates.spec_methods(spec):
+                if name not in METHODS or not METHODS[name].applies_to(domain, spec_case):
+                    raise ConfigError(f"{section}.{spec_case}: {spec['name']!r} names {name!r}, which does not take "
+                                      f"part in {domain}/{spec_case}; methods: {default_methods(domain, spec_case)}")
+    return specs[case]
 
 
 def check_gates(config: dict[str, Any], domain: str, case: str) -> list[dict[str, Any]]:
@@ -91,9 +96,7 @@ def check_gates(config: dict[str, Any], domain: str, case: str) -> list[dict[str
     :raises ConfigError: a bad gate (:func:`~sb3_metashape.experiments.gates.case_gates`) or one naming a method
         that is not registered or does not take part in this domain and its case (it could never be evaluated)
     """
-    specs = {c: gates.case_gates(config, c) for c in CASES}
-    _check_methods("gates", specs, domain)
-    return specs[case]
+    return _checked_specs("gates", gates.case_gates, config, domain, case)
 
 
 def check_comparisons(config: dict[str, Any], domain: str, case: str) -> list[dict[str, Any]]:
@@ -102,9 +105,7 @@ def check_comparisons(config: dict[str, Any], domain: str, case: str) -> list[di
     :raises ConfigError: a bad comparison (:func:`~sb3_metashape.experiments.gates.case_comparisons`) or one naming a
         method that is not registered or does not take part in this domain and its case
     """
-    specs = {c: gates.case_comparisons(config, c) for c in CASES}
-    _check_methods("comparisons", specs, domain)
-    return specs[case]
+    return _checked_specs("comparisons", gates.case_comparisons, config, domain, case)
 
 
 def summarize_sweep(jobs: list[Job], results: dict[str, dict[str, Any]], splits: list[Split],
